@@ -1,0 +1,68 @@
+"""Batched linear true-plant rollouts vs a bare numpy loop (issue: foundation, performance).
+
+N = 1000 rollouts x 15 s (1500 steps of dt = 0.01): the full closed loop (expert
+planner every 0.1 s, sum-of-sinusoids H_mu, Euler-Maruyama noise, recording of
+every state) against a bare numpy loop that only does x = x A^T + u B^T for the
+same N and steps, in the same process. Best of --repeat runs after a warm-up.
+
+    python benchmarks/bench_linear_rollout.py [--n 1000] [--repeat 7]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from drsil_mj.initial_conditions import DEMO_LAW, sample_initial_conditions
+from drsil_mj.model import UAVModel
+from drsil_mj.planner.expert import ExpertPlanner
+from drsil_mj.plant.uncertainty import UncertaintyConfig
+from drsil_mj.rollout import rollout
+from drsil_mj.task import TaskConfig
+
+
+def best_of(fn, repeat: int) -> float:
+    fn()  # warm-up (first touches of memory are slow on some VMs)
+    times = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return min(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=1000)
+    ap.add_argument("--repeat", type=int, default=7)
+    args = ap.parse_args()
+    model, task = UAVModel(), TaskConfig()
+    expert = ExpertPlanner(task)
+    x0, d0 = sample_initial_conditions(DEMO_LAW, task, args.n, 0, "bench")
+    steps = model.timing.control_steps
+    A, B = model.A, model.B
+
+    def bare():
+        x, u = x0.copy(), d0.copy()
+        for _ in range(steps):
+            x = x @ A.T + u @ B.T
+
+    cases = {
+        "full (noise + sinusoids + expert)": UncertaintyConfig(),
+        "noise only": UncertaintyConfig.aleatoric_only(),
+        "sinusoids only": UncertaintyConfig(aleatoric=False),
+        "nominal (expert only)": None,
+    }
+    t_bare = best_of(bare, args.repeat)
+    print(f"N = {args.n} rollouts x {model.timing.horizon:g} s ({steps} steps), best of {args.repeat}")
+    print(f"{'bare numpy loop (2 matmuls/step)':38s} {t_bare * 1e3:8.1f} ms   1.00x")
+    for name, unc in cases.items():
+        t = best_of(lambda: rollout(model, expert, x0, d0, uncertainty=unc, seed=0, purpose="bench"), args.repeat)
+        print(f"{'rollout, ' + name:38s} {t * 1e3:8.1f} ms  {t / t_bare:5.2f}x")
+    print("target: full rollout within 3x of the bare loop")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,5 @@
+import sys
+
+from .presentation.cli import main
+
+sys.exit(main())

@@ -1,0 +1,110 @@
+"""The metrics of every evaluation (DESIGN.md, "Metrics"), with 95% bootstrap intervals.
+
+| key                       | per rollout i                                   | over rollouts         |
+|---------------------------|-------------------------------------------------|-----------------------|
+| imitation_gap_mean / _p95 | g_i = max_k ||p_k - p_k^expert|| (control steps) | mean / 95th percentile|
+| violation_rate            | v_i = 1 if outside the safe set at any physics step | mean              |
+| violation_time_fraction   | f_i = fraction of physics steps outside         | mean                  |
+| max_violation             | m_i = largest depth outside the safe set (m)    | max                   |
+| tracking_rmse             | e_i = mean of (||p_xy - c|| - R)^2 after 2 s     | sqrt(mean)            |
+| diverged_rate             | 1 if flagged diverged                           | mean                  |
+
+The imitation gap compares positions at the control steps (every dt), where the
+expert's nominal deterministic rollout from the same initial condition is
+defined on either plant. A diverged rollout stays in every metric: its
+statistics are taken over its finite record (before it was flagged), and
+``diverged_rate`` / ``n_diverged`` report it. Intervals are percentile
+bootstraps over rollouts from a Generator derived from the evaluation's seed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+
+from ..rollout import Trajectory
+from ..seeding import generator
+from ..task import TaskConfig
+
+__all__ = ["METRIC_KEYS", "PerRollout", "per_rollout", "summarize", "evaluate_metrics"]
+
+METRIC_KEYS = (
+    "imitation_gap_mean", "imitation_gap_p95", "violation_rate", "violation_time_fraction",
+    "max_violation", "tracking_rmse", "diverged_rate",
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class PerRollout:
+    """Per-rollout statistics behind the metrics (arrays of length N)."""
+
+    imitation_gap: np.ndarray
+    violated: np.ndarray
+    violation_time_fraction: np.ndarray
+    max_violation: np.ndarray
+    tracking_mse: np.ndarray
+    diverged: np.ndarray
+
+    def take(self, idx: Any) -> "PerRollout":
+        return PerRollout(**{f.name: getattr(self, f.name)[idx] for f in dataclasses.fields(self)})
+
+
+def per_rollout(traj: Trajectory, expert: Trajectory, task: TaskConfig, tracking_after: float = 2.0) -> PerRollout:
+    """Per-rollout statistics of ``traj`` against the expert's nominal rollout ``expert``."""
+    if expert.n != traj.n:
+        raise ValueError(f"the expert reference has {expert.n} rollouts, the evaluation {traj.n}")
+    p_ctrl = traj.control_states[..., 0:3]
+    p_exp = expert.control_states[..., 0:3]
+    if p_ctrl.shape != p_exp.shape:
+        raise ValueError(f"expert reference on a different time grid: {p_exp.shape} vs {p_ctrl.shape}")
+    with np.errstate(invalid="ignore"):
+        gap = np.nanmax(np.linalg.norm(p_ctrl - p_exp, axis=-1)[:, 1:], axis=1)
+        pos = traj.positions
+        finite = np.isfinite(pos).all(-1)
+        depth = np.where(finite, task.violation_depth(np.nan_to_num(pos)), -np.inf)
+        outside = depth > 0
+        violated = outside.any(1)
+        frac = outside[:, 1:].sum(1) / np.maximum(finite[:, 1:].sum(1), 1)
+        max_v = np.maximum(depth.max(1), 0.0)
+        late = traj.t > tracking_after
+        err = task.radial_error(pos[:, late])
+        mse = np.nanmean(err**2, axis=1)
+    return PerRollout(imitation_gap=gap, violated=violated.astype(float), violation_time_fraction=frac,
+                      max_violation=max_v, tracking_mse=mse, diverged=traj.diverged.astype(float))
+
+
+_STATISTICS = {
+    "imitation_gap_mean": ("imitation_gap", np.mean),
+    "imitation_gap_p95": ("imitation_gap", lambda v: np.percentile(v, 95)),
+    "violation_rate": ("violated", np.mean),
+    "violation_time_fraction": ("violation_time_fraction", np.mean),
+    "max_violation": ("max_violation", np.max),
+    "tracking_rmse": ("tracking_mse", lambda v: float(np.sqrt(np.mean(v)))),
+    "diverged_rate": ("diverged", np.mean),
+}
+
+
+def summarize(stats: PerRollout, seed: int, n_bootstrap: int = 1000) -> dict[str, Any]:
+    """Every metric as {"value", "ci95": [low, high]}, plus n_rollouts, n_diverged, seed."""
+    n = len(stats.diverged)
+    rng = generator(seed, "evaluate", 2_000_000)
+    idx = rng.integers(0, n, size=(n_bootstrap, n))
+    out: dict[str, Any] = {}
+    for key, (field, fn) in _STATISTICS.items():
+        v = np.nan_to_num(getattr(stats, field), nan=0.0)
+        value = float(fn(v))
+        boot = np.array([fn(v[i]) for i in idx]) if n_bootstrap else np.array([value])
+        lo, hi = np.percentile(boot, [2.5, 97.5])
+        out[key] = {"value": value, "ci95": [float(lo), float(hi)]}
+    out["n_rollouts"] = int(n)
+    out["n_diverged"] = int(stats.diverged.sum())
+    out["seed"] = int(seed)
+    return out
+
+
+def evaluate_metrics(traj: Trajectory, expert: Trajectory, task: TaskConfig, seed: int,
+                     n_bootstrap: int = 1000, tracking_after: float = 2.0) -> dict[str, Any]:
+    """per_rollout + summarize."""
+    return summarize(per_rollout(traj, expert, task, tracking_after), seed, n_bootstrap)

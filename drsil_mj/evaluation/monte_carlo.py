@@ -1,0 +1,88 @@
+"""Seeded Monte Carlo evaluation of a planner on a plant (DESIGN.md, "Metrics").
+
+N rollouts from the evaluation initial conditions (angles in the left quarter of
+the circle), with or without the true system's uncertainty and L1-DRAC, and the
+expert's nominal deterministic rollout from the same initial conditions as the
+reference of the imitation gap. Rollout i's initial condition and epistemic
+realization depend only on (seed, i), so two evaluations with the same seed, on
+either plant, are paired rollout by rollout.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+
+from ..initial_conditions import EVAL_LAW, InitialConditionConfig, sample_initial_conditions
+from ..io import atomic_path, write_json
+from ..model import UAVModel
+from ..planner.expert import ExpertPlanner
+from ..plant.uncertainty import UncertaintyConfig
+from ..rollout import Trajectory, rollout
+from ..task import TaskConfig
+from .metrics import PerRollout, per_rollout, summarize
+
+__all__ = ["Evaluation", "evaluate", "expert_reference"]
+
+
+@dataclasses.dataclass
+class Evaluation:
+    """Metrics, per-rollout statistics and the trajectories of one evaluation."""
+
+    metrics: dict[str, Any]
+    stats: PerRollout
+    trajectory: Trajectory
+    expert: Trajectory
+
+    def save(self, directory: "str | os.PathLike[str]") -> Path:
+        """metrics.json and trajectories.npz (positions, planner states and actions, L1 input)."""
+        out = Path(directory)
+        out.mkdir(parents=True, exist_ok=True)
+        tr = self.trajectory
+        arrays = dict(t=tr.t, positions=np.ascontiguousarray(tr.positions), expert_positions=np.ascontiguousarray(
+            self.expert.positions), t_planner=tr.t_planner, s=np.ascontiguousarray(tr.s),
+            a=np.ascontiguousarray(tr.a), diverged=tr.diverged, diverged_step=tr.diverged_step)
+        if tr.u_l1 is not None:
+            arrays["u_l1"] = np.ascontiguousarray(tr.u_l1)
+        with atomic_path(out / "trajectories.npz", suffix=".npz") as tmp:
+            with open(tmp, "wb") as f:
+                np.savez_compressed(f, **arrays)
+        write_json(out / "metrics.json", self.metrics)
+        return out
+
+
+def expert_reference(model: UAVModel, task: TaskConfig, x0: np.ndarray, d0: np.ndarray,
+                     expert: Optional[ExpertPlanner] = None) -> Trajectory:
+    """The expert on the nominal deterministic linear model (eq. 2) from the same initial conditions."""
+    expert = expert if expert is not None else ExpertPlanner(task, planner_period=model.timing.planner_period)
+    return rollout(model, expert, x0, d0, plant="linear", uncertainty=None)
+
+
+def evaluate(
+    planner: Any,
+    *,
+    model: UAVModel,
+    task: TaskConfig,
+    plant: str = "linear",
+    uncertainty: Optional[UncertaintyConfig] = None,
+    l1: Any = None,
+    n: int = 100,
+    seed: int = 0,
+    law: InitialConditionConfig = EVAL_LAW,
+    n_bootstrap: int = 1000,
+    expert: Optional[ExpertPlanner] = None,
+    plant_options: Optional[dict[str, Any]] = None,
+    progress: bool = False,
+) -> Evaluation:
+    """Run ``planner`` for N seeded rollouts and compute every metric."""
+    x0, d0 = sample_initial_conditions(law, task, n, seed, "evaluate")
+    ref = expert_reference(model, task, x0, d0, expert)
+    traj = rollout(model, planner, x0, d0, plant=plant, uncertainty=uncertainty, l1=l1, seed=seed,
+                   purpose="evaluate", plant_options=plant_options, progress=progress)
+    stats = per_rollout(traj, ref, task)
+    metrics = summarize(stats, seed, n_bootstrap)
+    return Evaluation(metrics=metrics, stats=stats, trajectory=traj, expert=ref)

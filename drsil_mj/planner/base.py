@@ -1,0 +1,52 @@
+"""The planner interface, and the one numpy/torch boundary of the package.
+
+Simulation is numpy, learning is torch. A planner, to the closed loop, is any
+object with ``act(s) -> a`` on numpy arrays: s = (x, d) in R^16 per rollout,
+a = Delta d in R^4. :class:`TorchPlanner` wraps a torch module (the expert or a
+learned policy) as such a planner; it is the only place where simulation data
+crosses into torch and back.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+import torch
+
+__all__ = ["Planner", "TorchPlanner", "as_planner"]
+
+
+@runtime_checkable
+class Planner(Protocol):
+    def act(self, s: np.ndarray) -> np.ndarray:
+        """(N, 16) planner states -> (N, 4) reference increments."""
+        ...
+
+
+class TorchPlanner:
+    """A torch module s -> Delta d, evaluated without gradients on numpy batches."""
+
+    def __init__(self, module: torch.nn.Module) -> None:
+        self.module = module
+        try:
+            p = next(iter(module.parameters()))
+            self.dtype, self.device = p.dtype, p.device
+        except StopIteration:
+            buffers = list(module.buffers())
+            self.dtype = buffers[0].dtype if buffers else torch.float64
+            self.device = buffers[0].device if buffers else torch.device("cpu")
+
+    def act(self, s: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            a = self.module(torch.as_tensor(s, dtype=self.dtype, device=self.device))
+        return a.to(device="cpu", dtype=torch.float64).numpy()
+
+
+def as_planner(planner: "Planner | torch.nn.Module") -> Planner:
+    """Accept either a numpy planner or a torch module."""
+    if isinstance(planner, torch.nn.Module):
+        return TorchPlanner(planner)
+    if isinstance(planner, Planner):
+        return planner
+    raise TypeError(f"a planner needs act(s) -> a or must be a torch.nn.Module, got {type(planner).__name__}")

@@ -1,0 +1,83 @@
+"""The expert planner pi*(s) -> Delta d (DESIGN.md, "Expert planner").
+
+A smooth function of the planner state s = (x, d), written in torch so that its
+Jacobian and Hessian come from autodiff. With p the position, d_xy the reference's
+horizontal part (both relative to the circle's centre c), r_p = ||p_xy||,
+r_d = ||d_xy|| (each softened as sqrt(r^2 + eps^2)), T the planner period,
+w the angular speed and R the radius, the next reference is
+
+    d_xy+  = c + (1 + k_r (R - r_p) / r_d) Rot(w T) d_xy
+    z_d+   = z_d + k_z (z* - p_z)
+    psi_d+ = psi_d + k_psi (psi* - psi)
+
+and the action is Delta d = d+ - d. The reference rotates counter-clockwise at w
+while its radius integrates the UAV's radial error (integral action through the
+reference, which is part of s), so the closed loop settles on the circle with
+zero steady-state radial error whatever the LQR loop's gain at w; altitude and
+yaw are held the same way. On the nominal plant it reaches the circle within
+1 cm in under 1 s from any start within 0.15 m (tests/test_expert.py).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import torch
+
+from ..config import Config, check_positive, check_range
+from ..task import TaskConfig
+
+__all__ = ["ExpertConfig", "ExpertPlanner"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ExpertConfig(Config):
+    """Gains of the expert planner (the geometry is the task's)."""
+
+    radial_gain: float = 0.2
+    """k_r in (0, 1]: fraction of the radial error added to the reference radius per planner step."""
+    altitude_gain: float = 0.3
+    """k_z in (0, 1]: same for altitude."""
+    yaw_gain: float = 0.3
+    """k_psi in (0, 1]: same for yaw."""
+    softening: float = 1e-6
+    """eps in m (> 0): radii are sqrt(r^2 + eps^2), smooth at the centre."""
+
+    def __post_init__(self) -> None:
+        o = type(self).__name__
+        for name in ("radial_gain", "altitude_gain", "yaw_gain"):
+            check_range(o, name, getattr(self, name), 0.0, 1.0, lo_open=True)
+        check_positive(o, "softening", self.softening)
+
+
+class ExpertPlanner(torch.nn.Module):
+    """pi*(s): (..., 16) -> (..., 4), float64, differentiable to any order."""
+
+    def __init__(self, task: TaskConfig | None = None, config: ExpertConfig | None = None,
+                 planner_period: float = 0.1) -> None:
+        super().__init__()
+        self.task = task if task is not None else TaskConfig()
+        self.config = config if config is not None else ExpertConfig()
+        check_positive("ExpertPlanner", "planner_period", planner_period)
+        self.planner_period = float(planner_period)
+        angle = self.task.angular_speed * self.planner_period
+        self.register_buffer("center", torch.tensor(self.task.center, dtype=torch.float64))
+        self.register_buffer(
+            "rotation", torch.tensor([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]],
+                                     dtype=torch.float64)
+        )
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        cfg, task = self.config, self.task
+        eps2 = cfg.softening**2
+        p_xy = s[..., 0:2] - self.center
+        d_xy = s[..., 12:14] - self.center
+        r_p = torch.sqrt((p_xy * p_xy).sum(-1) + eps2)
+        r_d = torch.sqrt((d_xy * d_xy).sum(-1) + eps2)
+        scale = 1.0 + cfg.radial_gain * (task.radius - r_p) / r_d
+        new_xy = scale[..., None] * (d_xy @ self.rotation.T)
+        delta_xy = new_xy - d_xy
+        delta_z = cfg.altitude_gain * (task.altitude - s[..., 2])
+        delta_psi = cfg.yaw_gain * (task.yaw - s[..., 8])
+        return torch.cat([delta_xy, delta_z[..., None], delta_psi[..., None]], dim=-1)

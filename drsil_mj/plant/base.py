@@ -1,0 +1,47 @@
+"""The one step interface that the closed loop, L1-DRAC and both plants share.
+
+A plant holds N rollouts and owns their randomness (the Brownian increments of
+each rollout's stream, :mod:`drsil_mj.plant.noise`). Each call of :meth:`Plant.step` advances all of them by
+one control interval dt with the reference input U (the planner's reference d plus
+the L1-DRAC input) held, and returns the states after each of its physics substeps (time-major) (one for the linear plant,
+dt / 0.002 for MuJoCo). The last of those is the measured state that the planner
+and L1-DRAC read.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+__all__ = ["Plant"]
+
+
+@runtime_checkable
+class Plant(Protocol):
+    name: str
+    """"linear" or "mujoco"."""
+    n: int
+    """Number of rollouts."""
+    dt: float
+    """Control interval: U and dW are held over one step() call."""
+    substeps: int
+    """Physics steps per control interval."""
+    t: float
+    """Simulated time of the current state."""
+
+    def reset(self, x0: np.ndarray) -> np.ndarray:
+        """Set the N initial 12-states, time 0; return the measured state (N, 12)."""
+        ...
+
+    def step(self, U: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Advance by dt under reference input U (N, 4), drawing the plant's own noise.
+
+        Returns the (substeps, N, 12) states after each physics substep (time-major),
+        written into ``out`` when given.
+        """
+        ...
+
+    def quarantine(self, mask: np.ndarray, x0: np.ndarray) -> np.ndarray:
+        """Put the masked (diverged) rollouts back to their x0; return the measured state."""
+        ...

@@ -1,0 +1,175 @@
+"""The paper's linear plants, batched over rollouts (Euler-Maruyama, Delta T = dt).
+
+* nominal deterministic, eq. (2):  x+ = A x + B u
+* nominal stochastic,   eq. (9):  x+ = A x + B u + A_sigma dw
+* true system,          eq. (8):  x+ = A x + B (u + H_mu(x, t)) + (A_sigma + B_c H_sigma(x)) dw
+
+with dw ~ N(0, dt I) (:class:`~drsil_mj.plant.noise.BrownianIncrements`, the same
+path the MuJoCo plant refines). The three are one class: the nominal systems are
+the true one with parts of the :class:`Uncertainty` switched off.
+
+Fast path. When H_mu depends on time only (the case study's sum of sinusoids)
+and H_sigma is zero, a step is one matrix product on a persistent (N, 22) buffer,
+
+    x+ = [x, u + H_mu(t_k), dw_k] @ [A^T; B^T; A_sigma^T],
+
+and the blocks of H_mu(t_k) and dw_k for the next ``block`` steps are computed on
+a background thread (always in the same order, so deterministically) while the
+loop runs the current block. Any other H_mu / H_sigma takes the general path.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Optional
+
+import numpy as np
+
+from ..model import UAVModel
+from .noise import BrownianIncrements
+from .uncertainty import SinusoidGrid, SumOfSinusoids, Uncertainty
+
+__all__ = ["LinearPlant"]
+
+
+class LinearPlant:
+    """Euler-Maruyama simulation of eq. (8) for N rollouts (row-vector convention)."""
+
+    name = "linear"
+    substeps = 1
+
+    def __init__(self, model: UAVModel, n: int, uncertainty: Uncertainty | None = None, *, seed: int = 0,
+                 purpose: str = "evaluate", block: int = 100, background: bool = True) -> None:
+        self.model = model
+        self.n = int(n)
+        self.dt = model.dt
+        self.uncertainty = unc = uncertainty if uncertainty is not None else Uncertainty(aleatoric=False)
+        self.seed, self.purpose = seed, purpose
+        self._block = int(block)
+        self._background = background
+        self._AT = np.ascontiguousarray(model.A.T)
+        self._BT = np.ascontiguousarray(model.B.T)
+        self._GT = np.ascontiguousarray(model.A_sigma.T)
+        self._BcT = np.ascontiguousarray(model.B_c.T)
+        self._fast = unc.H_sigma is None and (unc.H_mu is None or isinstance(unc.H_mu, SumOfSinusoids))
+        self._noisy = unc.aleatoric or unc.H_sigma is not None
+        if self._fast:
+            G = model.A_sigma.T if unc.aleatoric else np.zeros((model.n_w, 12))
+            self._M = np.ascontiguousarray(np.vstack([model.A.T, model.B.T, G]))
+            self._xuw = np.zeros((self.n, 12 + 4 + model.n_w))
+        self._grid: Optional[SinusoidGrid] = (
+            unc.H_mu.on_grid(self.dt, self._block) if self._fast and unc.H_mu is not None else None)
+        self._blocks: Optional[list[tuple[np.ndarray, np.ndarray]]] = None  # (H, dW) work buffers, two of each
+        self.x = np.zeros((self.n, 12))
+        self.t = 0.0
+        self._k = 0
+        self._noise: Optional[BrownianIncrements] = None
+        self._pool: Optional[ThreadPoolExecutor] = None
+        self._next: Optional[Future] = None
+
+    @classmethod
+    def nominal_deterministic(cls, model: UAVModel, n: int, **kw) -> "LinearPlant":
+        """Eq. (2)."""
+        return cls(model, n, Uncertainty(aleatoric=False), **kw)
+
+    @classmethod
+    def nominal_stochastic(cls, model: UAVModel, n: int, **kw) -> "LinearPlant":
+        """Eq. (9)."""
+        return cls(model, n, Uncertainty(aleatoric=True), **kw)
+
+    @property
+    def _streams(self) -> bool:
+        """Whether the fast path reads precomputed blocks (H_mu and/or dW)."""
+        return self._fast and (self._grid is not None or self._noisy)
+
+    def reset(self, x0: np.ndarray) -> np.ndarray:
+        x0 = np.asarray(x0, dtype=float)
+        if x0.shape != (self.n, 12):
+            raise ValueError(f"x0 must have shape ({self.n}, 12), got {x0.shape}")
+        self.close()
+        self.x = x0.copy()
+        self.t = 0.0
+        self._k = 0
+        self._U_last: Optional[np.ndarray] = None
+        self._noise = BrownianIncrements(self.seed, self.n, self.model.n_w, self.dt, self.purpose,
+                                         chunk=self._block) if self._noisy else None
+        if self._fast:
+            self._xuw[...] = 0.0
+            self._xuw[:, :12] = x0
+        if self._streams:
+            if self._blocks is None:  # allocated once per plant, reused by every reset
+                B, n = self._block, self.n
+                self._blocks = [(np.zeros((B, n, 4)), np.zeros((B, n, self.model.n_w))) for _ in range(2)]
+            if self._background:
+                self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="linear-plant")
+                self._next = self._pool.submit(self._fill, 0)
+        return self.x
+
+    def _fill(self, b: int) -> tuple[np.ndarray, np.ndarray]:
+        """H_mu(t_k) and dw_k for the steps of block b, into work buffers b % 2."""
+        H, W = self._blocks[b % 2]
+        if self._grid is not None:
+            self._grid.values(b * self._block, out=H)
+        if self._noise is not None:
+            self._noise.block(out=W)
+        return H, W
+
+    def _block_at(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        b, j = divmod(k, self._block)
+        if j == 0:
+            if self._next is not None:
+                self._cur = self._next.result()
+                self._next = self._pool.submit(self._fill, b + 1)
+            else:
+                self._cur = self._fill(b)
+        return self._cur
+
+    def step(self, U: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:
+        """Advance by dt; return (1, N, 12) (written into ``out`` if given)."""
+        k = self._k
+        if self._fast:
+            xuw = self._xuw
+            if self._streams:
+                H, W = self._block_at(k)
+                j = k % self._block
+                if self._grid is not None:
+                    np.add(U, H[j], out=xuw[:, 12:16])
+                elif U is not self._U_last:
+                    xuw[:, 12:16] = U
+                if self._noise is not None:
+                    xuw[:, 16:] = W[j]
+            elif U is not self._U_last:  # the reference is held for many steps
+                xuw[:, 12:16] = U
+            self._U_last = U
+            x_next = np.matmul(xuw, self._M, out=None if out is None else out[0])
+            xuw[:, :12] = x_next
+        else:
+            x, unc = self.x, self.uncertainty
+            if unc.H_mu is not None:
+                U = U + unc.H_mu(x, self.t)
+            x_next = np.matmul(x, self._AT, out=None if out is None else out[0])
+            x_next += U @ self._BT
+            if self._noise is not None:
+                dW = self._noise.next()
+                if unc.aleatoric:
+                    x_next += dW @ self._GT
+                if unc.H_sigma is not None:
+                    x_next += np.einsum("nmw,nw->nm", unc.H_sigma(x), dW) @ self._BcT
+        self.x = x_next
+        self._k = k + 1
+        self.t = self._k * self.dt  # no accumulated rounding in the clock
+        return x_next[None] if out is None else out
+
+    def quarantine(self, mask: np.ndarray, x0: np.ndarray) -> np.ndarray:
+        self.x = self.x.copy()
+        self.x[mask] = x0[mask]
+        if self._fast:
+            self._xuw[:, :12] = self.x
+        return self.x
+
+    def close(self) -> None:
+        """Stop the background thread (also done by the next reset)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+            self._next = None

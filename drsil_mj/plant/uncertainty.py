@@ -1,0 +1,197 @@
+"""Epistemic and aleatoric uncertainty of the true system (paper, eq. 1 and Section IV).
+
+True system (eq. 1):  dX = [A_mu X + B_c (U + H_mu(X, t))] dt + [A_sigma + B_c H_sigma(X)] dW.
+
+* Epistemic H_mu: enters through the reference channels, i.e. as the force/moment
+  L H_mu through the input channels. The case study's H_mu is a sum of sinusoids
+  in time per channel (x_d, y_d, z_d, psi_d): frequencies U[3, 4] rad/s, amplitudes
+  U[0.02, 0.025] (x, y) and U[0.04, 0.05] (z, psi), phases U[0, 2 pi); the number
+  of sinusoids per channel is a parameter (default 2). Any callable
+  ``H_mu(x (N, 12), t) -> (N, 4)`` can be plugged in instead.
+* Aleatoric: A_sigma dW with sigma_v, sigma_eta on the velocity and body-rate rows
+  (A_sigma belongs to the nominal model, :class:`~drsil_mj.model.UAVModel`);
+  H_sigma, a callable ``H_sigma(x (N, 12)) -> (N, 4, 6)``, is zero in the case study.
+
+One realization per rollout, drawn from that rollout's own stream, so the linear
+and the MuJoCo plant see exactly the same disturbance for the same seed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, Optional
+
+import numpy as np
+
+from ..config import Config, ConfigError, check_int, check_nonnegative
+from ..seeding import rollout_generators
+
+__all__ = ["UncertaintyConfig", "Uncertainty", "SumOfSinusoids", "SinusoidGrid", "EpistemicFn", "DiffusionFn"]
+
+EpistemicFn = Callable[[np.ndarray, float], np.ndarray]
+DiffusionFn = Callable[[np.ndarray], np.ndarray]
+
+
+def _check_interval(owner: str, field: str, value: tuple, *, positive: bool = True) -> tuple[float, float]:
+    if len(value) != 2:
+        raise ConfigError(f"{owner}.{field} must be (low, high), got {value!r}")
+    lo = check_nonnegative(owner, f"{field}[0]", value[0])
+    hi = check_nonnegative(owner, f"{field}[1]", value[1])
+    if lo > hi:
+        raise ConfigError(f"{owner}.{field} must have low <= high, got {value!r}")
+    return lo, hi
+
+
+@dataclasses.dataclass(frozen=True)
+class UncertaintyConfig(Config):
+    """Which uncertainties act on the true system, and the law of the epistemic one."""
+
+    epistemic: bool = True
+    """Apply the sum-of-sinusoids H_mu (paper, Section IV)."""
+    aleatoric: bool = True
+    """Apply the Brownian motion A_sigma dW (with the model's sigma_v, sigma_eta)."""
+    n_sinusoids: int = 2
+    """Sinusoids per reference channel (>= 1)."""
+    frequency_range: tuple[float, float] = (3.0, 4.0)
+    """Uniform law of each sinusoid's angular frequency in rad/s (0 <= low <= high)."""
+    amplitude_ranges: tuple[tuple[float, float], ...] = ((0.02, 0.025), (0.02, 0.025), (0.04, 0.05), (0.04, 0.05))
+    """Uniform law of the amplitudes per channel (x_d, y_d, z_d, psi_d): four (low, high) pairs."""
+    amplitude_scale: float = 1.0
+    """Factor on every amplitude (>= 0), for the uncertainty sweep."""
+
+    def __post_init__(self) -> None:
+        o = type(self).__name__
+        for name in ("epistemic", "aleatoric"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"{o}.{name} must be true or false, got {getattr(self, name)!r}")
+        check_int(o, "n_sinusoids", self.n_sinusoids)
+        object.__setattr__(self, "frequency_range", _check_interval(o, "frequency_range", self.frequency_range))
+        if len(self.amplitude_ranges) != 4:
+            raise ConfigError(f"{o}.amplitude_ranges must hold 4 (low, high) pairs, got {len(self.amplitude_ranges)}")
+        object.__setattr__(
+            self,
+            "amplitude_ranges",
+            tuple(_check_interval(o, f"amplitude_ranges[{j}]", r) for j, r in enumerate(self.amplitude_ranges)),
+        )
+        check_nonnegative(o, "amplitude_scale", self.amplitude_scale)
+
+    @classmethod
+    def none(cls) -> "UncertaintyConfig":
+        """No epistemic and no aleatoric uncertainty: the nominal deterministic system (eq. 2)."""
+        return cls(epistemic=False, aleatoric=False)
+
+    @classmethod
+    def aleatoric_only(cls) -> "UncertaintyConfig":
+        """Noise only: the nominal stochastic system (eq. 9)."""
+        return cls(epistemic=False, aleatoric=True)
+
+    def sample(self, seed: int, n: int, purpose: str = "evaluate") -> "Uncertainty":
+        """Draw rollouts 0..n-1's realization (each from its own stream)."""
+        h_mu = SumOfSinusoids.sample(self, seed, n, purpose) if self.epistemic else None
+        return Uncertainty(H_mu=h_mu, H_sigma=None, aleatoric=self.aleatoric)
+
+
+@dataclasses.dataclass(frozen=True)
+class SumOfSinusoids:
+    """H_mu(x, t)_c = sum_i a_ci sin(w_ci t + phi_ci), one set of (a, w, phi) per rollout.
+
+    Depends on time only; ``x`` is accepted to fit the H_mu(x, t) signature.
+    """
+
+    amplitude: np.ndarray
+    """(N, 4, S) amplitudes."""
+    frequency: np.ndarray
+    """(N, 4, S) angular frequencies in rad/s."""
+    phase: np.ndarray
+    """(N, 4, S) phases in rad."""
+
+    @classmethod
+    def sample(cls, cfg: UncertaintyConfig, seed: int, n: int, purpose: str = "evaluate") -> "SumOfSinusoids":
+        S = cfg.n_sinusoids
+        u = np.empty((n, 3, 4, S))
+        for i, g in enumerate(rollout_generators(seed, n, "epistemic", purpose)):
+            g.random(out=u[i])  # one draw per rollout: (frequency, amplitude, phase) uniforms
+        f_lo, f_hi = cfg.frequency_range
+        lo = np.array([r[0] for r in cfg.amplitude_ranges])[:, None]
+        hi = np.array([r[1] for r in cfg.amplitude_ranges])[:, None]
+        freq = f_lo + (f_hi - f_lo) * u[:, 0]
+        amp = (lo + (hi - lo) * u[:, 1]) * cfg.amplitude_scale
+        phase = 2.0 * np.pi * u[:, 2]
+        return cls(amp, freq, phase)
+
+    @property
+    def n(self) -> int:
+        return self.amplitude.shape[0]
+
+    def __call__(self, x: Optional[np.ndarray], t: float) -> np.ndarray:
+        return np.einsum("ncs,ncs->nc", self.amplitude, np.sin(self.frequency * t + self.phase))
+
+    def on_grid(self, h: float, block: int = 100) -> "SinusoidGrid":
+        """Fast blockwise evaluation on the time grid t_k = k h (for a plant stepping at h)."""
+        return SinusoidGrid(self, h, block)
+
+    def take(self, idx: np.ndarray) -> "SumOfSinusoids":
+        """The realization of a subset of rollouts."""
+        return SumOfSinusoids(self.amplitude[idx], self.frequency[idx], self.phase[idx])
+
+
+class SinusoidGrid:
+    """A SumOfSinusoids on the time grid t_k = k h, evaluated a block of steps at a time.
+
+    Within a block starting at k0, sin(w (k0 + j) h + phi) is expanded by the
+    angle-addition formula around the block's closed-form anchor, with the tables
+    cos(w j h), sin(w j h) computed once: it agrees with
+    :meth:`SumOfSinusoids.__call__` to rounding (~1e-16) at a fraction of the cost
+    of a sine per value.
+    """
+
+    def __init__(self, fn: SumOfSinusoids, h: float, block: int = 100) -> None:
+        self.fn, self.h, self.block = fn, float(h), int(block)
+        # Sinusoid axis first so that summing over it adds contiguous arrays.
+        freq = np.moveaxis(fn.frequency, -1, 0)  # (S, N, C)
+        amp = np.moveaxis(fn.amplitude, -1, 0)[:, None]  # (S, 1, N, C)
+        # Tables a cos(w j h), a sin(w j h) for j < block, from two small closed-form tables
+        # (j = r q + m with m < r) and one angle addition: ~2 sqrt(block) sines instead of block.
+        r = max(1, int(np.ceil(np.sqrt(self.block))))
+        q = -(-self.block // r)
+        fine = freq[:, None] * (np.arange(r) * self.h)[None, :, None, None]  # (S, r, N, C)
+        coarse = freq[:, None] * (np.arange(q) * r * self.h)[None, :, None, None]  # (S, q, N, C)
+        cf, sf, cc, sc = np.cos(fine), np.sin(fine), np.cos(coarse), np.sin(coarse)
+        cos = cc[:, :, None] * cf[:, None] - sc[:, :, None] * sf[:, None]  # (S, q, r, N, C)
+        sin = sc[:, :, None] * cf[:, None] + cc[:, :, None] * sf[:, None]
+        shape = (freq.shape[0], q * r) + freq.shape[1:]
+        self._cos = (cos.reshape(shape)[:, : self.block] * amp).copy()
+        self._sin = (sin.reshape(shape)[:, : self.block] * amp).copy()
+        self._freq = freq
+        self._phase = np.moveaxis(fn.phase, -1, 0)
+        self._tmp = np.empty_like(self._cos)
+
+    def values(self, k0: int, out: np.ndarray | None = None) -> np.ndarray:
+        """H_mu at t = (k0 + j) h for j < block, time-major (block, N, 4)."""
+        arg = self._freq * (k0 * self.h) + self._phase  # (S, N, C)
+        s = np.multiply(np.sin(arg)[:, None], self._cos, out=self._tmp)
+        s += np.cos(arg)[:, None] * self._sin
+        # Sum over sinusoids as whole-array adds (a reduction over a short axis is slow).
+        if out is None:
+            out = s[0].copy()
+        else:
+            np.copyto(out, s[0])
+        for i in range(1, s.shape[0]):
+            out += s[i]
+        return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Uncertainty:
+    """One realization of the true system's uncertainty for a batch of rollouts."""
+
+    H_mu: Optional[EpistemicFn] = None
+    """Epistemic drift through the reference channels, (x (N,12), t) -> (N, 4); None for zero."""
+    H_sigma: Optional[DiffusionFn] = None
+    """Epistemic diffusion, x (N,12) -> (N, 4, 6) so that B_c H_sigma(x) dW enters; None for zero."""
+    aleatoric: bool = True
+    """Whether the Brownian term A_sigma dW acts."""
+
+    @property
+    def deterministic(self) -> bool:
+        return not self.aleatoric and self.H_sigma is None

@@ -1,0 +1,189 @@
+"""The ``drsil-mj`` command line: one verb per stage of the paper's pipeline.
+
+    drsil-mj model      print (or --json) the matrices and gains
+    drsil-mj demos      generate the expert demonstrations
+    drsil-mj evaluate   Monte Carlo evaluation of the expert or a trained policy
+
+Every verb that writes takes ``--out PATH`` and ``--seed N`` and runs on its
+defaults with no other flag; ``--config FILE`` (JSON/TOML) and
+``--set section.field=value`` change any configuration, validated before any work.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any, Callable, Optional, Sequence
+
+import numpy as np
+
+from ..config import ConfigError
+from .settings import build, load_settings, merge, parse_overrides
+
+__all__ = ["main"]
+
+#: verb -> (add its arguments, run it, one-line help)
+VERBS: dict[str, tuple[Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int], str]] = {}
+
+
+def _common(p: argparse.ArgumentParser, *, writes: bool, default_out: Optional[str] = None) -> None:
+    p.add_argument("--config", metavar="FILE", help="settings file (JSON or TOML), one table per section")
+    p.add_argument("--set", metavar="SECTION.FIELD=VALUE", action="append", default=[],
+                   help="override one setting (repeatable), e.g. --set uav.psi_0=0.1")
+    if writes:
+        p.add_argument("--out", metavar="PATH", default=default_out, help=f"output path (default: {default_out})")
+        p.add_argument("--seed", type=int, default=0, help="the run's seed (default: 0)")
+
+
+def _settings(args: argparse.Namespace, **cli_layer: dict[str, Any]) -> dict[str, Any]:
+    layers = [load_settings(args.config), {k: v for k, v in cli_layer.items() if v}, parse_overrides(args.set)]
+    return build(merge(*layers))
+
+
+def _seed(value: int) -> int:
+    if value < 0:
+        raise ConfigError(f"--seed must be a non-negative integer, got {value}")
+    return value
+
+
+# --- model ---------------------------------------------------------------------------------
+def _model_parser(p: argparse.ArgumentParser) -> None:
+    _common(p, writes=False)
+    p.add_argument("--json", action="store_true", help="print every matrix as JSON")
+
+
+def _model_run(args: argparse.Namespace) -> int:
+    from ..model import UAVModel
+
+    cfg = _settings(args)
+    model = UAVModel(cfg["uav"], cfg["timing"])
+    if args.json:
+        print(json.dumps(model.to_dict(), indent=2))
+        return 0
+    np.set_printoptions(precision=4, suppress=True, linewidth=160)
+    print(f"UAV: {cfg['uav']}\nTiming: {cfg['timing']}")
+    for name in ("A_q", "B_q", "K", "L", "A_mu", "B_c", "A_sigma", "A_p", "B_p"):
+        print(f"\n{name} {getattr(model, name).shape}:\n{getattr(model, name)}")
+    eig = np.linalg.eigvals(model.A_mu)
+    print(f"\nA_mu eigenvalues (max real part {eig.real.max():.4f}, Hurwitz: {eig.real.max() < 0}):\n{np.sort_complex(eig)}")
+    rho = max(abs(np.linalg.eigvals(model.A)))
+    print(f"Euler A = I + A_mu dt: spectral radius {rho:.6f} (Schur: {rho < 1})")
+    return 0
+
+
+VERBS["model"] = (_model_parser, _model_run, "print the UAV model's matrices and gains")
+
+
+# --- demos ---------------------------------------------------------------------------------
+def _demos_parser(p: argparse.ArgumentParser) -> None:
+    _common(p, writes=True, default_out="results/demos.npz")
+    p.add_argument("--n-rollouts", type=int, help="number of demonstrations (default 10)")
+    p.add_argument("--steps", type=int, help="planner steps per demonstration (default 150)")
+    p.add_argument("--hessian", action="store_true", help="also store the expert Hessians (TaSIL p = 2)")
+
+
+def _demos_run(args: argparse.Namespace) -> int:
+    from ..demos import generate_demonstrations
+
+    demos_layer = {k: v for k, v in dict(n_rollouts=args.n_rollouts, steps=args.steps,
+                                         hessian=True if args.hessian else None).items() if v is not None}
+    demos_layer["seed"] = _seed(args.seed)
+    cfg = _settings(args, demos=demos_layer)
+    data = generate_demonstrations(cfg["demos"], uav=cfg["uav"], timing=cfg["timing"], task=cfg["task"],
+                                   expert=cfg["expert"])
+    path = data.save(args.out)
+    print(f"wrote {data.n_rollouts} demonstrations x {data.steps} planner steps "
+          f"({data.n_samples} samples{', with Hessians' if data.hessian is not None else ''}) to {path}")
+    return 0
+
+
+VERBS["demos"] = (_demos_parser, _demos_run, "generate expert demonstrations on the nominal model")
+
+
+# --- evaluate ------------------------------------------------------------------------------
+def _evaluate_parser(p: argparse.ArgumentParser) -> None:
+    _common(p, writes=True, default_out="results/evaluate")
+    p.add_argument("--policy", default="expert", help="'expert' or a training run directory (default: expert)")
+    p.add_argument("--plant", default="linear", choices=("linear", "mujoco"), help="plant (default: linear)")
+    p.add_argument("--uncertain", action="store_true", help="true system: epistemic + aleatoric uncertainty")
+    p.add_argument("--l1", action="store_true", help="augment with L1-DRAC")
+    p.add_argument("--n", type=int, default=100, help="number of rollouts (default 100)")
+
+
+def _load_planner(spec: str, cfg: dict[str, Any]) -> Any:
+    from ..planner.expert import ExpertPlanner
+
+    if spec == "expert":
+        return ExpertPlanner(cfg["task"], cfg["expert"], cfg["timing"].planner_period)
+    from ..learning.checkpoint import load_policy
+
+    return load_policy(spec)
+
+
+def _evaluate_run(args: argparse.Namespace) -> int:
+    from ..evaluation.monte_carlo import evaluate
+    from ..model import UAVModel
+
+    if args.n < 1:
+        raise ConfigError(f"--n must be a positive integer, got {args.n}")
+    seed = _seed(args.seed)
+    cfg = _settings(args)
+    model = UAVModel(cfg["uav"], cfg["timing"])
+    planner = _load_planner(args.policy, cfg)
+    l1 = cfg.get("l1") if args.l1 else None
+    if args.l1 and l1 is None:
+        raise ConfigError("--l1 needs the L1-DRAC layer (drsil_mj.control.l1_drac)")
+    plant_options = {"config": cfg["mujoco"]} if args.plant == "mujoco" and "mujoco" in cfg else None
+    ev = evaluate(planner, model=model, task=cfg["task"], plant=args.plant,
+                  uncertainty=cfg["uncertainty"] if args.uncertain else None, l1=l1, n=args.n, seed=seed,
+                  plant_options=plant_options, progress=True)
+    ev.metrics["config"] = {"policy": args.policy, "plant": args.plant, "uncertain": args.uncertain,
+                            "l1": args.l1, **{k: v.to_dict() for k, v in cfg.items()}}
+    out = ev.save(args.out)
+    print(_metrics_table(ev.metrics))
+    print(f"wrote {out / 'metrics.json'} and {out / 'trajectories.npz'}")
+    return 0
+
+
+def _metrics_table(m: dict[str, Any]) -> str:
+    from ..evaluation.metrics import METRIC_KEYS
+
+    rows = ["| metric | value | 95% CI |", "|---|---|---|"]
+    for k in METRIC_KEYS:
+        v = m[k]
+        rows.append(f"| {k} | {v['value']:.4g} | [{v['ci95'][0]:.4g}, {v['ci95'][1]:.4g}] |")
+    rows.append(f"| n_rollouts | {m['n_rollouts']} | |")
+    return "\n".join(rows)
+
+
+VERBS["evaluate"] = (_evaluate_parser, _evaluate_run, "Monte Carlo evaluation of the expert or a trained policy")
+
+
+# --- entry point ---------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="drsil-mj", description="Distributionally robust and safe imitation "
+                                     "learning on a quadrotor: the paper's linear model and a MuJoCo rigid body.")
+    sub = parser.add_subparsers(dest="verb", metavar="VERB", required=True)
+    for name, (add, _, help_text) in VERBS.items():
+        add(sub.add_parser(name, help=help_text, description=help_text))
+    return parser
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _, run, _ = VERBS[args.verb]
+    try:
+        return run(args)
+    except (ConfigError, FileNotFoundError, ValueError) as e:
+        print(f"drsil-mj {args.verb}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"drsil-mj {args.verb}: interrupted; no partial result file was left behind", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

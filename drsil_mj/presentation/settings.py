@@ -1,0 +1,123 @@
+"""Configuration from files and ``--set section.field=value`` flags, validated up front.
+
+A settings file is JSON or TOML with one table per section; every section is a
+frozen config of the package, so an unknown key or a bad value is rejected (with
+the field's name and allowed range) before any work starts:
+
+    [uav]            # drsil_mj.plant.uav.UAVConfig
+    psi_0 = 0.0
+    [timing]         # drsil_mj.timing.TimingConfig
+    [task]           # drsil_mj.task.TaskConfig
+    [expert]         # drsil_mj.planner.expert.ExpertConfig
+    [uncertainty]    # drsil_mj.plant.uncertainty.UncertaintyConfig
+    [demos]          # drsil_mj.demos.DemoConfig
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+from ..config import Config, ConfigError
+
+__all__ = ["SECTIONS", "load_settings", "parse_overrides", "build"]
+
+
+def _sections() -> dict[str, type[Config]]:
+    from ..demos import DemoConfig
+    from ..planner.expert import ExpertConfig
+    from ..plant.uav import UAVConfig
+    from ..plant.uncertainty import UncertaintyConfig
+    from ..task import TaskConfig
+    from ..timing import TimingConfig
+
+    sections: dict[str, type[Config]] = {
+        "uav": UAVConfig, "timing": TimingConfig, "task": TaskConfig, "expert": ExpertConfig,
+        "uncertainty": UncertaintyConfig, "demos": DemoConfig,
+    }
+    for name, cls in _extra_sections().items():
+        sections[name] = cls
+    return sections
+
+
+def _extra_sections() -> dict[str, type[Config]]:
+    """Sections of the later layers (L1-DRAC, learning, MuJoCo), where installed."""
+    extra: dict[str, type[Config]] = {}
+    try:
+        from ..control.l1_drac import L1Config
+
+        extra["l1"] = L1Config
+    except ImportError:  # pragma: no cover
+        pass
+    try:
+        from ..learning.train import TrainConfig
+
+        extra["train"] = TrainConfig
+    except ImportError:  # pragma: no cover
+        pass
+    try:
+        from ..plant.mujoco import MujocoConfig
+
+        extra["mujoco"] = MujocoConfig
+    except ImportError:  # pragma: no cover
+        pass
+    return extra
+
+
+SECTIONS = _sections
+
+
+def load_settings(path: "str | Path | None") -> dict[str, dict[str, Any]]:
+    """Read a JSON or TOML settings file into {section: {field: value}}."""
+    if path is None:
+        return {}
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"settings file {p} does not exist")
+    text = p.read_text()
+    try:
+        data = tomllib.loads(text) if p.suffix.lower() == ".toml" else json.loads(text)
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as e:
+        raise ConfigError(f"settings file {p} does not parse: {e}") from e
+    if not isinstance(data, dict):
+        raise ConfigError(f"settings file {p} must hold a table of sections")
+    return data
+
+
+def parse_overrides(items: Iterable[str]) -> dict[str, dict[str, Any]]:
+    """``section.field=value`` strings (value parsed as JSON where it parses) -> nested dict."""
+    out: dict[str, dict[str, Any]] = {}
+    for item in items:
+        if "=" not in item or "." not in item.split("=", 1)[0]:
+            raise ConfigError(f"--set expects section.field=value, got {item!r}")
+        key, raw = item.split("=", 1)
+        section, field = key.split(".", 1)
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        out.setdefault(section, {})[field] = value
+    return out
+
+
+def build(settings: Mapping[str, Mapping[str, Any]]) -> dict[str, Config]:
+    """One validated config per known section (defaults where absent); unknown sections rejected."""
+    sections = _sections()
+    unknown = sorted(set(settings) - set(sections))
+    if unknown:
+        raise ConfigError(f"unknown settings section(s) {', '.join(map(repr, unknown))}; "
+                          f"allowed: {', '.join(sections)}")
+    return {name: cls.from_dict(dict(settings.get(name, {}))) for name, cls in sections.items()}
+
+
+def merge(*layers: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Later layers override earlier ones field by field."""
+    out: dict[str, dict[str, Any]] = {}
+    for layer in layers:
+        for section, fields in layer.items():
+            if not isinstance(fields, Mapping):
+                raise ConfigError(f"settings section {section!r} must be a table of fields")
+            out.setdefault(section, {}).update(fields)
+    return out

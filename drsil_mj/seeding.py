@@ -1,0 +1,53 @@
+"""Seeds: every random draw comes from a Generator derived from the run's seed.
+
+A run's seed is expanded with :class:`numpy.random.SeedSequence` into
+independent streams: one per (purpose, rollout, stream) for the per-rollout
+draws (initial conditions, epistemic realizations), which therefore depend only
+on (seed, purpose, i), and one per (purpose, stream) for the Brownian increments
+of a batch (see :mod:`drsil_mj.plant.noise`). The linear and MuJoCo plants see the
+same initial condition, epistemic realization and Brownian path for a seed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+__all__ = ["PURPOSES", "STREAMS", "rollout_generators", "generator", "torch_generator"]
+
+#: What a seed is used for; different purposes never share draws.
+PURPOSES = {"demos": 1, "evaluate": 2, "calibrate": 3, "train": 4, "test": 5, "bench": 6}
+#: Independent streams within one rollout.
+STREAMS = {"initial": 0, "epistemic": 1, "aleatoric": 2, "aleatoric_fine": 3}
+
+
+def _check(seed: int) -> int:
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    return int(seed)
+
+
+def _purpose(purpose: str) -> int:
+    if purpose not in PURPOSES:
+        raise ValueError(f"purpose must be one of {', '.join(PURPOSES)}; got {purpose!r}")
+    return PURPOSES[purpose]
+
+
+def rollout_generators(seed: int, n: int, stream: str, purpose: str = "evaluate") -> list[np.random.Generator]:
+    """One Generator per rollout 0..n-1 for ``stream``; rollout i's is independent of n."""
+    if stream not in STREAMS:
+        raise ValueError(f"stream must be one of {', '.join(STREAMS)}; got {stream!r}")
+    seed, p, s = _check(seed), _purpose(purpose), STREAMS[stream]
+    return [np.random.Generator(np.random.SFC64(np.random.SeedSequence(seed, spawn_key=(p, i, s)))) for i in range(n)]
+
+
+def generator(seed: int, purpose: str, *key: int) -> np.random.Generator:
+    """A single Generator for draws that are not per rollout."""
+    return np.random.Generator(np.random.SFC64(np.random.SeedSequence(_check(seed), spawn_key=(_purpose(purpose), *key))))
+
+
+def torch_generator(seed: int, purpose: str = "train", *key: int, device: str = "cpu") -> torch.Generator:
+    """A torch.Generator seeded from the run's seed (e.g. for network initialization)."""
+    g = torch.Generator(device=device)
+    g.manual_seed(int(generator(seed, purpose, *key).integers(0, 2**63 - 1)))
+    return g

@@ -1,0 +1,70 @@
+"""The expert planner: convergence to the circle, direction, autodiff derivatives."""
+
+import numpy as np
+import torch
+
+from drsil_mj.planner.derivatives import batched_hessian, batched_jacobian
+from drsil_mj.rollout import rollout
+
+
+def _starts(task, n_angles=24, offsets=(-0.15, -0.1, -0.05, 0.0, 0.05, 0.1, 0.15)):
+    ang, off = np.meshgrid(np.linspace(0, 2 * np.pi, n_angles, endpoint=False), offsets)
+    r = task.radius + off.ravel()
+    x0 = np.zeros((r.size, 12))
+    x0[:, 0] = r * np.cos(ang.ravel())
+    x0[:, 1] = r * np.sin(ang.ravel())
+    x0[:, 2] = task.altitude
+    return x0
+
+
+def test_converges_to_the_circle_within_5s(model, task, expert):
+    x0 = _starts(task)
+    tr = rollout(model, expert, x0)
+    err = task.radial_error(tr.positions)
+    late = tr.t >= 5.0
+    assert err[:, late].max() < 0.01  # the issue's requirement
+    assert err[:, tr.t >= 2.0].max() < 0.001  # measured: it settles well before
+    z_err = np.abs(tr.positions[..., 2] - task.altitude)
+    assert z_err.max() < 1e-9 and np.abs(tr.x[..., 8]).max() < 1e-9
+
+
+def test_goes_counter_clockwise_at_the_set_speed(model, task, expert):
+    tr = rollout(model, expert, _starts(task, n_angles=8, offsets=(0.0, 0.1)))
+    ang = np.unwrap(np.arctan2(tr.positions[..., 1], tr.positions[..., 0]), axis=1)
+    rate = np.diff(ang, axis=1) / np.diff(tr.t)
+    assert (rate[:, tr.t[1:] > 2.0] > 0).all()
+    # Steady angular speed equals the task's (two laps in 15 s by default).
+    np.testing.assert_allclose(rate[:, tr.t[1:] > 5.0].mean(1), task.angular_speed, rtol=1e-3)
+    laps = (ang[:, -1] - ang[:, 0]) / (2 * np.pi)
+    assert ((laps > 1.7) & (laps < 2.05)).all()
+
+
+def test_jacobian_and_hessian_match_finite_differences(expert, rng):
+    s = torch.from_numpy(np.hstack([rng.normal(scale=0.5, size=(5, 12)), rng.normal(scale=0.5, size=(5, 4))]))
+    s[:, 0:2] += 0.8
+    s[:, 12:14] += 0.8
+    J = batched_jacobian(expert, s)
+    H = batched_hessian(expert, s)
+    h = 1e-6
+    for i in range(16):
+        e = torch.zeros(16, dtype=torch.float64)
+        e[i] = h
+        fd = (expert(s + e) - expert(s - e)) / (2 * h)
+        np.testing.assert_allclose(J[:, :, i].numpy(), fd.numpy(), rtol=1e-6, atol=1e-8)
+        fd2 = (batched_jacobian(expert, s + e) - batched_jacobian(expert, s - e)) / (2 * h)
+        np.testing.assert_allclose(H[:, :, :, i].numpy(), fd2.numpy(), rtol=1e-5, atol=1e-6)
+
+
+def test_expert_is_an_integrator_of_the_errors(expert, task):
+    """On the circle, at rest with d on the circle, the action is the pure rotation of d."""
+    ang = 0.3
+    s = torch.zeros(1, 16, dtype=torch.float64)
+    s[0, 0:2] = torch.tensor([np.cos(ang), np.sin(ang)]) * task.radius
+    s[0, 2] = task.altitude
+    s[0, 12:14] = s[0, 0:2]
+    s[0, 14] = task.altitude
+    a = expert(s)[0].numpy()
+    w = task.angular_speed * expert.planner_period
+    expected = task.radius * np.array([np.cos(ang + w) - np.cos(ang), np.sin(ang + w) - np.sin(ang)])
+    np.testing.assert_allclose(a[:2], expected, atol=1e-12)
+    np.testing.assert_allclose(a[2:], 0.0, atol=1e-15)

@@ -1,0 +1,126 @@
+"""The linear plants: eq. (2), (9), (8) by Euler-Maruyama, and the uncertainty models."""
+
+import numpy as np
+import pytest
+
+from drsil_mj.model import UAVModel
+from drsil_mj.plant.linear import LinearPlant
+from drsil_mj.plant.noise import BrownianIncrements
+from drsil_mj.plant.uav import UAVConfig
+from drsil_mj.plant.uncertainty import SumOfSinusoids, Uncertainty, UncertaintyConfig
+
+
+def _run(plant, x0, U, steps):
+    plant.reset(x0)
+    out = [plant.step(U)[-1].copy() for _ in range(steps)]
+    plant.close()
+    return np.stack(out, 1)
+
+
+def test_true_plant_without_uncertainty_equals_nominal_deterministic(rng):
+    model = UAVModel(UAVConfig(sigma_v=0.0, sigma_eta=0.0))
+    n = 16
+    x0 = rng.normal(size=(n, 12))
+    U = rng.normal(size=(n, 4))
+    nominal = _run(LinearPlant.nominal_deterministic(model, n), x0, U, 200)
+    # The true system of eq. (8) with H_mu = 0 (zero amplitudes) and sigma = 0 is eq. (2), bit for bit.
+    unc = UncertaintyConfig(amplitude_scale=0.0).sample(seed=3, n=n)
+    true = _run(LinearPlant(model, n, unc, seed=3), x0, U, 200)
+    np.testing.assert_array_equal(true, nominal)
+    # And by direct recursion x+ = A x + B u.
+    x = x0.copy()
+    for k in range(200):
+        x = model.A @ x.T
+        x = x.T + U @ model.B.T
+    np.testing.assert_allclose(nominal[:, -1], x, rtol=1e-12, atol=1e-12)
+
+
+def test_euler_maruyama_one_step_covariance(model):
+    n = 200_000
+    plant = LinearPlant.nominal_stochastic(model, n, seed=11)
+    plant.reset(np.zeros((n, 12)))
+    x1 = plant.step(np.zeros((n, 4)))[-1]
+    plant.close()
+    cov = np.cov(x1.T)
+    target = model.A_sigma @ model.A_sigma.T * model.dt
+    var = np.diag(target)
+    rows = var > 0
+    # Sample variance: relative standard error sqrt(2 / n) = 0.32 %; allow 5 standard errors.
+    np.testing.assert_allclose(np.diag(cov)[rows], var[rows], rtol=5 * np.sqrt(2 / n))
+    # Off-diagonals: standard error sigma_i sigma_j / sqrt(n).
+    sd = np.sqrt(var)
+    off = np.abs(cov - np.diag(np.diag(cov)))
+    assert (off <= 5 * np.outer(sd, sd) / np.sqrt(n) + 1e-15).all()
+    np.testing.assert_allclose(x1[:, ~rows], 0.0)
+    np.testing.assert_allclose(x1.mean(0), 0.0, atol=5 * sd.max() / np.sqrt(n))
+
+
+def test_sum_of_sinusoids_law_and_per_rollout_streams():
+    cfg = UncertaintyConfig(n_sinusoids=3)
+    h = SumOfSinusoids.sample(cfg, seed=5, n=40)
+    assert h.amplitude.shape == (40, 4, 3)
+    assert ((h.frequency >= 3.0) & (h.frequency <= 4.0)).all()
+    for c, (lo, hi) in enumerate(cfg.amplitude_ranges):
+        assert ((h.amplitude[:, c] >= lo) & (h.amplitude[:, c] <= hi)).all()
+    assert ((h.phase >= 0) & (h.phase < 2 * np.pi)).all()
+    # Rollout i's realization does not depend on how many rollouts are drawn.
+    h5 = SumOfSinusoids.sample(cfg, seed=5, n=5)
+    np.testing.assert_array_equal(h5.amplitude, h.amplitude[:5])
+    np.testing.assert_array_equal(h5.frequency, h.frequency[:5])
+    assert not np.array_equal(SumOfSinusoids.sample(cfg, seed=6, n=5).phase, h5.phase)
+    # Closed form.
+    t = 1.234
+    ref = (h.amplitude * np.sin(h.frequency * t + h.phase)).sum(-1)
+    np.testing.assert_allclose(h(None, t), ref, rtol=1e-14)
+
+
+def test_sinusoid_grid_matches_closed_form():
+    h = SumOfSinusoids.sample(UncertaintyConfig(), seed=1, n=8)
+    grid = h.on_grid(0.01, block=37)
+    for k0 in (0, 37, 37 * 40):
+        vals = grid.values(k0)
+        for j in (0, 5, 36):
+            np.testing.assert_allclose(vals[j], h(None, (k0 + j) * 0.01), rtol=0, atol=1e-15)
+
+
+def test_fast_and_general_paths_agree(model, rng):
+    """The blockwise fast path equals evaluating H_mu(x, t) and dW step by step."""
+    n = 6
+    real = UncertaintyConfig().sample(seed=2, n=n)
+    x0 = rng.normal(scale=0.1, size=(n, 12))
+    U = rng.normal(scale=0.1, size=(n, 4))
+    fast = _run(LinearPlant(model, n, real, seed=4, block=30), x0, U, 95)
+    general_unc = Uncertainty(H_mu=lambda x, t: real.H_mu(x, t), aleatoric=True)  # any callable
+    general = _run(LinearPlant(model, n, general_unc, seed=4, block=30), x0, U, 95)
+    np.testing.assert_allclose(fast, general, rtol=1e-10, atol=1e-13)
+    serial = _run(LinearPlant(model, n, real, seed=4, block=30, background=False), x0, U, 95)
+    np.testing.assert_array_equal(fast, serial)
+
+
+def test_state_dependent_epistemic_and_diffusion_are_pluggable(model, rng):
+    n = 4
+    bias = np.array([0.1, -0.2, 0.05, 0.0])
+    unc = Uncertainty(H_mu=lambda x, t: np.broadcast_to(bias, (x.shape[0], 4)) + 0.0 * x[:, :4], aleatoric=False)
+    x0 = np.zeros((n, 12))
+    U = np.zeros((n, 4))
+    xs = _run(LinearPlant(model, n, unc), x0, U, 3000)
+    # A constant H_mu is a constant reference offset: the state settles at x = S bias.
+    np.testing.assert_allclose(xs[:, -1], np.tile(model.S @ bias, (n, 1)), atol=1e-6)
+    # H_sigma enters as B_c H_sigma(x) dW.
+    hs = np.zeros((n, 4, 6))
+    hs[:, 0, 0] = 1.0
+    unc2 = Uncertainty(H_mu=None, H_sigma=lambda x: hs, aleatoric=False)
+    plant = LinearPlant(model, n, unc2, seed=9)
+    plant.reset(x0)
+    x1 = plant.step(U)[-1]
+    dw = BrownianIncrements(9, n, 6, model.dt).next()
+    np.testing.assert_allclose(x1, (model.B_c[:, 0:1] * dw[:, 0]).T, rtol=1e-12, atol=1e-16)
+
+
+def test_brownian_increments_blocks_equal_steps():
+    a = BrownianIncrements(seed=3, n=5, n_w=6, dt=0.01, chunk=10)
+    b = BrownianIncrements(seed=3, n=5, n_w=6, dt=0.01, chunk=10)
+    blocks = np.concatenate([a.block(), a.block()])
+    steps = np.stack([b.next() for _ in range(20)])
+    np.testing.assert_array_equal(blocks, steps)
+    assert np.std(blocks) == pytest.approx(0.1, rel=0.3)

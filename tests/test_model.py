@@ -1,0 +1,99 @@
+"""The UAV model of Section IV, its LQR loop, eq. (2) and the planner-rate model."""
+
+import math
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from drsil_mj.model import UAVModel
+from drsil_mj.plant.linear import LinearPlant
+from drsil_mj.plant.uav import UAVConfig
+from drsil_mj.timing import TimingConfig
+
+
+def test_A_q_B_q_match_the_paper_entry_by_entry():
+    cfg = UAVConfig(psi_0=0.3, mass=1.3, J_x=0.011, J_y=0.012, J_z=0.021, g=9.7)
+    m = UAVModel(cfg)
+    s, c, g = math.sin(0.3), math.cos(0.3), 9.7
+    A = np.zeros((12, 12))
+    for i in range(3):
+        A[i, 3 + i] = 1.0  # p' = v
+        A[6 + i, 9 + i] = 1.0  # eta' = omega
+    A[3, 6], A[3, 7] = s * g, c * g  # A_23, first row
+    A[4, 6], A[4, 7] = -c * g, s * g  # A_23, second row
+    np.testing.assert_array_equal(m.A_q, A)
+    B = np.zeros((12, 4))
+    B[5, 0], B[9, 1], B[10, 2], B[11, 3] = 1 / 1.3, 1 / 0.011, 1 / 0.012, 1 / 0.021
+    np.testing.assert_array_equal(m.B_q, B)
+    G = np.zeros((12, 6))
+    for j, (row, sig) in enumerate(zip((3, 4, 5, 9, 10, 11), (0.1,) * 6)):
+        G[row, j] = sig
+    np.testing.assert_array_equal(m.A_sigma, G)
+
+
+def test_closed_loop_is_hurwitz_and_euler_is_schur(model):
+    assert np.linalg.eigvals(model.A_mu).real.max() < 0
+    assert max(abs(np.linalg.eigvals(model.A))) < 1
+
+
+def test_lqr_gain_equals_independent_riccati_solution(model):
+    P = scipy.linalg.solve_continuous_are(model.A_q, model.B_q, model.Q, model.R)
+    K = np.linalg.solve(model.R, model.B_q.T @ P)
+    np.testing.assert_allclose(model.K, K, rtol=1e-8, atol=1e-9)
+    np.testing.assert_allclose(model.L, model.K @ model.S)
+    np.testing.assert_allclose(model.A_mu, model.A_q - model.B_q @ model.K)
+    np.testing.assert_allclose(model.B_c, model.B_q @ model.L)
+
+
+def test_reference_is_the_closed_loop_equilibrium(model, rng):
+    d = rng.normal(size=4)
+    x_eq = model.S @ d
+    np.testing.assert_allclose(model.A_mu @ x_eq + model.B_c @ d, 0.0, atol=1e-12)
+    np.testing.assert_allclose(model.A @ x_eq + model.B @ d, x_eq, atol=1e-12)
+
+
+def test_euler_discretization(model):
+    np.testing.assert_array_equal(model.A, np.eye(12) + model.A_mu * 0.01)
+    np.testing.assert_array_equal(model.B, model.B_c * 0.01)
+
+
+def test_changing_psi0_or_inertia_recomputes_everything():
+    base = UAVModel()
+    other = UAVModel(UAVConfig(psi_0=0.5, J_x=0.02))
+    assert other.B_q[9, 1] == pytest.approx(50.0)
+    assert other.A_q[3, 6] == pytest.approx(math.sin(0.5) * 9.81)
+    for name in ("K", "L", "A_mu", "B_c", "A", "B", "A_p", "B_p"):
+        assert not np.allclose(getattr(base, name), getattr(other, name)), name
+    assert np.linalg.eigvals(other.A_mu).real.max() < 0
+
+
+def test_planner_rate_model_reproduces_ten_fine_steps(model, rng):
+    n = 7
+    x = rng.normal(scale=0.3, size=(n, 12))
+    d = rng.normal(scale=0.5, size=(n, 4))
+    a = rng.normal(scale=0.1, size=(n, 4))
+    plant = LinearPlant.nominal_deterministic(model, n)
+    plant.reset(x)
+    for _ in range(model.timing.steps_per_planner):
+        xk = plant.step(d + a)[-1]
+    s = np.hstack([x, d])
+    s_next = s @ model.A_p.T + a @ model.B_p.T
+    np.testing.assert_allclose(s_next[:, :12], xk, rtol=1e-13, atol=1e-14)
+    np.testing.assert_array_equal(s_next[:, 12:], d + a)
+
+
+def test_planner_rate_model_for_other_periods():
+    m = UAVModel(timing=TimingConfig(dt=0.005, planner_period=0.05, horizon=1.0))
+    assert m.timing.steps_per_planner == 10
+    A_n = np.linalg.matrix_power(m.A, 10)
+    np.testing.assert_allclose(m.A_p[:12, :12], A_n, rtol=1e-12)
+    np.testing.assert_allclose(m.B_p[:12], sum(np.linalg.matrix_power(m.A, i) for i in range(10)) @ m.B, rtol=1e-12)
+
+
+def test_model_dict_is_json_ready(model):
+    import json
+
+    d = json.loads(json.dumps(model.to_dict(), default=str))
+    assert set(d["matrices"]) >= {"A_q", "B_q", "K", "L", "A_mu", "B_c", "A_sigma", "A", "B", "A_p", "B_p"}
+    assert d["eigenvalues"]["A_spectral_radius"] < 1

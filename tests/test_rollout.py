@@ -1,0 +1,85 @@
+"""The closed loop: planner period, reference hold, planner-rate consistency, divergence."""
+
+import numpy as np
+import pytest
+
+from drsil_mj.plant.uncertainty import UncertaintyConfig
+from drsil_mj.rollout import rollout
+
+
+class Constant:
+    def __init__(self, a):
+        self.a, self.calls = np.asarray(a, float), 0
+
+    def act(self, s):
+        self.calls += 1
+        return np.broadcast_to(self.a, (s.shape[0], 4)).copy()
+
+
+def test_planner_runs_every_period_and_reference_is_held(model, rng):
+    n = 3
+    x0 = np.zeros((n, 12))
+    x0[:, 2] = 1.0
+    pl = Constant([0.01, -0.02, 0.0, 0.001])
+    tr = rollout(model, pl, x0)
+    P = model.timing.planner_steps
+    assert pl.calls == P and tr.s.shape == (n, P, 16) and tr.a.shape == (n, P, 4)
+    np.testing.assert_allclose(tr.reference[:, -1], x0[:, [0, 1, 2, 8]] + P * pl.a, rtol=1e-12)
+    np.testing.assert_allclose(tr.s[:, 1:, 12:], tr.reference[:, :-1])
+    np.testing.assert_array_equal(tr.t_planner, np.arange(P) * 0.1)
+    assert tr.x.shape == (n, P * 10 + 1, 12) and tr.t[-1] == pytest.approx(15.0)
+
+
+def test_planner_ticks_follow_the_planner_rate_model(model, expert, task):
+    x0 = np.zeros((4, 12))
+    x0[:, 0] = [0.7, -0.75, 0.0, 0.5]
+    x0[:, 1] = [0.0, 0.1, 0.85, -0.6]
+    x0[:, 2] = task.altitude
+    tr = rollout(model, expert, x0)
+    pred = tr.s[:, :-1] @ model.A_p.T + tr.a[:, :-1] @ model.B_p.T
+    np.testing.assert_allclose(tr.s[:, 1:], pred, rtol=1e-10, atol=1e-12)
+    np.testing.assert_array_equal(tr.x[:, ::10], np.concatenate([tr.s[..., :12], tr.x[:, -1:]], 1))
+
+
+def test_diverging_rollouts_are_flagged_not_dropped(model):
+    class Runaway:
+        def act(self, s):
+            a = np.zeros((s.shape[0], 4))
+            a[0, 0] = 5.0  # rollout 0's reference runs away
+            return a
+
+    x0 = np.zeros((3, 12))
+    tr = rollout(model, Runaway(), x0)
+    assert tr.n == 3
+    assert tr.diverged.tolist() == [True, False, False]
+    k = tr.diverged_step[0]
+    assert k > 0 and np.isnan(tr.x[0, k:]).all() and np.isfinite(tr.x[0, :k]).all()
+    assert np.abs(tr.x[0, k - 1, 0]) <= 10.0
+    assert np.isfinite(tr.x[1:]).all()
+
+
+def test_same_seed_same_numbers_and_plants_paired(model, expert, task):
+    x0 = np.zeros((5, 12))
+    x0[:, 0] = -0.8
+    x0[:, 2] = 1.0
+    unc = UncertaintyConfig()
+    a = rollout(model, expert, x0, uncertainty=unc, seed=7)
+    b = rollout(model, expert, x0, uncertainty=unc, seed=7)
+    c = rollout(model, expert, x0, uncertainty=unc, seed=8)
+    np.testing.assert_array_equal(a.x, b.x)
+    assert not np.allclose(a.x, c.x)
+    # Epistemic realizations are per rollout: rollouts 0-2 are the same in a batch of 3 or 5
+    # (to rounding: BLAS picks its kernels by batch size).
+    det = UncertaintyConfig(aleatoric=False)
+    full = rollout(model, expert, x0, uncertainty=det, seed=7)
+    part = rollout(model, expert, x0[:3], uncertainty=det, seed=7)
+    np.testing.assert_allclose(part.x, full.x[:3], rtol=0, atol=1e-12)
+
+
+def test_bad_inputs_are_rejected(model, expert):
+    with pytest.raises(ValueError, match=r"x0 must have shape \(N, 12\)"):
+        rollout(model, expert, np.zeros((3, 11)))
+    with pytest.raises(ValueError, match="finite"):
+        rollout(model, expert, np.full((2, 12), np.nan))
+    with pytest.raises(Exception, match="plant must be one of"):
+        rollout(model, expert, np.zeros((2, 12)), plant="nonesuch")
