@@ -203,7 +203,7 @@ def rollout(
     if l1 is not None:
         from .control.l1_drac import L1DRAC
 
-        augmentation = L1DRAC(model, l1, n)
+        augmentation = L1DRAC(model, l1, n, plant=sim)
 
     # Recorded time-major (contiguous writes); exposed as (N, time, ...) views.
     X = np.empty((K + 1, n, 12))

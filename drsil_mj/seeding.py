@@ -16,7 +16,8 @@ import torch
 __all__ = ["PURPOSES", "STREAMS", "rollout_generators", "generator", "torch_generator"]
 
 #: What a seed is used for; different purposes never share draws.
-PURPOSES = {"demos": 1, "evaluate": 2, "calibrate": 3, "train": 4, "test": 5, "bench": 6}
+PURPOSES = {"demos": 1, "evaluate": 2, "calibrate": 3, "train": 4, "test": 5, "bench": 6,
+            "calibrate_nominal": 7, "calibrate_floor": 8}
 #: Independent streams within one rollout.
 STREAMS = {"initial": 0, "epistemic": 1, "aleatoric": 2, "aleatoric_fine": 3}
 

@@ -3,6 +3,7 @@
 * nominal deterministic, eq. (2):  x+ = A x + B u
 * nominal stochastic,   eq. (9):  x+ = A x + B u + A_sigma dw
 * true system,          eq. (8):  x+ = A x + B (u + H_mu(x, t)) + (A_sigma + B_c H_sigma(x)) dw
+                                   (+ dt f(x, t) for an optional extra drift f, e.g. unmatched)
 
 with dw ~ N(0, dt I) (:class:`~drsil_mj.plant.noise.BrownianIncrements`, the same
 path the MuJoCo plant refines). The three are one class: the nominal systems are
@@ -51,7 +52,8 @@ class LinearPlant:
         self._BT = np.ascontiguousarray(model.B.T)
         self._GT = np.ascontiguousarray(model.A_sigma.T)
         self._BcT = np.ascontiguousarray(model.B_c.T)
-        self._fast = unc.H_sigma is None and (unc.H_mu is None or isinstance(unc.H_mu, SumOfSinusoids))
+        self._fast = (unc.H_sigma is None and unc.drift is None
+                      and (unc.H_mu is None or isinstance(unc.H_mu, SumOfSinusoids)))
         self._noisy = unc.aleatoric or unc.H_sigma is not None
         if self._fast:
             G = model.A_sigma.T if unc.aleatoric else np.zeros((model.n_w, 12))
@@ -149,6 +151,8 @@ class LinearPlant:
                 U = U + unc.H_mu(x, self.t)
             x_next = np.matmul(x, self._AT, out=None if out is None else out[0])
             x_next += U @ self._BT
+            if unc.drift is not None:
+                x_next += self.dt * unc.drift(x, self.t)
             if self._noise is not None:
                 dW = self._noise.next()
                 if unc.aleatoric:
@@ -159,6 +163,21 @@ class LinearPlant:
         self._k = k + 1
         self.t = self._k * self.dt  # no accumulated rounding in the clock
         return x_next[None] if out is None else out
+
+    def nominal_step(self, x: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """The plant's nominal one-step model F(x, U) = A x + B U (eq. 2), computed exactly as step() does.
+
+        With no uncertainty, step() returns bit for bit F(x, U), so an L1-DRAC predictor built on it
+        sees exactly zero residual (and stays exactly zero).
+        """
+        if self._fast:
+            buf = np.zeros((x.shape[0], self._M.shape[0]))
+            buf[:, :12] = x
+            buf[:, 12:16] = U
+            return buf @ self._M
+        out = x @ self._AT
+        out += U @ self._BT
+        return out
 
     def quarantine(self, mask: np.ndarray, x0: np.ndarray) -> np.ndarray:
         self.x = self.x.copy()

@@ -24,7 +24,7 @@ import numpy as np
 from ..config import Config, ConfigError, check_finite, check_nonnegative, check_positive
 
 __all__ = ["UAVConfig", "STATE_NAMES", "REFERENCE_NAMES", "INPUT_NAMES", "POSITION", "VELOCITY", "EULER", "RATES",
-           "REFERENCE_STATE_INDEX", "NOISE_STATE_INDEX", "quadrotor_A_q", "quadrotor_B_q", "noise_matrix"]
+           "REFERENCE_STATE_INDEX", "NOISE_STATE_INDEX", "STATE_GROUPS", "quadrotor_A_q", "quadrotor_B_q", "noise_matrix"]
 
 STATE_NAMES = ("p_x", "p_y", "p_z", "v_x", "v_y", "v_z", "phi", "theta", "psi", "omega_p", "omega_q", "omega_r")
 REFERENCE_NAMES = ("x_d", "y_d", "z_d", "psi_d")
@@ -35,6 +35,14 @@ EULER = slice(6, 9)
 RATES = slice(9, 12)
 #: Indices of the state that the reference d = (x_d, y_d, z_d, psi_d) prescribes.
 REFERENCE_STATE_INDEX = (0, 1, 2, 8)
+#: Named groups of state coordinates (for Wasserstein estimates on part of the state).
+STATE_GROUPS = {
+    "position": (0, 1, 2),
+    "velocity": (3, 4, 5),
+    "attitude": (6, 7, 8),
+    "rates": (9, 10, 11),
+    "full": tuple(range(12)),
+}
 #: Rows of the state driven by the Brownian motion: v (3) and omega (3).
 NOISE_STATE_INDEX = (3, 4, 5, 9, 10, 11)
 

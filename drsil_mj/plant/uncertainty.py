@@ -191,6 +191,8 @@ class Uncertainty:
     """Epistemic diffusion, x (N,12) -> (N, 4, 6) so that B_c H_sigma(x) dW enters; None for zero."""
     aleatoric: bool = True
     """Whether the Brownian term A_sigma dW acts."""
+    drift: Optional[EpistemicFn] = None
+    """An extra state-space drift (x (N,12), t) -> (N, 12), e.g. an unmatched disturbance; zero in the case study."""
 
     @property
     def deterministic(self) -> bool:

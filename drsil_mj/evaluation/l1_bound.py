@@ -1,0 +1,177 @@
+"""Monte Carlo estimate of the L1-DRAC bound rho (paper, Section III-A).
+
+The paper assumes W2(X_t(xi, pi^l), X*_t(xi, pi)) <= rho for all t in [0, T_h]: the law of the
+true system (eq. 1) under the L1-augmented policy stays within rho of the law of the nominal
+stochastic system (eq. 6) under the plain policy, both from the same initial condition xi and
+driven by independent Brownian motions. The paper chooses rho "empirically"; this module
+estimates it: for each of ``n_initial`` initial conditions xi (evaluation law), ``n_samples``
+rollouts of each system (the true one with an independent epistemic realization per rollout),
+the exact empirical W2 between the two clouds of states at every planner tick, and
+rho_hat = max over xi and t.
+
+Coordinates. By default the laws are compared on the position p only (``coordinates =
+"position"``), not on the whole 12-dimensional state; "full" gives the paper's full-state
+distance. The reason is what rho is for: the safety tightening of eq. (14) acts on c_j^T x with
+c_j on the position, and W2 of the position is the bound that the CVaR constraint needs (the
+projection is 1-Lipschitz, so a full-state bound is valid but only more conservative). The
+full-state distance mixes m, m/s, rad and rad/s and is dominated by the body-rate noise and by
+the body-rate transient when the epistemic disturbance switches on at t = 0: measured with the
+expert (n_samples = 200), full state 0.43 with L1-DRAC vs 0.39 without, position 0.037 vs 0.077;
+a full-state rho_L ~ 0.5 would tighten x <= 0.8 by ~2 m and leave no feasible circle. Its 95 % interval is a bootstrap over rollouts (resampling both
+clouds) of the max over the ``bootstrap_times`` largest points of each curve. The same estimate
+without L1-DRAC, and the estimator's floor (two independent samples of the nominal law itself),
+come with it. Together with rho_a (Proposition 1, :mod:`drsil_mj.learning.rho`) it gives the
+radius rho_L = rho + rho_a of the ambiguity set used for training; all in the W2-distance
+convention (DESIGN.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Optional
+
+import numpy as np
+
+from ..config import Config, check_choice, check_int
+from ..control.l1_drac import L1Config
+from ..initial_conditions import EVAL_LAW, InitialConditionConfig, sample_initial_conditions
+from ..model import UAVModel
+from ..plant.uav import STATE_GROUPS
+from ..plant.uncertainty import UncertaintyConfig
+from ..rollout import rollout
+from ..seeding import generator
+from ..task import TaskConfig
+from .wasserstein import empirical_w2
+
+__all__ = ["RhoConfig", "RhoEstimate", "estimate_rho", "w2_curve"]
+
+
+@dataclasses.dataclass(frozen=True)
+class RhoConfig(Config):
+    """Sizes of the rho Monte Carlo."""
+
+    n_samples: int = 200
+    """Rollouts per system and initial condition (>= 2): the empirical measures' size."""
+    n_initial: int = 4
+    """Initial conditions xi drawn from the evaluation law (>= 1)."""
+    every: int = 1
+    """Compare the laws every this many planner ticks (>= 1)."""
+    n_bootstrap: int = 100
+    """Bootstrap resamples for the interval (>= 0; 0 skips it)."""
+    bootstrap_times: int = 5
+    """Per initial condition, the number of largest curve points re-evaluated in each resample (>= 1)."""
+    coordinates: str = "position"
+    """State coordinates the laws are compared on: one of position, velocity, attitude, rates, full."""
+
+    def __post_init__(self) -> None:
+        o = type(self).__name__
+        check_int(o, "n_samples", self.n_samples, minimum=2)
+        check_int(o, "n_initial", self.n_initial)
+        check_int(o, "every", self.every)
+        check_int(o, "n_bootstrap", self.n_bootstrap, minimum=0)
+        check_int(o, "bootstrap_times", self.bootstrap_times)
+        check_choice(o, "coordinates", self.coordinates, STATE_GROUPS)
+
+    @property
+    def indices(self) -> tuple[int, ...]:
+        return STATE_GROUPS[self.coordinates]
+
+
+@dataclasses.dataclass
+class RhoEstimate:
+    """rho_hat = max_{xi, t} W2, with its interval, curves and reference values."""
+
+    rho: float
+    ci95: tuple[float, float]
+    t: np.ndarray
+    """(T,) times of the curves."""
+    curves: np.ndarray
+    """(n_initial, T) W2(true + L1, nominal) per initial condition."""
+    rho_without_l1: float
+    """The same max for the true system without L1-DRAC."""
+    curves_without_l1: np.ndarray
+    floor: float
+    """max over t of W2 between two independent samples of the nominal law (estimator floor)."""
+    diverged: int
+    """Rollouts flagged diverged (excluded from the clouds, and counted here)."""
+    coordinates: str = "position"
+    """The state coordinates compared."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"rho": self.rho, "ci95": list(self.ci95), "coordinates": self.coordinates,
+                "rho_without_l1": self.rho_without_l1,
+                "floor": self.floor, "diverged": self.diverged,
+                "t": self.t.tolist(), "curve_max_over_initial": self.curves.max(0).tolist(),
+                "curve_without_l1_max_over_initial": self.curves_without_l1.max(0).tolist()}
+
+
+def w2_curve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Empirical W2 between clouds a (n, T, d) and b (m, T, d) at each of the T times."""
+    return np.array([empirical_w2(a[:, j], b[:, j]) for j in range(a.shape[1])])
+
+
+def _clouds(model, planner, xi, n, *, plant, uncertainty, l1, seed, purpose, every, plant_options, indices):
+    x0 = np.repeat(xi[None], n, axis=0)
+    tr = rollout(model, planner, x0, plant=plant, uncertainty=uncertainty, l1=l1, seed=seed, purpose=purpose,
+                 plant_options=plant_options)
+    states = tr.s[:, ::every][..., list(indices)]
+    return states[~tr.diverged], int(tr.diverged.sum()), tr.t_planner[::every]
+
+
+def estimate_rho(
+    model: UAVModel,
+    planner: Any,
+    *,
+    task: TaskConfig,
+    uncertainty: UncertaintyConfig | None = None,
+    l1: L1Config | None = None,
+    config: RhoConfig | None = None,
+    law: InitialConditionConfig = EVAL_LAW,
+    seed: int = 0,
+    plant: str = "linear",
+    plant_options: Optional[dict[str, Any]] = None,
+) -> RhoEstimate:
+    """Estimate rho for ``planner`` (e.g. the TaSIL policy) on ``plant``."""
+    cfg = config if config is not None else RhoConfig()
+    unc = uncertainty if uncertainty is not None else UncertaintyConfig()
+    l1 = l1 if l1 is not None else L1Config()
+    xis, _ = sample_initial_conditions(law, task, cfg.n_initial, seed, "calibrate")
+    curves, curves_plain, floors = [], [], []
+    clouds: list[tuple[np.ndarray, np.ndarray]] = []
+    diverged = 0
+    common = dict(plant=plant, every=cfg.every, plant_options=plant_options, indices=cfg.indices)
+    for i, xi in enumerate(xis):
+        s = seed * 1000 + i  # independent streams per initial condition
+        true_l1, d1, t = _clouds(model, planner, xi, cfg.n_samples, uncertainty=unc, l1=l1, seed=s,
+                                 purpose="calibrate", **common)
+        true_plain, d2, _ = _clouds(model, planner, xi, cfg.n_samples, uncertainty=unc, l1=None, seed=s,
+                                    purpose="calibrate", **common)
+        nominal, d3, _ = _clouds(model, planner, xi, cfg.n_samples, uncertainty=UncertaintyConfig.aleatoric_only(),
+                                 l1=None, seed=s, purpose="calibrate_nominal", **common)
+        nominal_b, d4, _ = _clouds(model, planner, xi, cfg.n_samples, uncertainty=UncertaintyConfig.aleatoric_only(),
+                                   l1=None, seed=s, purpose="calibrate_floor", **common)
+        diverged += d1 + d2 + d3 + d4
+        curves.append(w2_curve(true_l1, nominal))
+        curves_plain.append(w2_curve(true_plain, nominal))
+        floors.append(w2_curve(nominal_b, nominal).max())
+        clouds.append((true_l1, nominal))
+    curves_a, plain_a = np.array(curves), np.array(curves_plain)
+    rho = float(curves_a.max())
+    ci = (rho, rho)
+    if cfg.n_bootstrap:
+        rng = generator(seed, "calibrate", 3_000_000)
+        boot = np.empty(cfg.n_bootstrap)
+        tops = [np.argsort(c)[-cfg.bootstrap_times:] for c in curves_a]
+        for b in range(cfg.n_bootstrap):
+            best = 0.0
+            for (a_cloud, n_cloud), top in zip(clouds, tops):
+                ia = rng.integers(0, len(a_cloud), len(a_cloud))
+                ib = rng.integers(0, len(n_cloud), len(n_cloud))
+                for j in top:
+                    best = max(best, empirical_w2(a_cloud[ia, j], n_cloud[ib, j]))
+            boot[b] = best
+        lo, hi = np.percentile(boot, [2.5, 97.5])
+        ci = (float(lo), float(hi))
+    return RhoEstimate(rho=rho, ci95=ci, t=t, curves=curves_a, rho_without_l1=float(plain_a.max()),
+                       curves_without_l1=plain_a, floor=float(max(floors)), diverged=diverged,
+                       coordinates=cfg.coordinates)
