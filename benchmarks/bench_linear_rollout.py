@@ -1,9 +1,10 @@
-"""Batched linear true-plant rollouts vs a bare numpy loop (issue: foundation, performance).
+"""Batched linear true-plant rollouts vs a bare numpy loop, and the cost of L1-DRAC.
 
 N = 1000 rollouts x 15 s (1500 steps of dt = 0.01): the full closed loop (expert
 planner every 0.1 s, sum-of-sinusoids H_mu, Euler-Maruyama noise, recording of
 every state) against a bare numpy loop that only does x = x A^T + u B^T for the
-same N and steps, in the same process. Best of --repeat runs after a warm-up.
+same N and steps, in the same process; then the same full rollout with L1-DRAC on.
+Best of --repeat runs after a warm-up.
 
     python benchmarks/bench_linear_rollout.py [--n 1000] [--repeat 7]
 """
@@ -15,6 +16,7 @@ import time
 
 import numpy as np
 
+from drsil_mj.control.l1_drac import L1Config
 from drsil_mj.initial_conditions import DEMO_LAW, sample_initial_conditions
 from drsil_mj.model import UAVModel
 from drsil_mj.planner.expert import ExpertPlanner
@@ -57,11 +59,18 @@ def main() -> None:
     }
     t_bare = best_of(bare, args.repeat)
     print(f"N = {args.n} rollouts x {model.timing.horizon:g} s ({steps} steps), best of {args.repeat}")
-    print(f"{'bare numpy loop (2 matmuls/step)':38s} {t_bare * 1e3:8.1f} ms   1.00x")
+    print(f"{'bare numpy loop (2 matmuls/step)':44s} {t_bare * 1e3:8.1f} ms   1.00x")
+    times = {}
     for name, unc in cases.items():
-        t = best_of(lambda: rollout(model, expert, x0, d0, uncertainty=unc, seed=0, purpose="bench"), args.repeat)
-        print(f"{'rollout, ' + name:38s} {t * 1e3:8.1f} ms  {t / t_bare:5.2f}x")
-    print("target: full rollout within 3x of the bare loop")
+        times[name] = t = best_of(lambda: rollout(model, expert, x0, d0, uncertainty=unc, seed=0, purpose="bench"),
+                                  args.repeat)
+        print(f"{'rollout, ' + name:44s} {t * 1e3:8.1f} ms  {t / t_bare:5.2f}x")
+    t_l1 = best_of(lambda: rollout(model, expert, x0, d0, uncertainty=cases["full (noise + sinusoids + expert)"],
+                                   l1=L1Config(), seed=0, purpose="bench"), args.repeat)
+    t_full = times["full (noise + sinusoids + expert)"]
+    print(f"{'rollout, full + L1-DRAC':44s} {t_l1 * 1e3:8.1f} ms  {t_l1 / t_bare:5.2f}x")
+    print(f"\nfull rollout / bare loop: {t_full / t_bare:.2f}x (target <= 3x)")
+    print(f"full + L1-DRAC / full:    {t_l1 / t_full:.2f}x (target <= 1.5x)")
 
 
 if __name__ == "__main__":

@@ -244,7 +244,7 @@ def rollout(
                 states = sim.step(U, out=X[1 + c * sub: 1 + (c + 1) * sub])
                 x = states[-1]
                 if augmentation is not None:
-                    X_err[c] = augmentation.update(x, d)
+                    augmentation.update(x, d, out=X_err[c])
             block = X[1 + p * spp * sub: 1 + (p + 1) * spp * sub]
             new = _out_of_bounds(block, cfg) & ~diverged
             if new.any():

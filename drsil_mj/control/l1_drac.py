@@ -161,35 +161,54 @@ class L1DRAC:
     def reset(self, x0: np.ndarray, mask: Optional[np.ndarray] = None) -> None:
         """X_hat(0) = X(0): zero predictor error, Lambda_hat = 0 on [0, T_s), U_L1 = 0."""
         if mask is None:
-            self.x_tilde = np.zeros((self.n, 12))
-            self.lam_hat = np.zeros((self.n, 12))
-            self.lam_m = np.zeros((self.n, 4))
-            self.u = np.zeros((self.n, 4))
+            n = self.n
+            self.x_tilde = np.zeros((n, 12))
+            self.lam_hat = np.zeros((n, 12))
+            self.lam_m = np.zeros((n, 4))
+            self.u = np.zeros((n, 4))
             self._x = np.array(x0, dtype=float)
             self._k = 0
+            # Work buffers (the update runs every control step: no allocations there).
+            self._U = np.empty((n, 4))
+            self._r = np.empty((n, 12))
+            self._phi_lam = np.zeros((n, 12))  # phi * Lambda_hat, held between adaptations
+            self._b_lam_m = np.zeros((n, 4))  # (1 - e^{-omega h}) * Lambda_hat_m, likewise
         else:
-            for arr in (self.x_tilde, self.lam_hat, self.lam_m, self.u):
+            self.x_tilde = self.x_tilde.copy()  # it may be a view of a record
+            for arr in (self.x_tilde, self.lam_hat, self.lam_m, self.u, self._phi_lam, self._b_lam_m):
                 arr[mask] = 0.0
             self._x[mask] = x0[mask]
 
     def input(self) -> np.ndarray:
-        """U_L1, held over the coming control step."""
+        """U_L1, held over the coming control step (valid until the next update)."""
         return self.u
 
-    def update(self, x_next: np.ndarray, U_star: np.ndarray) -> np.ndarray:
-        """Advance predictor and filter over the step just taken; adapt on T_s boundaries."""
-        U = U_star + self.u
-        r = x_next - self._F(self._x, U)  # what the nominal model did not predict
-        x_tilde = self.x_tilde * self._decay
-        x_tilde += self._phi * self.lam_hat
-        x_tilde -= r * self._w_scale if self._WT is None else r @ self._WT
+    def update(self, x_next: np.ndarray, U_star: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:
+        """Advance predictor and filter over the step just taken; adapt on T_s boundaries.
+
+        Returns the predictor error X_tilde after the step. Given ``out`` (e.g. the trajectory's
+        record), X_tilde is written there and that array becomes the predictor's state.
+        """
+        U = np.add(U_star, self.u, out=self._U)
+        r = np.subtract(x_next, self._F(self._x, U), out=self._r)  # what the nominal model did not predict
+        if self._WT is None:
+            r *= self._w_scale
+        else:
+            r = r @ self._WT
+        # X_tilde+ = e^{-lambda h} X_tilde + phi Lambda_hat - phi sigma_h, written straight into `out`.
+        xt = np.multiply(self.x_tilde, self._decay, out=np.empty((self.n, 12)) if out is None else out)
+        xt += self._phi_lam
+        xt -= r
+        self.x_tilde = xt
         # Filter over the same step (Lambda_hat_m held): exact exponential update.
-        u = self.u * self._filter_a
-        u -= self._filter_b * self.lam_m
-        self.x_tilde, self.u = x_tilde, u
-        self._x = np.array(x_next, copy=True)
+        u = self.u
+        u *= self._filter_a
+        u -= self._b_lam_m
+        np.copyto(self._x, x_next)
         self._k += 1
         if self._k % self.steps_per_adaptation == 0:
-            self.lam_hat = self._gain * x_tilde
-            self.lam_m = self.lam_hat @ self._PT
-        return x_tilde
+            np.multiply(xt, self._gain, out=self.lam_hat)
+            np.matmul(self.lam_hat, self._PT, out=self.lam_m)
+            np.multiply(self.lam_hat, self._phi, out=self._phi_lam)
+            np.multiply(self.lam_m, self._filter_b, out=self._b_lam_m)
+        return xt

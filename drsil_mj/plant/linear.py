@@ -55,10 +55,13 @@ class LinearPlant:
         self._fast = (unc.H_sigma is None and unc.drift is None
                       and (unc.H_mu is None or isinstance(unc.H_mu, SumOfSinusoids)))
         self._noisy = unc.aleatoric or unc.H_sigma is not None
+        # [x, u] @ [A^T; B^T] (+ [dw] @ [A_sigma^T] in the same product when the plant is noisy).
+        self._M16 = np.ascontiguousarray(np.vstack([model.A.T, model.B.T]))
         if self._fast:
-            G = model.A_sigma.T if unc.aleatoric else np.zeros((model.n_w, 12))
-            self._M = np.ascontiguousarray(np.vstack([model.A.T, model.B.T, G]))
-            self._xuw = np.zeros((self.n, 12 + 4 + model.n_w))
+            self._M = (np.ascontiguousarray(np.vstack([self._M16, model.A_sigma.T])) if self._noisy else self._M16)
+            self._xuw = np.zeros((self.n, self._M.shape[0]))
+        self._nominal_buf = np.zeros((self.n, 16))
+        self._nominal_out = np.empty((self.n, 12))
         self._grid: Optional[SinusoidGrid] = (
             unc.H_mu.on_grid(self.dt, self._block) if self._fast and unc.H_mu is not None else None)
         self._blocks: Optional[list[tuple[np.ndarray, np.ndarray]]] = None  # (H, dW) work buffers, two of each
@@ -170,12 +173,14 @@ class LinearPlant:
         With no uncertainty, step() returns bit for bit F(x, U), so an L1-DRAC predictor built on it
         sees exactly zero residual (and stays exactly zero).
         """
+        if x.shape[0] != self.n:
+            return x @ self._AT + U @ self._BT
         if self._fast:
-            buf = np.zeros((x.shape[0], self._M.shape[0]))
+            buf = self._nominal_buf  # the same product step() computes when there is no uncertainty
             buf[:, :12] = x
-            buf[:, 12:16] = U
-            return buf @ self._M
-        out = x @ self._AT
+            buf[:, 12:] = U
+            return np.matmul(buf, self._M16, out=self._nominal_out)
+        out = np.matmul(x, self._AT, out=self._nominal_out)
         out += U @ self._BT
         return out
 
