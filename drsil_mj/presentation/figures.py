@@ -1,0 +1,208 @@
+"""Figures: the paper's Fig. 1, linear vs rigid body, time plots, and the benchmark sweeps.
+
+Every figure is drawn headless (matplotlib's Agg backend) and written atomically.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Mapping, Optional, Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from ..evaluation.metrics import METRIC_KEYS  # noqa: E402
+from ..io import atomic_path  # noqa: E402
+from ..task import TaskConfig  # noqa: E402
+
+__all__ = ["PANEL_TITLES", "paper_figure", "plant_comparison_figure", "time_figure", "sweep_figure", "save"]
+
+#: The four cases of the paper's Fig. 1, in its panel order, with its captions.
+PANEL_TITLES = {
+    "tasil_nominal": "Standard TaSIL, no uncertainty",
+    "tasil_uncertain": "Standard TaSIL, with uncertainty",
+    "tasil_l1_uncertain": "TaSIL + L1-DRAC, with uncertainty",
+    "drs_tasil_l1_uncertain": "DR and safe TaSIL + L1-DRAC, with uncertainty",
+}
+
+_COLORS = {"linear": "tab:blue", "mujoco": "tab:orange"}
+
+
+def save(fig: plt.Figure, path: "str | os.PathLike[str]", dpi: int = 130) -> Path:
+    """Write a figure atomically (format from the suffix) and close it."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=dpi, bbox_inches="tight", format=path.suffix.lstrip(".") or "png")
+    plt.close(fig)
+    return path
+
+
+def _unsafe_region(ax: plt.Axes, task: TaskConfig, lim: float) -> None:
+    """Shade {c_j^T p > b_j for some j} on the axes' [-lim, lim]^2 window."""
+    g = np.linspace(-lim, lim, 400)
+    X, Y = np.meshgrid(g, g)
+    depth = task.violation_depth(np.stack([X, Y], -1))
+    ax.contourf(X, Y, depth > 0, levels=[0.5, 1.5], colors=["tab:red"], alpha=0.18)
+    ax.contour(X, Y, depth, levels=[0.0], colors=["tab:red"], linewidths=0.8)
+
+
+def _circle(ax: plt.Axes, task: TaskConfig) -> None:
+    a = np.linspace(0, 2 * np.pi, 300)
+    ax.plot(task.center[0] + task.radius * np.cos(a), task.center[1] + task.radius * np.sin(a),
+            color="0.35", lw=0.8, ls=":", zorder=1)
+
+
+def paper_figure(evaluations: Mapping[str, Any], task: TaskConfig, title: str = "",
+                 max_rollouts: int = 100) -> plt.Figure:
+    """Fig. 1: a 2 x 2 grid of x-y trajectories, one panel per case.
+
+    Rollouts are thin lines, the expert (nominal, from the same initial conditions) dashed, the
+    unsafe region shaded and the reference circle dotted. ``evaluations`` maps a case name of
+    :data:`PANEL_TITLES` to an :class:`~drsil_mj.evaluation.monte_carlo.Evaluation`.
+    """
+    fig, axes = plt.subplots(2, 2, figsize=(10, 10), sharex=True, sharey=True)
+    lim = task.radius * 1.45
+    for ax, (case, caption) in zip(axes.ravel(), PANEL_TITLES.items()):
+        _unsafe_region(ax, task, lim)
+        _circle(ax, task)
+        ev = evaluations.get(case)
+        if ev is not None:
+            tr = ev.trajectory
+            pos = tr.control_states[:max_rollouts, :, :2]
+            for p in pos:
+                ax.plot(p[:, 0], p[:, 1], lw=0.5, alpha=0.45, color="tab:blue")
+            exp = ev.expert.control_states[:max_rollouts, :, :2]
+            for p in exp[: min(10, len(exp))]:
+                ax.plot(p[:, 0], p[:, 1], lw=1.0, ls="--", color="k", alpha=0.8)
+            m = ev.metrics
+            ax.text(0.02, 0.02, f"violation rate {m['violation_rate']['value']:.2f}\n"
+                    f"imitation gap {m['imitation_gap_mean']['value'] * 100:.1f} cm",
+                    transform=ax.transAxes, fontsize=9, va="bottom",
+                    bbox=dict(facecolor="white", alpha=0.7, edgecolor="none"))
+        else:
+            ax.text(0.5, 0.5, "not run", ha="center", transform=ax.transAxes)
+        ax.set_title(caption, fontsize=11)
+        ax.set_xlim(-lim, lim)
+        ax.set_ylim(-lim, lim)
+        ax.set_aspect("equal")
+        ax.grid(alpha=0.2)
+    for ax in axes[1]:
+        ax.set_xlabel("x (m)")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("y (m)")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def plant_comparison_figure(cases: Sequence[Mapping[str, Any]],
+                            metrics: Sequence[str] = ("imitation_gap_mean", "violation_rate", "max_violation",
+                                                      "tracking_rmse")) -> plt.Figure:
+    """Per case, the two plants' metrics side by side with their 95 % intervals.
+
+    ``cases``: summary.json's list of {"plant", "case", "metrics"}.
+    """
+    names = list(dict.fromkeys(c["case"] for c in cases))
+    plants = list(dict.fromkeys(c["plant"] for c in cases))
+    fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 4.2))
+    width = 0.8 / max(len(plants), 1)
+    for ax, key in zip(np.atleast_1d(axes), metrics):
+        for j, plant in enumerate(plants):
+            vals, lo, hi = [], [], []
+            for name in names:
+                m = next((c["metrics"] for c in cases if c["case"] == name and c["plant"] == plant), None)
+                v = m[key] if m else {"value": np.nan, "ci95": [np.nan, np.nan]}
+                vals.append(v["value"])
+                lo.append(v["value"] - v["ci95"][0])
+                hi.append(v["ci95"][1] - v["value"])
+            x = np.arange(len(names)) + (j - (len(plants) - 1) / 2) * width
+            ax.bar(x, vals, width, yerr=[lo, hi], capsize=3, label=plant, color=_COLORS.get(plant))
+        ax.set_xticks(np.arange(len(names)))
+        ax.set_xticklabels([n.replace("_", "\n") for n in names], fontsize=8)
+        ax.set_title(key)
+        ax.grid(axis="y", alpha=0.3)
+    np.atleast_1d(axes)[0].legend()
+    fig.suptitle("Linear model vs rigid body (95 % bootstrap intervals)")
+    fig.tight_layout()
+    return fig
+
+
+def representative_rollout(ev: Any) -> int:
+    """The rollout whose imitation gap is the median of its evaluation."""
+    gap = np.nan_to_num(ev.stats.imitation_gap, nan=np.inf)
+    return int(np.argsort(gap)[len(gap) // 2])
+
+
+def time_figure(evaluations: Mapping[str, Any], task: TaskConfig, title: str = "") -> plt.Figure:
+    """Distance to the nearest constraint and U_L1 over time for one representative rollout.
+
+    The same rollout index in every case (the initial conditions and disturbances are paired by
+    seed): the median-imitation-gap rollout of the first uncertain case present.
+    """
+    fig, (ax_d, ax_u) = plt.subplots(2, 1, figsize=(10, 7), sharex=True)
+    ref = next((evaluations[c] for c in ("tasil_uncertain", "tasil_l1_uncertain", "drs_tasil_l1_uncertain",
+                                         "tasil_nominal") if c in evaluations), None)
+    i = representative_rollout(ref) if ref is not None else 0
+    for case, caption in PANEL_TITLES.items():
+        ev = evaluations.get(case)
+        if ev is None:
+            continue
+        tr = ev.trajectory
+        dist = -task.violation_depth(tr.positions[i])  # > 0 inside the safe set
+        line, = ax_d.plot(tr.t, dist, lw=1.0, label=caption)
+        if tr.u_l1 is not None:
+            t_ctrl = np.arange(tr.u_l1.shape[1]) * (tr.t[tr.substeps] - tr.t[0])
+            u = tr.u_l1[i]
+            ax_u.plot(t_ctrl, np.linalg.norm(u[:, :2], axis=1), lw=1.0, color=line.get_color(),
+                      label=f"{caption}: |U_L1 (x, y)|")
+            ax_u.plot(t_ctrl, u[:, 2], lw=0.8, ls="--", color=line.get_color(), label=f"{caption}: U_L1 z")
+    ax_d.axhline(0.0, color="tab:red", lw=0.8)
+    ax_d.set_ylabel("distance to nearest constraint (m)\n(< 0: unsafe)")
+    ax_d.legend(fontsize=8)
+    ax_d.grid(alpha=0.3)
+    ax_u.set_ylabel("L1-DRAC input (m)")
+    ax_u.set_xlabel("time (s)")
+    ax_u.grid(alpha=0.3)
+    if ax_u.lines:
+        ax_u.legend(fontsize=8)
+    fig.suptitle(f"{title + ': ' if title else ''}rollout {i} (median imitation gap)")
+    fig.tight_layout()
+    return fig
+
+
+def sweep_figure(rows: Sequence[Mapping[str, Any]], x_key: str, metrics: Sequence[str], group_key: str = "method",
+                 x_label: Optional[str] = None, title: str = "", logx: bool = False) -> plt.Figure:
+    """Metric vs a swept parameter, one line per (method, plant), spread over training seeds.
+
+    ``rows``: one per run, with keys x_key, group_key, "plant", "seed" and "metrics". The line is the
+    mean over seeds; the band spans the seeds' minimum and maximum.
+    """
+    unknown = [m for m in metrics if m not in METRIC_KEYS]
+    if unknown:
+        raise ValueError(f"unknown metric(s) {unknown}; allowed: {', '.join(METRIC_KEYS)}")
+    fig, axes = plt.subplots(1, len(metrics), figsize=(5 * len(metrics), 4))
+    groups = sorted({(r[group_key], r["plant"]) for r in rows})
+    for ax, key in zip(np.atleast_1d(axes), metrics):
+        for g, plant in groups:
+            sel = [r for r in rows if r[group_key] == g and r["plant"] == plant]
+            xs = sorted({r[x_key] for r in sel})
+            vals = [[r["metrics"][key]["value"] for r in sel if r[x_key] == x] for x in xs]
+            mean = [np.mean(v) for v in vals]
+            ls = "-" if plant == "linear" else "--"
+            line, = ax.plot(xs, mean, marker="o", ls=ls, label=f"{g} ({plant})")
+            ax.fill_between(xs, [min(v) for v in vals], [max(v) for v in vals], alpha=0.15, color=line.get_color())
+        ax.set_xlabel(x_label or x_key)
+        ax.set_title(key)
+        if logx:
+            ax.set_xscale("log")
+        ax.grid(alpha=0.3)
+    np.atleast_1d(axes)[0].legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig
