@@ -11,6 +11,7 @@ either plant, are paired rollout by rollout.
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 from pathlib import Path
 from typing import Any, Optional
@@ -39,20 +40,49 @@ class Evaluation:
     expert: Trajectory
 
     def save(self, directory: "str | os.PathLike[str]") -> Path:
-        """metrics.json and trajectories.npz (positions, planner states and actions, L1 input)."""
+        """metrics.json and trajectories.npz, enough to redraw every figure and video.
+
+        trajectories.npz: ``t`` (K+1,) physics times and ``positions`` (N, K+1, 3) at every physics
+        step; ``x`` (N, C+1, 12) full states and ``expert_x`` (N, C+1, 12) at the control steps; ``s``,
+        ``a`` planner inputs and outputs; ``u_l1`` (N, C, 4) if L1-DRAC ran; ``diverged``,
+        ``diverged_step``; and the per-rollout statistics ``stat_<name>``.
+        """
         out = Path(directory)
         out.mkdir(parents=True, exist_ok=True)
         tr = self.trajectory
-        arrays = dict(t=tr.t, positions=np.ascontiguousarray(tr.positions), expert_positions=np.ascontiguousarray(
-            self.expert.positions), t_planner=tr.t_planner, s=np.ascontiguousarray(tr.s),
-            a=np.ascontiguousarray(tr.a), diverged=tr.diverged, diverged_step=tr.diverged_step)
+        arrays = dict(plant=np.array(tr.plant), t=tr.t, positions=np.ascontiguousarray(tr.positions),
+                      x=np.ascontiguousarray(tr.control_states), expert_x=np.ascontiguousarray(
+                          self.expert.control_states), t_planner=tr.t_planner, s=np.ascontiguousarray(tr.s),
+                      a=np.ascontiguousarray(tr.a), diverged=tr.diverged, diverged_step=tr.diverged_step,
+                      steps_per_planner=np.array(tr.steps_per_planner), substeps=np.array(tr.substeps))
         if tr.u_l1 is not None:
             arrays["u_l1"] = np.ascontiguousarray(tr.u_l1)
+        for f in dataclasses.fields(self.stats):
+            arrays[f"stat_{f.name}"] = getattr(self.stats, f.name)
         with atomic_path(out / "trajectories.npz", suffix=".npz") as tmp:
-            with open(tmp, "wb") as f:
-                np.savez_compressed(f, **arrays)
+            with open(tmp, "wb") as fh:
+                np.savez_compressed(fh, **arrays)
         write_json(out / "metrics.json", self.metrics)
         return out
+
+    @classmethod
+    def load(cls, directory: "str | os.PathLike[str]") -> "Evaluation":
+        """Read what :meth:`save` wrote. The trajectories come back at the control steps (x every dt)."""
+        d = Path(directory)
+        metrics = json.loads((d / "metrics.json").read_text())
+        with np.load(d / "trajectories.npz", allow_pickle=False) as f:
+            z = {k: f[k] for k in f.files}
+        sub = int(z["substeps"])
+        t_ctrl = z["t"][::sub]
+
+        def traj(x: np.ndarray, u_l1: Optional[np.ndarray]) -> Trajectory:
+            return Trajectory(plant=str(z["plant"]), t=t_ctrl, x=x, t_planner=z["t_planner"], s=z["s"], a=z["a"],
+                              steps_per_planner=int(z["steps_per_planner"]), substeps=1, diverged=z["diverged"],
+                              diverged_step=z["diverged_step"] // sub, u_l1=u_l1)
+
+        stats = PerRollout(**{f.name: z[f"stat_{f.name}"] for f in dataclasses.fields(PerRollout)})
+        return cls(metrics=metrics, stats=stats, trajectory=traj(z["x"], z.get("u_l1")),
+                   expert=traj(z["expert_x"], None))
 
 
 def expert_reference(model: UAVModel, task: TaskConfig, x0: np.ndarray, d0: np.ndarray,

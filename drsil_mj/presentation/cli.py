@@ -161,6 +161,12 @@ def _metrics_table(m: dict[str, Any]) -> str:
 VERBS["evaluate"] = (_evaluate_parser, _evaluate_run, "Monte Carlo evaluation of the expert or a trained policy")
 
 
+from . import cmd_reproduce  # noqa: E402
+
+VERBS["reproduce"] = (cmd_reproduce.add_arguments, cmd_reproduce.run,
+                      "the whole paper on both plants: demos, training, calibration, evaluation, figures")
+
+
 # --- entry point ---------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="drsil-mj", description="Distributionally robust and safe imitation "

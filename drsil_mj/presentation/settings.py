@@ -11,6 +11,11 @@ the field's name and allowed range) before any work starts:
     [expert]         # drsil_mj.planner.expert.ExpertConfig
     [uncertainty]    # drsil_mj.plant.uncertainty.UncertaintyConfig
     [demos]          # drsil_mj.demos.DemoConfig
+    [l1]             # drsil_mj.control.l1_drac.L1Config
+    [train]          # drsil_mj.learning.train.TrainConfig
+    [mujoco]         # drsil_mj.plant.mujoco.MujocoConfig
+    [rho]            # drsil_mj.evaluation.l1_bound.RhoConfig (drsil-mj calibrate)
+    [reproduce]      # drsil_mj.reproduce.ReproduceConfig
 """
 
 from __future__ import annotations
@@ -63,6 +68,11 @@ def _extra_sections() -> dict[str, type[Config]]:
         extra["mujoco"] = MujocoConfig
     except ImportError:  # pragma: no cover
         pass
+    from ..evaluation.l1_bound import RhoConfig
+    from ..reproduce import ReproduceConfig
+
+    extra["rho"] = RhoConfig
+    extra["reproduce"] = ReproduceConfig
     return extra
 
 

@@ -1,0 +1,34 @@
+"""``drsil-mj reproduce``: the whole paper on both plants into ``--out`` (see :mod:`drsil_mj.reproduce`)."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+
+from ..config import ConfigError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from .cli import _common
+
+    _common(p, writes=True, default_out="results/paper")
+    p.add_argument("--n", type=int, help="evaluation rollouts per case and plant (default 100)")
+    p.add_argument("--plants", nargs="+", choices=("linear", "mujoco"), help="plants (default: both)")
+    p.add_argument("--video", action="store_true", help="also render the 2 x 2 mosaic video (MuJoCo)")
+    p.add_argument("--no-calibrate", action="store_true", help="use train.rho instead of the Monte Carlo estimate")
+    p.add_argument("--cache", metavar="DIR", help="stage cache for resuming (default: <out>/../.cache/<out name>)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..reproduce import reproduce
+    from .cli import _seed, _settings
+
+    layer = {k: v for k, v in dict(n=args.n, plants=args.plants, video=True if args.video else None,
+                                   calibrate=False if args.no_calibrate else None).items() if v is not None}
+    settings = _settings(args, reproduce=layer)
+    if args.out is None:
+        raise ConfigError("--out must name a directory")
+    reproduce(settings, out=args.out, seed=_seed(args.seed), cache=args.cache,
+              command="drsil-mj " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
+    return 0

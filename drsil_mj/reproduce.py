@@ -1,0 +1,239 @@
+"""``drsil-mj reproduce``: the paper's Section IV on the linear model and on the rigid body.
+
+Stages (each resumable and written atomically, see :mod:`drsil_mj.stages`):
+
+1. ``demos``        10 x 150 expert demonstrations on the nominal model (Section II-A);
+2. ``train-tasil``  TaSIL, p = 1 (eq. 3);
+3. ``calibrate``    rho, the L1-DRAC bound, by Monte Carlo under the TaSIL policy
+                    (:mod:`drsil_mj.evaluation.l1_bound`); rho_a (Proposition 1) is
+                    estimated by the training of stage 4; rho_L = rho + rho_a;
+4. ``train-drs``    distributionally robust and safe TaSIL with that rho_L (eq. 15);
+5. ``evaluate``     the four cases of Fig. 1 on each plant, N seeded rollouts each;
+6. report           summary.json (validated), summary.csv, the Markdown table, Fig. 1 per
+                    plant, the linear-vs-rigid-body figure, the time plots, provenance.json
+                    (the exact command and package versions), timings.json; and, with
+                    ``video``, the 2 x 2 mosaic video.
+
+The report is assembled in a temporary directory and moved onto ``--out`` in one rename, so
+an interrupted run never leaves a half-written results directory; the stage cache (default
+``<out>/../.cache/<out name>``) lets the next run resume. The same seed on the same machine
+gives an identical summary.json (nothing time-dependent goes into it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import platform
+import shutil
+import sys
+import time
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Callable, Optional
+
+from .config import Config, ConfigError, check_choice, check_int
+from .evaluation.cases import PAPER_CASES, PLANTS
+from .evaluation.l1_bound import RhoConfig
+from .evaluation.summary import markdown_table, summary_csv, validate_summary
+from .io import write_json, write_text
+from .stages import StageCache, replace_directory
+
+__all__ = ["ReproduceConfig", "reproduce"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ReproduceConfig(Config):
+    """What ``reproduce`` runs (the other layers' settings come from their own sections)."""
+
+    n: int = 100
+    """Evaluation rollouts per case and plant (>= 1)."""
+    plants: tuple[str, ...] = PLANTS
+    """Plants to evaluate on: "linear" and/or "mujoco"."""
+    calibrate: bool = True
+    """Estimate rho from the L1-DRAC Monte Carlo (stage 3); false uses train.rho as given."""
+    rho: RhoConfig = RhoConfig(n_samples=100, n_initial=4, every=2, n_bootstrap=50)
+    """Sizes of the rho Monte Carlo (smaller than RhoConfig's defaults, to keep reproduce fast)."""
+    n_bootstrap: int = 1000
+    """Bootstrap resamples of every metric's 95 % interval (>= 0)."""
+    video: bool = False
+    """Also render the 2 x 2 mosaic video of the four cases on the rigid body."""
+
+    def __post_init__(self) -> None:
+        o = type(self).__name__
+        check_int(o, "n", self.n)
+        if not self.plants:
+            raise ConfigError(f"{o}.plants must name at least one plant of {', '.join(PLANTS)}")
+        for i, p in enumerate(self.plants):
+            check_choice(o, f"plants[{i}]", p, PLANTS)
+        object.__setattr__(self, "plants", tuple(self.plants))
+        if not isinstance(self.calibrate, bool):
+            raise ConfigError(f"{o}.calibrate must be true or false, got {self.calibrate!r}")
+        if not isinstance(self.rho, RhoConfig):
+            raise ConfigError(f"{o}.rho must be a RhoConfig")
+        check_int(o, "n_bootstrap", self.n_bootstrap, minimum=0)
+        if not isinstance(self.video, bool):
+            raise ConfigError(f"{o}.video must be true or false, got {self.video!r}")
+
+
+def _versions() -> dict[str, str]:
+    out = {"python": sys.version.split()[0], "platform": platform.platform(), "machine": platform.machine()}
+    for pkg in ("drsil-mj", "numpy", "scipy", "torch", "mujoco", "dm-control", "control", "pot", "matplotlib",
+                "imageio", "imageio-ffmpeg"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = "not installed"
+    return out
+
+
+def reproduce(
+    settings: dict[str, Config],
+    *,
+    out: "str | os.PathLike[str]" = "results/paper",
+    seed: int = 0,
+    cache: "str | os.PathLike[str] | None" = None,
+    command: Optional[str] = None,
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
+    """Run every stage; write the report to ``out``; return summary.json's content."""
+    from .demos import Demonstrations, generate_demonstrations
+    from .evaluation.l1_bound import estimate_rho
+    from .evaluation.monte_carlo import Evaluation, evaluate
+    from .learning.checkpoint import load_policy
+    from .learning.train import train
+    from .model import UAVModel
+    from .planner.expert import ExpertPlanner
+
+    cfg: ReproduceConfig = settings["reproduce"]  # type: ignore[assignment]
+    uav, timing, task, expert_cfg = settings["uav"], settings["timing"], settings["task"], settings["expert"]
+    unc, l1, base_train = settings["uncertainty"], settings["l1"], settings["train"]
+    demos_cfg = settings["demos"].replace(seed=seed)
+    if "mujoco" in cfg.plants:
+        from .plant.mujoco import MujocoConfig  # noqa: F401  (fail early if MuJoCo is missing)
+    out = Path(out)
+    cache_root = Path(cache) if cache is not None else out.parent / ".cache" / out.name
+    stages = StageCache(cache_root, log=log)
+    model = UAVModel(uav, timing)
+    expert = ExpertPlanner(task, expert_cfg, timing.planner_period)
+    common = {"uav": uav.to_dict(), "timing": timing.to_dict(), "task": task.to_dict(), "expert": expert_cfg.to_dict()}
+    t_start = time.perf_counter()
+
+    # 1. demonstrations
+    demos_in = {**common, "demos": demos_cfg.to_dict()}
+    d_demos = stages.run("demos", demos_in, lambda tmp: generate_demonstrations(
+        demos_cfg, uav=uav, timing=timing, task=task, expert=expert_cfg).save(tmp / "demos.npz"))
+    demos = Demonstrations.load(d_demos / "demos.npz")
+
+    def train_stage(name: str, tcfg: Any, inputs: dict[str, Any]) -> Path:
+        def fn(tmp: Path) -> None:
+            train(tcfg, demos, seed=seed, out=tmp / "run", model=model, task=task, expert=expert,
+                  demos_source=str(d_demos / "demos.npz"))
+        return stages.run(name, {**inputs, "train": tcfg.to_dict(), "seed": seed}, fn) / "run"
+
+    # 2. TaSIL
+    tasil_cfg = base_train.replace(method="tasil")
+    d_tasil = train_stage("train-tasil", tasil_cfg, demos_in)
+    tasil = load_policy(d_tasil)
+
+    # 3. rho by Monte Carlo under the TaSIL policy (L1-DRAC on the true system vs the nominal one)
+    calib_in = {**demos_in, "tasil": str(d_tasil.parent.name), "rho": cfg.rho.to_dict(),
+                "uncertainty": unc.to_dict(), "l1": l1.to_dict(), "seed": seed}
+    calibration: dict[str, Any] = {"rho": base_train.rho, "source": "train.rho (calibration off)"}
+    if cfg.calibrate:
+        def calibrate(tmp: Path) -> None:
+            est = estimate_rho(model, tasil, task=task, uncertainty=unc, l1=l1, config=cfg.rho, seed=seed)
+            write_json(tmp / "calibration.json", {**est.to_dict(), "source": "Monte Carlo under the TaSIL policy"})
+        d_cal = stages.run("calibrate", calib_in, calibrate)
+        calibration = json.loads((d_cal / "calibration.json").read_text())
+
+    # 4. distributionally robust and safe TaSIL with rho_L = rho + rho_a
+    drs_cfg = base_train.replace(method="drs-tasil", rho=float(calibration["rho"]))
+    d_drs = train_stage("train-drs", drs_cfg, demos_in)
+    drs = load_policy(d_drs)
+    drs_run = json.loads((d_drs / "config.json").read_text())
+    policies = {"tasil": tasil, "drs-tasil": drs}
+
+    # 5. the four cases on each plant
+    evaluations: dict[str, dict[str, Evaluation]] = {}
+    rows = []
+    for plant in cfg.plants:
+        plant_options = {"config": settings["mujoco"]} if plant == "mujoco" else None
+        for case in PAPER_CASES:
+            ev_in = {**common, "plant": plant, "case": dataclasses.asdict(case), "n": cfg.n, "seed": seed,
+                     "n_bootstrap": cfg.n_bootstrap, "policy": str((d_tasil if case.method == "tasil" else d_drs)
+                                                                   .parent.name),
+                     "uncertainty": unc.to_dict() if case.uncertain else None,
+                     "l1": l1.to_dict() if case.l1 else None,
+                     "mujoco": settings["mujoco"].to_dict() if plant == "mujoco" else None}
+
+            def fn(tmp: Path, case=case, plant=plant, plant_options=plant_options) -> None:
+                log(f"  evaluating {case.name} on {plant} ({cfg.n} rollouts)")
+                ev = evaluate(policies[case.method], model=model, task=task, plant=plant,
+                              uncertainty=unc if case.uncertain else None, l1=l1 if case.l1 else None, n=cfg.n,
+                              seed=seed, n_bootstrap=cfg.n_bootstrap, expert=expert, plant_options=plant_options,
+                              progress=plant == "mujoco")
+                ev.save(tmp)
+
+            d_ev = stages.run(f"evaluate-{plant}-{case.name}", ev_in, fn)
+            ev = Evaluation.load(d_ev)
+            evaluations.setdefault(plant, {})[case.name] = ev
+            rows.append({"plant": plant, "case": case.name, "method": case.method, "uncertain": case.uncertain,
+                         "l1": case.l1, "metrics": ev.metrics})
+
+    summary = {
+        "cases": rows,
+        "config": {
+            "seed": seed, "reproduce": cfg.to_dict(),
+            **{k: v.to_dict() for k, v in settings.items() if k != "reproduce"},
+            "train_tasil": tasil_cfg.to_dict(), "train_drs_tasil": drs_cfg.to_dict(),
+            "calibration": {k: v for k, v in calibration.items()
+                            if k not in ("t", "curve_max_over_initial", "curve_without_l1_max_over_initial")},
+            "rho_L": drs_run.get("rho", {}),
+        },
+    }
+    validate_summary(summary)
+
+    # 6. the report, assembled aside and moved into place at once
+    t_report = time.perf_counter()
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    try:
+        _write_report(tmp, summary, evaluations, task, calibration, cfg, command, log)
+        stages.timings["report"] = time.perf_counter() - t_report
+        stages.timings["total"] = time.perf_counter() - t_start
+        write_json(tmp / "timings.json", {"wall_s": stages.timings,
+                                         "note": "seconds on the machine of provenance.json; 0 = reused"})
+        replace_directory(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    log("\n" + markdown_table(summary))
+    log("\nstage wall times (s): " + ", ".join(f"{k} {v:.1f}" for k, v in stages.timings.items()))
+    log(f"wrote {out}")
+    return summary
+
+
+def _write_report(tmp: Path, summary: dict[str, Any], evaluations: dict[str, dict[str, Any]], task: Any,
+                  calibration: dict[str, Any], cfg: ReproduceConfig, command: Optional[str],
+                  log: Callable[[str], None]) -> None:
+    from .presentation.figures import paper_figure, plant_comparison_figure, save, time_figure
+
+    write_json(tmp / "summary.json", summary)
+    write_text(tmp / "summary.csv", summary_csv(summary))
+    write_text(tmp / "summary.md", markdown_table(summary) + "\n")
+    names = {"linear": "linear model (Euler-Maruyama, eq. 8)", "mujoco": "MuJoCo rigid body"}
+    for plant, evs in evaluations.items():
+        save(paper_figure(evs, task, f"Fig. 1 on the {names[plant]}"), tmp / f"fig1_{plant}.png")
+        save(time_figure(evs, task, names[plant]), tmp / f"time_{plant}.png")
+    if len(evaluations) > 1:
+        save(plant_comparison_figure(summary["cases"]), tmp / "plants.png")
+    if cfg.video and "mujoco" in evaluations:
+        from .presentation.video import render_mosaic
+
+        log("  rendering the 2 x 2 mosaic video")
+        render_mosaic(evaluations["mujoco"], task, tmp / "mosaic.mp4")
+    write_json(tmp / "provenance.json", {"command": command or " ".join(sys.argv), "versions": _versions()})

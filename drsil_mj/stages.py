@@ -1,0 +1,85 @@
+"""Resumable, atomically written pipeline stages.
+
+A stage is a named computation with JSON-able inputs. Its output directory is
+``CACHE/<name>-<key>`` where the key hashes the inputs (and the package version): a
+finished stage is reused whenever the same inputs come again, so an interrupted run
+resumes where it stopped. A stage writes into a temporary sibling directory that is
+renamed into place only once the stage has finished, so an interruption never leaves a
+half-written stage behind; ``stage.json`` records the inputs and the wall time.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+__all__ = ["StageCache", "replace_directory"]
+
+
+def _version() -> str:
+    from . import __version__
+
+    return __version__
+
+
+class StageCache:
+    """A directory of finished stages."""
+
+    def __init__(self, root: "str | os.PathLike[str]", log: Callable[[str], None] = print) -> None:
+        self.root = Path(root)
+        self.log = log
+        self.timings: dict[str, float] = {}
+
+    def key(self, name: str, inputs: dict[str, Any]) -> str:
+        blob = json.dumps({"name": name, "inputs": inputs, "version": _version()}, sort_keys=True, default=str)
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+    def run(self, name: str, inputs: dict[str, Any], fn: Callable[[Path], None]) -> Path:
+        """Return the stage's directory, computing it with ``fn(tmp_dir)`` unless already done."""
+        key = self.key(name, inputs)
+        final = self.root / f"{name}-{key}"
+        if (final / "stage.json").is_file():
+            self.log(f"[{name}] reusing {final}")
+            self.timings[name] = 0.0
+            return final
+        self.root.mkdir(parents=True, exist_ok=True)
+        tmp = self.root / f".{name}-{key}.tmp-{os.getpid()}"
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        tmp.mkdir()
+        t0 = time.perf_counter()
+        try:
+            fn(tmp)
+            elapsed = time.perf_counter() - t0
+            (tmp / "stage.json").write_text(json.dumps({"name": name, "key": key, "inputs": inputs,
+                                                        "wall_s": elapsed}, indent=2, default=str))
+            if final.exists():  # a concurrent run finished it first
+                shutil.rmtree(tmp)
+            else:
+                os.replace(tmp, final)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        self.timings[name] = elapsed
+        self.log(f"[{name}] done in {elapsed:.1f} s")
+        return final
+
+
+def replace_directory(src: Path, dst: Path) -> None:
+    """Move the finished directory ``src`` onto ``dst`` (replacing it) with two renames.
+
+    At every instant either the old or the new complete directory exists under ``dst``
+    (or, between the renames, under ``dst``'s backup name): never a half-written one.
+    """
+    dst = Path(dst)
+    backup = dst.with_name(f".{dst.name}.old-{os.getpid()}")
+    if dst.exists():
+        os.replace(dst, backup)
+    os.replace(src, dst)
+    if backup.exists():
+        shutil.rmtree(backup)
