@@ -161,10 +161,11 @@ def _metrics_table(m: dict[str, Any]) -> str:
 VERBS["evaluate"] = (_evaluate_parser, _evaluate_run, "Monte Carlo evaluation of the expert or a trained policy")
 
 
-from . import cmd_reproduce  # noqa: E402
+from . import cmd_bench, cmd_reproduce  # noqa: E402
 
 VERBS["reproduce"] = (cmd_reproduce.add_arguments, cmd_reproduce.run,
                       "the whole paper on both plants: demos, training, calibration, evaluation, figures")
+VERBS["bench"] = (cmd_bench.add_arguments, cmd_bench.run, "run a benchmark suite from benchmarks/")
 
 
 # --- entry point ---------------------------------------------------------------------------

@@ -19,7 +19,8 @@ from ..evaluation.metrics import METRIC_KEYS  # noqa: E402
 from ..io import atomic_path  # noqa: E402
 from ..task import TaskConfig  # noqa: E402
 
-__all__ = ["PANEL_TITLES", "paper_figure", "plant_comparison_figure", "time_figure", "sweep_figure", "save"]
+__all__ = ["PANEL_TITLES", "paper_figure", "plant_comparison_figure", "time_figure", "sweep_figure", "seeds_figure",
+           "tradeoff_figure", "save"]
 
 #: The four cases of the paper's Fig. 1, in its panel order, with its captions.
 PANEL_TITLES = {
@@ -204,5 +205,69 @@ def sweep_figure(rows: Sequence[Mapping[str, Any]], x_key: str, metrics: Sequenc
     np.atleast_1d(axes)[0].legend(fontsize=8)
     if title:
         fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def seeds_figure(rows: Sequence[Mapping[str, Any]], metrics: Sequence[str], title: str = "") -> plt.Figure:
+    """Per case and plant, each training seed's value (dots) and their mean (bar)."""
+    cases = list(dict.fromkeys(r["case"] for r in rows))
+    plants = list(dict.fromkeys(r["plant"] for r in rows))
+    fig, axes = plt.subplots(1, len(metrics), figsize=(4.6 * len(metrics), 4.2))
+    width = 0.8 / max(len(plants), 1)
+    for ax, key in zip(np.atleast_1d(axes), metrics):
+        for j, plant in enumerate(plants):
+            x0 = np.arange(len(cases)) + (j - (len(plants) - 1) / 2) * width
+            for i, case in enumerate(cases):
+                vals = [r["metrics"][key]["value"] for r in rows if r["case"] == case and r["plant"] == plant]
+                if not vals:
+                    continue
+                ax.bar(x0[i], np.mean(vals), width, color=_COLORS.get(plant), alpha=0.5,
+                       label=plant if i == 0 else None)
+                ax.plot(np.full(len(vals), x0[i]), vals, "k.", ms=5)
+        ax.set_xticks(np.arange(len(cases)))
+        ax.set_xticklabels([c.replace("_", "\n") for c in cases], fontsize=8)
+        ax.set_title(key)
+        ax.grid(axis="y", alpha=0.3)
+    np.atleast_1d(axes)[0].legend()
+    fig.suptitle(f"{title + ': ' if title else ''}mean over training seeds (bars), each seed (dots)")
+    fig.tight_layout()
+    return fig
+
+
+def tradeoff_figure(rows: Sequence[Mapping[str, Any]], metric_x: str, metric_y: str, group_keys: Sequence[str],
+                    label_key: str, title: str = "") -> plt.Figure:
+    """The safety/performance trade-off: metric_y vs metric_x, one line per group and plant.
+
+    Points along a line follow ``label_key`` (e.g. rho), lines differ in ``group_keys`` (e.g. lambda);
+    each point is the mean over training seeds, with the seeds' range as error bars.
+    """
+    fig, ax = plt.subplots(figsize=(6.5, 5))
+    groups = sorted({(tuple(r.get(k) for k in group_keys), r["plant"], r["method"]) for r in rows}, key=str)
+    for g, plant, method in groups:
+        sel = [r for r in rows if tuple(r.get(k) for k in group_keys) == g and r["plant"] == plant
+               and r["method"] == method]
+        labels = sorted({r[label_key] for r in sel})
+        xs, ys, xe, ye = [], [], [], []
+        for lab in labels:
+            vx = [r["metrics"][metric_x]["value"] for r in sel if r[label_key] == lab]
+            vy = [r["metrics"][metric_y]["value"] for r in sel if r[label_key] == lab]
+            xs.append(np.mean(vx))
+            ys.append(np.mean(vy))
+            xe.append([np.mean(vx) - min(vx), max(vx) - np.mean(vx)])
+            ye.append([np.mean(vy) - min(vy), max(vy) - np.mean(vy)])
+        name = ", ".join(f"{k.split('.')[-1]}={v}" for k, v in zip(group_keys, g))
+        line = ax.errorbar(xs, ys, xerr=np.array(xe).T, yerr=np.array(ye).T, marker="o",
+                           ls="-" if plant == "linear" else "--", capsize=2,
+                           label=f"{method} {name} ({plant})".strip())
+        for x, y, lab in zip(xs, ys, labels):
+            ax.annotate(f"{label_key.split('.')[-1]}={lab:g}", (x, y), fontsize=7, xytext=(3, 3),
+                        textcoords="offset points", color=line.lines[0].get_color())
+    ax.set_xlabel(metric_x)
+    ax.set_ylabel(metric_y)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    if title:
+        ax.set_title(title)
     fig.tight_layout()
     return fig

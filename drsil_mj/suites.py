@@ -1,0 +1,343 @@
+"""Benchmark suites: small declarative TOML files under ``benchmarks/``, run by ``drsil-mj bench``.
+
+A suite names the policies (training methods), the operating conditions, the plants, the
+number of rollouts, the training seeds and an optional sweep; every point of the sweep is
+trained (per method and training seed) and evaluated (per condition and plant), with the
+results written in reproduce's format (summary.json with extra keys per row, summary.csv,
+figures). Everything is validated before anything runs.
+
+    name = "uncertainty_sweep"                 # required
+    description = "..."
+    plants = ["linear", "mujoco"]              # default: both
+    n = 100                                    # evaluation rollouts per point (> 0)
+    eval_seed = 0                              # seed of the evaluation initial conditions / noise
+    training_seeds = [0, 1, 2]                 # one trained policy per method and seed (default 3)
+    policies = ["tasil", "drs-tasil"]          # methods: bc, tasil, dr-tasil, drs-tasil
+    conditions = ["uncertain_l1"]              # nominal, uncertain, uncertain_l1
+    cases = ["tasil_nominal", ...]             # or the paper's cases (each a method and a condition)
+    calibrate = true                           # rho by Monte Carlo under each seed's TaSIL policy
+    [sweep]                                    # section.field = [values]; several give their grid
+    "uncertainty.amplitude_scale" = [0.5, 1.0, 1.5, 2.0]
+    [figure]
+    x = "uncertainty.amplitude_scale"          # the swept parameter on the x axis
+    metrics = ["violation_rate", "imitation_gap_mean"]
+    kind = "lines"                             # "lines" (metric vs x) or "tradeoff" (metric[0] vs metric[1])
+    [settings]                                 # overrides of any settings section for the whole suite
+    train = { iterations = 1000 }
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import os
+import shutil
+import time
+import tomllib
+from pathlib import Path
+from typing import Any, Callable, Mapping, Optional
+
+from .config import ConfigError
+from .evaluation.cases import CASES_BY_NAME, PLANTS
+from .evaluation.metrics import METRIC_KEYS
+from .evaluation.summary import markdown_table, summary_csv, validate_summary
+from .io import write_json, write_text
+from .stages import StageCache, replace_directory
+
+__all__ = ["CONDITIONS", "METHODS", "Suite", "load_suite", "run_suite", "SUITES_DIR"]
+
+#: Operating conditions: (uncertain, l1).
+CONDITIONS = {"nominal": (False, False), "uncertain": (True, False), "uncertain_l1": (True, True)}
+METHODS = ("bc", "tasil", "dr-tasil", "drs-tasil")
+SUITES_DIR = Path(__file__).resolve().parent.parent / "benchmarks"
+_TOP_KEYS = ("name", "description", "plants", "n", "eval_seed", "training_seeds", "policies", "conditions", "cases",
+             "calibrate", "sweep", "figure", "settings")
+_FIGURE_KEYS = ("x", "metrics", "kind")
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """One (method, condition) pair of a suite."""
+
+    name: str
+    method: str
+    uncertain: bool
+    l1: bool
+
+
+@dataclasses.dataclass(frozen=True)
+class Suite:
+    """A validated suite."""
+
+    name: str
+    description: str
+    plants: tuple[str, ...]
+    n: int
+    eval_seed: int
+    training_seeds: tuple[int, ...]
+    runs: tuple[Run, ...]
+    calibrate: bool
+    sweep: dict[str, list[Any]]
+    figure: dict[str, Any]
+    settings: dict[str, dict[str, Any]]
+    path: Optional[Path] = None
+
+    def points(self) -> list[dict[str, Any]]:
+        """Every point of the sweep grid as {section.field: value} (one empty point without a sweep)."""
+        keys = list(self.sweep)
+        return [dict(zip(keys, combo)) for combo in itertools.product(*(self.sweep[k] for k in keys))] or [{}]
+
+    def settings_at(self, point: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+        """The suite's settings with a sweep point applied."""
+        out = {k: dict(v) for k, v in self.settings.items()}
+        for key, value in point.items():
+            section, field = key.split(".", 1)
+            out.setdefault(section, {})[field] = value
+        return out
+
+
+def _err(where: str, msg: str) -> ConfigError:
+    return ConfigError(f"suite {where}: {msg}")
+
+
+def _positive_int(where: str, v: Any) -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+        raise _err(where, f"must be a positive integer, got {v!r}")
+    return v
+
+
+def _seed(where: str, v: Any) -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+        raise _err(where, f"must be a non-negative integer, got {v!r}")
+    return v
+
+
+def resolve_suite_path(spec: "str | os.PathLike[str]") -> Path:
+    """A suite name (``benchmarks/<name>.toml``) or a path to a TOML file."""
+    p = Path(spec)
+    if p.suffix == ".toml" or p.exists():
+        if not p.is_file():
+            raise ConfigError(f"suite file {p} does not exist")
+        return p
+    cand = SUITES_DIR / f"{spec}.toml"
+    if not cand.is_file():
+        known = sorted(f.stem for f in SUITES_DIR.glob("*.toml"))
+        raise ConfigError(f"unknown suite {str(spec)!r}; known: {', '.join(known)} (or give a .toml path)")
+    return cand
+
+
+def load_suite(spec: "str | os.PathLike[str]") -> Suite:
+    """Parse and validate a suite file (every setting of every sweep point is built once)."""
+    from .presentation.settings import build
+
+    path = resolve_suite_path(spec)
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"suite file {path} does not parse: {e}") from e
+    where = str(path)
+    unknown = sorted(set(data) - set(_TOP_KEYS))
+    if unknown:
+        raise _err(where, f"unknown key(s) {', '.join(map(repr, unknown))}; allowed: {', '.join(_TOP_KEYS)}")
+    if not isinstance(data.get("name"), str) or not data["name"]:
+        raise _err(where, "needs a 'name' (a non-empty string)")
+    plants = tuple(data.get("plants", PLANTS))
+    for p in plants:
+        if p not in PLANTS:
+            raise _err(f"{where}: plants", f"must be among {', '.join(PLANTS)}, got {p!r}")
+    if not plants:
+        raise _err(f"{where}: plants", "must name at least one plant")
+    n = _positive_int(f"{where}: n", data.get("n", 100))
+    eval_seed = _seed(f"{where}: eval_seed", data.get("eval_seed", 0))
+    seeds = data.get("training_seeds", [0, 1, 2])
+    if not isinstance(seeds, list) or not seeds:
+        raise _err(f"{where}: training_seeds", f"must be a non-empty list of seeds, got {seeds!r}")
+    seeds = tuple(_seed(f"{where}: training_seeds", s) for s in seeds)
+    runs: list[Run] = []
+    if "cases" in data:
+        if "policies" in data or "conditions" in data:
+            raise _err(where, "give either 'cases' or 'policies' + 'conditions', not both")
+        for c in data["cases"]:
+            if c not in CASES_BY_NAME:
+                raise _err(f"{where}: cases", f"unknown case {c!r}; allowed: {', '.join(CASES_BY_NAME)}")
+            case = CASES_BY_NAME[c]
+            runs.append(Run(case.name, case.method, case.uncertain, case.l1))
+    else:
+        policies = data.get("policies")
+        if not isinstance(policies, list) or not policies:
+            raise _err(where, f"needs 'policies' (a non-empty list of {', '.join(METHODS)}) or 'cases'")
+        conditions = data.get("conditions", ["uncertain_l1"])
+        for m in policies:
+            if m not in METHODS:
+                raise _err(f"{where}: policies", f"unknown policy {m!r}; allowed: {', '.join(METHODS)}")
+        for c in conditions:
+            if c not in CONDITIONS:
+                raise _err(f"{where}: conditions", f"unknown condition {c!r}; allowed: {', '.join(CONDITIONS)}")
+        runs = [Run(f"{m}_{c}", m, *CONDITIONS[c]) for m in policies for c in conditions]
+    calibrate = data.get("calibrate", True)
+    if not isinstance(calibrate, bool):
+        raise _err(f"{where}: calibrate", f"must be true or false, got {calibrate!r}")
+    sweep = data.get("sweep", {})
+    if not isinstance(sweep, dict):
+        raise _err(f"{where}: sweep", "must be a table of section.field = [values]")
+    for key, values in sweep.items():
+        if key.count(".") != 1:
+            raise _err(f"{where}: sweep", f"parameter {key!r} must be 'section.field'")
+        if not isinstance(values, list) or not values:
+            raise _err(f"{where}: sweep.{key}", f"must be a non-empty list of values, got {values!r}")
+    figure = dict(data.get("figure", {}))
+    unknown = sorted(set(figure) - set(_FIGURE_KEYS))
+    if unknown:
+        raise _err(f"{where}: figure", f"unknown key(s) {', '.join(map(repr, unknown))}; allowed: "
+                   f"{', '.join(_FIGURE_KEYS)}")
+    figure.setdefault("metrics", ["imitation_gap_mean", "violation_rate"])
+    for m in figure["metrics"]:
+        if m not in METRIC_KEYS:
+            raise _err(f"{where}: figure.metrics", f"unknown metric {m!r}; allowed: {', '.join(METRIC_KEYS)}")
+    figure.setdefault("kind", "lines")
+    if figure["kind"] not in ("lines", "tradeoff"):
+        raise _err(f"{where}: figure.kind", f"must be 'lines' or 'tradeoff', got {figure['kind']!r}")
+    if sweep:
+        figure.setdefault("x", next(iter(sweep)))
+        if figure["x"] not in sweep:
+            raise _err(f"{where}: figure.x", f"must be one of the swept parameters {', '.join(sweep)}")
+    settings = data.get("settings", {})
+    if not isinstance(settings, dict) or not all(isinstance(v, dict) for v in settings.values()):
+        raise _err(f"{where}: settings", "must be a table of sections, each a table of fields")
+    suite = Suite(name=data["name"], description=str(data.get("description", "")), plants=plants, n=n,
+                  eval_seed=eval_seed, training_seeds=seeds, runs=tuple(runs), calibrate=calibrate,
+                  sweep={k: list(v) for k, v in sweep.items()}, figure=figure, settings=settings, path=path)
+    for point in suite.points():  # every configuration of the suite, validated before any work
+        try:
+            build(suite.settings_at(point))
+        except ConfigError as e:
+            raise _err(f"{where}: point {point or '(no sweep)'}", str(e)) from e
+    return suite
+
+
+def run_suite(
+    suite: Suite,
+    *,
+    out: "str | os.PathLike[str]",
+    cache: "str | os.PathLike[str] | None" = None,
+    overrides: Optional[Mapping[str, Mapping[str, Any]]] = None,
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
+    """Train, calibrate and evaluate every point; write summary.json/csv/md and the figures to ``out``."""
+    from .demos import Demonstrations, generate_demonstrations
+    from .evaluation.l1_bound import estimate_rho
+    from .evaluation.monte_carlo import Evaluation, evaluate
+    from .learning.checkpoint import load_policy
+    from .learning.train import train
+    from .model import UAVModel
+    from .planner.expert import ExpertPlanner
+    from .presentation.settings import build, merge
+
+    out = Path(out)
+    stages = StageCache(Path(cache) if cache is not None else out.parent / ".cache" / out.name, log=log)
+    rows: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    first_evals: dict[str, dict[str, Any]] = {}
+    for point in suite.points():
+        cfg = build(merge(suite.settings_at(point), overrides or {}))
+        uav, timing, task, expert_cfg = cfg["uav"], cfg["timing"], cfg["task"], cfg["expert"]
+        model = UAVModel(uav, timing)
+        expert = ExpertPlanner(task, expert_cfg, timing.planner_period)
+        common = {"uav": uav.to_dict(), "timing": timing.to_dict(), "task": task.to_dict(),
+                  "expert": expert_cfg.to_dict()}
+        for seed in suite.training_seeds:
+            demos_cfg = cfg["demos"].replace(seed=seed)
+            demos_in = {**common, "demos": demos_cfg.to_dict()}
+            d_demos = stages.run("demos", demos_in, lambda tmp: generate_demonstrations(
+                demos_cfg, uav=uav, timing=timing, task=task, expert=expert_cfg).save(tmp / "demos.npz"))
+            demos = Demonstrations.load(d_demos / "demos.npz")
+
+            def trained(method: str, **changes: Any) -> tuple[Any, Path]:
+                tcfg = cfg["train"].replace(method=method, **changes)
+
+                def fn(tmp: Path) -> None:
+                    train(tcfg, demos, seed=seed, out=tmp / "run", model=model, task=task, expert=expert,
+                          demos_source=str(d_demos / "demos.npz"))
+                d = stages.run("train", {**demos_in, "train": tcfg.to_dict(), "seed": seed}, fn) / "run"
+                return load_policy(d), d
+
+            rho_changes: dict[str, Any] = {}
+            if suite.calibrate and any(r.method in ("dr-tasil", "drs-tasil") for r in suite.runs) and \
+                    f"train.rho" not in point:
+                tasil, d_tasil = trained("tasil")
+                cal_in = {**demos_in, "tasil": d_tasil.parent.name, "rho": cfg["rho"].to_dict(),
+                          "uncertainty": cfg["uncertainty"].to_dict(), "l1": cfg["l1"].to_dict(), "seed": seed}
+
+                def calibrate(tmp: Path) -> None:
+                    est = estimate_rho(model, tasil, task=task, uncertainty=cfg["uncertainty"], l1=cfg["l1"],
+                                       config=cfg["rho"], seed=seed)
+                    write_json(tmp / "calibration.json", est.to_dict())
+                d_cal = stages.run("calibrate", cal_in, calibrate)
+                rho_changes = {"rho": float(json.loads((d_cal / "calibration.json").read_text())["rho"])}
+            for run in suite.runs:
+                policy, d_run = trained(run.method, **(rho_changes if run.method in ("dr-tasil", "drs-tasil")
+                                                       else {}))
+                rho_L = json.loads((d_run / "config.json").read_text()).get("rho", {}).get("rho_L")
+                for plant in suite.plants:
+                    plant_options = {"config": cfg["mujoco"]} if plant == "mujoco" else None
+                    ev_in = {**common, "policy": d_run.parent.name, "plant": plant, "run": dataclasses.asdict(run),
+                             "n": suite.n, "eval_seed": suite.eval_seed,
+                             "uncertainty": cfg["uncertainty"].to_dict() if run.uncertain else None,
+                             "l1": cfg["l1"].to_dict() if run.l1 else None,
+                             "mujoco": cfg["mujoco"].to_dict() if plant == "mujoco" else None}
+
+                    def fn(tmp: Path, run=run, plant=plant, plant_options=plant_options, policy=policy) -> None:
+                        evaluate(policy, model=model, task=task, plant=plant,
+                                 uncertainty=cfg["uncertainty"] if run.uncertain else None,
+                                 l1=cfg["l1"] if run.l1 else None, n=suite.n, seed=suite.eval_seed, expert=expert,
+                                 plant_options=plant_options, progress=plant == "mujoco").save(tmp)
+                    ev = Evaluation.load(stages.run("evaluate", ev_in, fn))
+                    if seed == suite.training_seeds[0] and point == suite.points()[0]:
+                        first_evals.setdefault(plant, {})[run.name] = ev
+                    rows.append({"plant": plant, "case": run.name, "method": run.method, "seed": seed,
+                                 "rho_L": rho_L, **point, "metrics": ev.metrics})
+    summary = {"cases": rows, "config": {"suite": suite.name, "description": suite.description,
+                                         "file": str(suite.path), "n": suite.n, "eval_seed": suite.eval_seed,
+                                         "training_seeds": list(suite.training_seeds), "sweep": suite.sweep,
+                                         "settings": suite.settings}}
+    validate_summary(summary)
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    try:
+        write_json(tmp / "summary.json", summary)
+        write_text(tmp / "summary.csv", summary_csv(summary))
+        write_text(tmp / "summary.md", markdown_table(summary) + "\n")
+        _suite_figures(tmp, suite, rows, first_evals, build(suite.settings_at(suite.points()[0]))["task"])
+        write_json(tmp / "timings.json", {"wall_s": {**stages.timings, "total": time.perf_counter() - t0}})
+        replace_directory(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    log("\n" + markdown_table(summary))
+    log(f"wrote {out}")
+    return summary
+
+
+def _suite_figures(tmp: Path, suite: Suite, rows: list[dict[str, Any]], first: dict[str, dict[str, Any]],
+                   task: Any) -> None:
+    from .presentation.figures import paper_figure, save, seeds_figure, sweep_figure, tradeoff_figure
+
+    metrics = suite.figure["metrics"]
+    if suite.sweep:
+        x = suite.figure["x"]
+        if suite.figure["kind"] == "tradeoff":
+            save(tradeoff_figure(rows, metrics[0], metrics[1], group_keys=[k for k in suite.sweep if k != x],
+                                 label_key=x, title=suite.name), tmp / f"{suite.name}.png")
+        else:
+            save(sweep_figure(rows, x, metrics, group_key="method", title=suite.name,
+                              logx=all(isinstance(v, (int, float)) and v > 0 for v in suite.sweep[x]) and
+                              max(suite.sweep[x]) / min(suite.sweep[x]) >= 10), tmp / f"{suite.name}.png")
+    else:
+        save(seeds_figure(rows, metrics, title=suite.name), tmp / f"{suite.name}.png")
+        for plant, evs in first.items():
+            if set(evs) & {"tasil_nominal", "tasil_uncertain", "tasil_l1_uncertain", "drs_tasil_l1_uncertain"}:
+                save(paper_figure(evs, task, f"{suite.name}: {plant}, training seed {suite.training_seeds[0]}"),
+                     tmp / f"fig1_{plant}.png")
