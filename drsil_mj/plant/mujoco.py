@@ -1,0 +1,683 @@
+"""The rigid-body plant: a MuJoCo quadrotor with the paper's LQR loop applied every physics step.
+
+One :class:`MujocoPlant` holds N rollouts of ``assets/quadrotor.xml`` (mass, inertia
+and gravity from the run's :class:`~drsil_mj.plant.uav.UAVConfig`,
+:mod:`drsil_mj.plant.quadrotor_model`) and is a drop-in twin of the linear plant
+(:class:`~drsil_mj.plant.base.Plant`): ``rollout(..., plant="mujoco")`` is the only
+change a user makes. Each control interval dt (U = d + U_L1 held) is integrated in
+dt / timestep physics steps (5 at the defaults), and at every physics step:
+
+1. **Measure** the paper's 12-state from the free joint: world position p and
+   velocity v, Z-Y-X Euler angles (phi, theta, psi) from the quaternion (psi
+   unwrapped continuously, so a turn past pi does not jump by 2 pi), body rates.
+2. **Control**: u = -K x + L U + (m g, 0, 0, 0), the same K, L as
+   :class:`~drsil_mj.model.UAVModel`; clipped to the actuator ranges, where every
+   clipped (step, rollout, actuator) is counted (:meth:`MujocoPlant.info`).
+3. **Disturb** through ``xfrc_applied`` (DESIGN.md), a world-frame wrench at the
+   centre of mass:
+   * epistemic: the input-channel wrench w = L H_mu(x, t) of the linear plant's
+     B (U + H_mu), as a thrust w_1 along body z and body moments (w_2, w_3, w_4)
+     rotated to world (H_sigma likewise: L H_sigma(x) dW_i / h);
+   * aleatoric: the force m sigma_v dW_v,i / h (world: v is world) and the torque
+     R J sigma_eta dW_w,i / h (omega is a body rate), so that the velocity and
+     body-rate increments are sigma dW_i as in A_sigma dW;
+   * optionally a constant world-frame force and torque (``MujocoConfig.external_force`` /
+     ``external_torque``), e.g. a payload, for L1-DRAC tests.
+4. **Step** all rollouts: :class:`mujoco.batch.Batch` on ``nthread`` threads,
+   bit-identical at any thread count and to the single-simulation loop of
+   ``backend="serial"`` (one MjData per rollout, ``mujoco.mj_step``).
+
+The Brownian path is the linear plant's: the same increments dW at dt (same seed,
+purpose and N, stream "aleatoric"), each refined into its physics steps by a
+Brownian bridge from the stream "aleatoric_fine": with Z_i ~ N(0, h I) iid,
+dW_i = Z_i - (sum_j Z_j - dW) / s, i.e. iid N(0, h I) increments conditioned on
+summing to dW. So a linear and a rigid-body run with the same seed see the same
+initial conditions, epistemic realization and Brownian path, rollout by rollout.
+
+A rollout whose step raises a MuJoCo warning (MuJoCo then silently resets that
+simulation) or a MuJoCo error is reported with NaN states from that physics step
+on, so the closed loop flags it diverged and quarantines it; the warnings are
+counted in :meth:`MujocoPlant.info`. Nothing is hidden.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+import mujoco
+import numpy as np
+
+from ..config import Config, ConfigError, check_choice, check_finite, check_int, check_nonnegative, check_range, \
+    periods_ratio
+from ..model import UAVModel
+from ..task import TaskConfig
+from .noise import BrownianIncrements
+from .quadrotor_model import INTEGRATORS, QuadrotorModel, build_quadrotor
+from .uncertainty import SinusoidGrid, SumOfSinusoids, Uncertainty
+
+__all__ = ["MujocoConfig", "MujocoPlant", "DisturbanceStream", "euler_to_quat", "quat_to_euler",
+           "state_from_qpos_qvel", "qpos_qvel_from_state", "refine_increments", "WARNING_NAMES"]
+
+BACKENDS = ("batch", "serial")
+WARNING_NAMES = tuple(n for n in mujoco.mjtWarning.__members__ if n != "mjNWARNING")
+_TWO_PI = 2.0 * math.pi
+
+
+@dataclasses.dataclass(frozen=True)
+class MujocoConfig(Config):
+    """The rigid-body plant's simulation settings (mass, inertia and gravity come from UAVConfig)."""
+
+    model_path: Optional[str] = None
+    """MJCF file of the quadrotor (None: the repository's ``assets/quadrotor.xml``); must exist."""
+    timestep: float = 0.002
+    """Physics timestep h in s, in (0, 0.01]; must divide the control interval dt exactly (checked by the plant)."""
+    integrator: str = "euler"
+    """MuJoCo integrator: "euler" (semi-implicit, MuJoCo's default), "implicitfast", "implicit" or "rk4"."""
+    nthread: int = 0
+    """Threads of the batched simulation (>= 0; 0: all CPUs). Results do not depend on it."""
+    backend: str = "batch"
+    """"batch" (mujoco.batch, multi-threaded) or "serial" (one MjData per rollout, mj_step in a loop; reference path)."""
+    thrust_to_weight: float = 2.0
+    """Thrust range [0, thrust_to_weight m g] N, thrust_to_weight in (1, 10]: 2 is a typical quadrotor."""
+    max_roll_pitch_moment: float = 1.5
+    """Roll and pitch moment range +-this (N m, in (0, 100]). Default: a 1 kg X-frame with 0.2 m arms and 4.9 N
+    rotors reaches (0.2 / sqrt 2) 4 (2.45 N) = 1.39 ... 1.73 N m around hover; the paper's case study asks <= 1.1 N m."""
+    max_yaw_moment: float = 1.0
+    """Yaw moment range +-this (N m, in (0, 100]). Rotor drag torque gives a real airframe of this size ~0.2-0.5 N m;
+    1 N m covers the paper's epistemic yaw disturbance (L H_psi up to 2 x 10 x 0.05 = 1 N m), so the case study
+    compares plants rather than yaw saturation. Clipping is counted either way (MujocoPlant.info)."""
+    air_density: float = 0.0
+    """Air density for MuJoCo's fluid drag in kg/m^3 (>= 0; 0: no drag, the paper's model; 1.2: sea-level air)."""
+    external_force: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Constant world-frame force on the centre of mass in N (finite), added to xfrc_applied every step (e.g. a
+    payload: (0, 0, -m_p g)); a known disturbance for L1-DRAC tests. Not part of the paper's uncertainty."""
+    external_torque: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Constant world-frame torque in N m (finite), added likewise."""
+    simulate_visuals: bool = False
+    """Keep the massless, collision-free visual geoms in the simulated model (false: stripped; same dynamics bit for
+    bit, faster steps). Rendering builds its own full model."""
+    block: int = 20
+    """Control steps whose disturbances (H_mu on the physics grid, bridged noise) are generated at once (>= 1)."""
+
+    def __post_init__(self) -> None:
+        o = type(self).__name__
+        if self.model_path is not None:
+            if not isinstance(self.model_path, (str, os.PathLike)):
+                raise ConfigError(f"{o}.model_path must be a file path or null, got {self.model_path!r}")
+            if not Path(self.model_path).is_file():
+                raise ConfigError(f"{o}.model_path = {str(self.model_path)!r} is not an existing file")
+            object.__setattr__(self, "model_path", str(self.model_path))
+        check_range(o, "timestep", self.timestep, 0.0, 0.01, lo_open=True)
+        check_choice(o, "integrator", self.integrator, INTEGRATORS)
+        check_int(o, "nthread", self.nthread, minimum=0)
+        check_choice(o, "backend", self.backend, BACKENDS)
+        check_range(o, "thrust_to_weight", self.thrust_to_weight, 1.0, 10.0, lo_open=True)
+        check_range(o, "max_roll_pitch_moment", self.max_roll_pitch_moment, 0.0, 100.0, lo_open=True)
+        check_range(o, "max_yaw_moment", self.max_yaw_moment, 0.0, 100.0, lo_open=True)
+        check_nonnegative(o, "air_density", self.air_density)
+        for name in ("external_force", "external_torque"):
+            v = getattr(self, name)
+            if not isinstance(v, (tuple, list)) or len(v) != 3:
+                raise ConfigError(f"{o}.{name} must be three numbers (x, y, z), got {v!r}")
+            object.__setattr__(self, name, tuple(check_finite(o, f"{name}[{i}]", c) for i, c in enumerate(v)))
+        if not isinstance(self.simulate_visuals, bool):
+            raise ConfigError(f"{o}.simulate_visuals must be true or false, got {self.simulate_visuals!r}")
+        check_int(o, "block", self.block)
+
+    def build(self, uav, *, task: Optional[TaskConfig] = None, visuals: Optional[bool] = None) -> QuadrotorModel:
+        """The patched, validated model for ``uav`` (visual geoms per ``simulate_visuals`` unless given)."""
+        return build_quadrotor(
+            uav, path=self.model_path, timestep=self.timestep, integrator=self.integrator,
+            thrust_to_weight=self.thrust_to_weight, max_roll_pitch_moment=self.max_roll_pitch_moment,
+            max_yaw_moment=self.max_yaw_moment, air_density=self.air_density, task=task,
+            visuals=self.simulate_visuals if visuals is None else visuals)
+
+
+# --- state conversions -----------------------------------------------------------------------
+def euler_to_quat(eta: np.ndarray) -> np.ndarray:
+    """Z-Y-X Euler angles (..., 3) = (phi, theta, psi) -> unit quaternions (..., 4), (w, x, y, z)."""
+    eta = np.asarray(eta, dtype=float)
+    c = np.cos(0.5 * eta)
+    s = np.sin(0.5 * eta)
+    cr, cp, cy = c[..., 0], c[..., 1], c[..., 2]
+    sr, sp, sy = s[..., 0], s[..., 1], s[..., 2]
+    return np.stack([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+                     cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy], axis=-1)
+
+
+def _rotation_map() -> np.ndarray:
+    """M (16, 9): vec(R) = vec(q q^T) M, the rotation matrix as a linear map of the quaternion's products."""
+    M = np.zeros((4, 4, 3, 3))
+    w, x, y, z = range(4)
+
+    def put(i, j, terms):
+        for (a, b), coef in terms:
+            M[a, b, i, j] += coef
+
+    put(0, 0, [((w, w), 1), ((x, x), 1), ((y, y), -1), ((z, z), -1)])
+    put(1, 1, [((w, w), 1), ((x, x), -1), ((y, y), 1), ((z, z), -1)])
+    put(2, 2, [((w, w), 1), ((x, x), -1), ((y, y), -1), ((z, z), 1)])
+    put(0, 1, [((x, y), 2), ((w, z), -2)])
+    put(1, 0, [((x, y), 2), ((w, z), 2)])
+    put(0, 2, [((x, z), 2), ((w, y), 2)])
+    put(2, 0, [((x, z), 2), ((w, y), -2)])
+    put(1, 2, [((y, z), 2), ((w, x), -2)])
+    put(2, 1, [((y, z), 2), ((w, x), 2)])
+    return M.reshape(16, 9)
+
+
+_QQ_TO_R = _rotation_map()
+
+
+def quat_to_euler(q: np.ndarray) -> np.ndarray:
+    """Quaternions (..., 4), (w, x, y, z) -> Z-Y-X Euler angles (..., 3) in (-pi, pi] x [-pi/2, pi/2] x (-pi, pi]."""
+    q = np.asarray(q, dtype=float)
+    R = (q[..., :, None] * q[..., None, :]).reshape(*q.shape[:-1], 16) @ _QQ_TO_R
+    n2 = (q * q).sum(-1)
+    return np.stack([np.arctan2(R[..., 7], R[..., 8]), np.arcsin(np.clip(-R[..., 6] / n2, -1.0, 1.0)),
+                     np.arctan2(R[..., 3], R[..., 0])], axis=-1)
+
+
+def state_from_qpos_qvel(qpos: np.ndarray, qvel: np.ndarray, psi_ref: Optional[np.ndarray] = None) -> np.ndarray:
+    """The paper's 12-state (N, 12) from the free joint's qpos (N, 7) and qvel (N, 6).
+
+    psi is taken within pi of ``psi_ref`` (N,) where given (continuous yaw), else in (-pi, pi].
+    """
+    qpos, qvel = np.atleast_2d(qpos), np.atleast_2d(qvel)
+    x = np.empty((qpos.shape[0], 12))
+    x[:, 0:3] = qpos[:, 0:3]
+    x[:, 3:6] = qvel[:, 0:3]
+    x[:, 6:9] = quat_to_euler(qpos[:, 3:7])
+    x[:, 9:12] = qvel[:, 3:6]
+    if psi_ref is not None:
+        x[:, 8] += _TWO_PI * np.rint((psi_ref - x[:, 8]) / _TWO_PI)
+    return x
+
+
+def qpos_qvel_from_state(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(qpos (N, 7), qvel (N, 6)) of the free joint for 12-states x (N, 12)."""
+    x = np.atleast_2d(np.asarray(x, dtype=float))
+    qpos = np.concatenate([x[:, 0:3], euler_to_quat(x[:, 6:9])], axis=1)
+    qvel = np.concatenate([x[:, 3:6], x[:, 9:12]], axis=1)
+    return qpos, qvel
+
+
+def refine_increments(dW: np.ndarray, Z: np.ndarray) -> np.ndarray:
+    """Brownian bridge: split each increment dW (..., N, n_w) into s sub-increments with the given sum.
+
+    Z (s, ..., N, n_w) holds iid N(0, h) draws; returns dW_i = Z_i - (sum_j Z_j - dW) / s, which are iid
+    N(0, h) conditioned on sum_i dW_i = dW (the conditional law of a Brownian path's increments).
+    """
+    s = Z.shape[0]
+    excess = Z.sum(axis=0)
+    excess -= dW
+    excess /= s
+    return Z - excess
+
+
+# --- disturbances on the physics grid ------------------------------------------------------------
+class DisturbanceStream:
+    """Per physics step, the input-channel wrench and the world force of the paper's uncertainty.
+
+    Time-only H_mu (a SumOfSinusoids) and the Brownian noise are generated ``block``
+    control steps at a time on the physics grid t = j h: ``wrench[j]`` (N, 4) is the
+    body-frame (thrust, roll, pitch, yaw) wrench w = L H_mu(t_j) + (0, J sigma_eta dW_w,j / h),
+    and ``force[j]`` (N, 3) the world force m sigma_v dW_v,j / h + F_ext. State-dependent
+    parts (a callable H_mu, H_sigma) are added by the plant per step; ``increments[j]``
+    (N, n_w) are the bridged dW_j it needs for H_sigma.
+    """
+
+    def __init__(self, model: UAVModel, n: int, uncertainty: Uncertainty, *, seed: int, purpose: str,
+                 substeps: int, h: float, block: int, external_force: np.ndarray) -> None:
+        self.model, self.n, self.sub, self.h, self.block = model, int(n), int(substeps), float(h), int(block)
+        self.seed, self.purpose = seed, purpose
+        unc = uncertainty
+        self.grid: Optional[SinusoidGrid] = (
+            unc.H_mu.on_grid(self.h, self.block * self.sub) if isinstance(unc.H_mu, SumOfSinusoids) else None)
+        self.noisy = unc.aleatoric or unc.H_sigma is not None
+        self.aleatoric = unc.aleatoric
+        self.keep_increments = unc.H_sigma is not None
+        self.external_force = np.asarray(external_force, dtype=float)
+        self.has_force = self.aleatoric or bool(np.any(self.external_force))
+        self.has_wrench = self.grid is not None or self.aleatoric
+        u = model.uav
+        self._force_scale = u.mass * u.sigma_v / self.h
+        self._torque_scale = u.inertia * u.sigma_eta / self.h
+        self._LT = np.ascontiguousarray(model.L.T)
+        self.reset()
+
+    def reset(self) -> None:
+        self._b = -1
+        n_w = self.model.n_w
+        if self.noisy:
+            self._coarse = BrownianIncrements(self.seed, self.n, n_w, self.model.dt, self.purpose,
+                                              stream="aleatoric", chunk=self.block)
+            self._fine = BrownianIncrements(self.seed, self.n, n_w, self.h, self.purpose,
+                                            stream="aleatoric_fine", chunk=self.block * self.sub)
+        J = self.block * self.sub
+        self.wrench = np.zeros((J, self.n, 4)) if self.has_wrench else None
+        self.force = np.zeros((J, self.n, 3)) if self.has_force else None
+        if self.force is not None:
+            self.force[...] = self.external_force
+        self.increments = None
+
+    def fill(self, b: int) -> None:
+        """Generate block b (control steps [b B, (b + 1) B)); blocks are generated in order."""
+        if b != self._b + 1:
+            raise RuntimeError(f"disturbance blocks must be generated in order: {b} after {self._b}")
+        self._b = b
+        B, s, n, n_w = self.block, self.sub, self.n, self.model.n_w
+        if self.grid is not None:
+            H = self.grid.values(b * B * s)  # (B s, N, 4)
+            np.matmul(H, self._LT, out=self.wrench)
+        elif self.wrench is not None:
+            self.wrench[...] = 0.0
+        if self.noisy:
+            dW = self._coarse.block()  # (B, N, n_w): the linear plant's increments
+            Z = self._fine.block().reshape(B, s, n, n_w)
+            dWf = refine_increments(dW, Z.transpose(1, 0, 2, 3)).transpose(1, 0, 2, 3).reshape(B * s, n, n_w)
+            if self.aleatoric:
+                np.multiply(dWf[..., 0:3], self._force_scale, out=self.force)
+                self.force += self.external_force
+                self.wrench[..., 1:4] += dWf[..., 3:6] * self._torque_scale
+            if self.keep_increments:
+                self.increments = dWf
+
+
+# --- stepping backends ---------------------------------------------------------------------------
+class _BatchBackend:
+    """N simulations on mujoco.batch: the bound arrays are the simulations' state rows."""
+
+    def __init__(self, qm: QuadrotorModel, n: int, nthread: int) -> None:
+        from mujoco.batch import Batch, SimulationError
+
+        self._error = SimulationError
+        self.batch = Batch(qm.model, n, nthread=nthread)
+        self.qpos = self.batch.bind("qpos")
+        self.qvel = self.batch.bind("qvel")
+        self.ctrl = self.batch.bind("ctrl")
+        self.xfrc = self.batch.bind("xfrc_applied")
+        self.warnings = self.batch.warning[:, :, 1]  # (lastinfo, number) per warning: the counts
+
+    def step(self) -> tuple[Optional[np.ndarray], str]:
+        try:
+            self.batch.step()
+        except self._error as e:
+            return e.ids, str(e)
+        return None, ""
+
+    def reset(self, ids: Optional[np.ndarray] = None) -> None:
+        self.batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
+
+    def commit(self, ids: Optional[np.ndarray] = None) -> None:
+        """State written through the bound arrays is the batch's state already."""
+
+    def close(self) -> None:
+        pass
+
+
+class _SerialBackend:
+    """One MjData per simulation and mujoco.mj_step in a loop (the single-simulation path)."""
+
+    def __init__(self, qm: QuadrotorModel, n: int, datas: Optional[Sequence[mujoco.MjData]] = None) -> None:
+        m = self.model = qm.model
+        self.datas = list(datas) if datas is not None else [mujoco.MjData(m) for _ in range(n)]
+        if len(self.datas) != n:
+            raise ValueError(f"the serial backend needs {n} MjData, got {len(self.datas)}")
+        self.qpos = np.zeros((n, m.nq))
+        self.qvel = np.zeros((n, m.nv))
+        self.ctrl = np.zeros((n, m.nu))
+        self.xfrc = np.zeros((n, m.nbody, 6))
+        self.warnings = np.zeros((n, len(WARNING_NAMES)), dtype=np.int64)
+        self.commit_from_data()
+
+    def commit_from_data(self) -> None:
+        for i, d in enumerate(self.datas):
+            self.qpos[i], self.qvel[i] = d.qpos, d.qvel
+            self.warnings[i] = d.warning.number[: len(WARNING_NAMES)]
+
+    def step(self) -> tuple[Optional[np.ndarray], str]:
+        m, failed, msg = self.model, [], ""
+        for i, d in enumerate(self.datas):
+            d.ctrl[:] = self.ctrl[i]
+            d.xfrc_applied[:] = self.xfrc[i]
+            try:
+                mujoco.mj_step(m, d)
+            except Exception as e:  # an mju_error inside the step
+                failed.append(i)
+                msg = msg or str(e)
+                continue
+            self.qpos[i] = d.qpos
+            self.qvel[i] = d.qvel
+            self.warnings[i] = d.warning.number[: len(WARNING_NAMES)]
+        return (np.asarray(failed), msg) if failed else (None, "")
+
+    def reset(self, ids: Optional[np.ndarray] = None) -> None:
+        for i in range(len(self.datas)) if ids is None else ids:
+            mujoco.mj_resetData(self.model, self.datas[i])
+            self.qpos[i], self.qvel[i] = self.datas[i].qpos, self.datas[i].qvel
+            self.ctrl[i] = 0.0
+            self.xfrc[i] = 0.0
+            self.warnings[i] = 0
+
+    def commit(self, ids: Optional[np.ndarray] = None) -> None:
+        """Write the state rows into the MjData."""
+        for i in range(len(self.datas)) if ids is None else ids:
+            d = self.datas[i]
+            d.qpos[:] = self.qpos[i]
+            d.qvel[:] = self.qvel[i]
+
+    def close(self) -> None:
+        pass
+
+
+# --- the plant -----------------------------------------------------------------------------------
+class MujocoPlant:
+    """N rigid-body quadrotors with the paper's LQR loop at the physics rate (the Plant protocol)."""
+
+    name = "mujoco"
+
+    def __init__(self, model: UAVModel, n: int, uncertainty: Optional[Uncertainty] = None, *, seed: int = 0,
+                 purpose: str = "evaluate", config: "MujocoConfig | dict[str, Any] | None" = None,
+                 task: Optional[TaskConfig] = None, quadrotor: Optional[QuadrotorModel] = None,
+                 datas: Optional[Sequence[mujoco.MjData]] = None) -> None:
+        """Build the model and the N simulations; every check happens here, before any step.
+
+        Args:
+          model: the nominal model (K, L, dt, the UAV's parameters).
+          n: number of rollouts.
+          uncertainty: the realization (the linear plant's); None for none.
+          seed, purpose: where the Brownian path comes from (as for the linear plant).
+          config: a MujocoConfig (or its dict).
+          task: regenerate the task markers for this task (only matters with visual geoms).
+          quadrotor: an already built model (e.g. the rendering model of the dm_control environment).
+          datas: step these MjData (one per rollout) with the serial backend instead of owning simulations.
+        """
+        if isinstance(config, dict):
+            config = MujocoConfig.from_dict(config)
+        self.config = cfg = config if config is not None else MujocoConfig()
+        if not isinstance(cfg, MujocoConfig):
+            raise ConfigError(f"config must be a MujocoConfig, got {type(cfg).__name__}")
+        self.model = model
+        self.n = check_int("MujocoPlant", "n", n)
+        self.dt = model.dt
+        self.uncertainty = unc = uncertainty if uncertainty is not None else Uncertainty(aleatoric=False)
+        if unc.H_mu is not None and isinstance(unc.H_mu, SumOfSinusoids) and unc.H_mu.n != self.n:
+            raise ValueError(f"the epistemic realization holds {unc.H_mu.n} rollouts, the plant {self.n}")
+        self.seed, self.purpose = seed, purpose
+        self.qm = qm = quadrotor if quadrotor is not None else cfg.build(model.uav, task=task)
+        self.substeps = periods_ratio("MujocoConfig.timestep (the physics step)", qm.timestep,
+                                      "TimingConfig.dt (the control interval)", model.dt)
+        self.h = qm.timestep
+        if qm.actuator_ids != (0, 1, 2, 3):
+            raise ConfigError(f"the quadrotor's actuators must be declared in the order thrust, roll, pitch, yaw "
+                              f"(ids {qm.actuator_ids})")
+        if datas is not None:
+            self._sim = _SerialBackend(qm, self.n, datas)
+        elif cfg.backend == "serial":
+            self._sim = _SerialBackend(qm, self.n)
+        else:
+            self._sim = _BatchBackend(qm, self.n, cfg.nthread)
+        sim, a, b = self._sim, qm.qpos_adr, qm.qvel_adr
+        self._pos, self._quat = sim.qpos[:, a:a + 3], sim.qpos[:, a + 3:a + 7]
+        self._lin, self._ang = sim.qvel[:, b:b + 3], sim.qvel[:, b + 3:b + 6]
+        self._ctrl = sim.ctrl
+        self._xf_force = sim.xfrc[:, qm.body_id, 0:3]
+        self._xf_torque = sim.xfrc[:, qm.body_id, 3:6]
+        # The loop's constants.
+        u = model.uav
+        self._nKT = np.ascontiguousarray(-model.K.T)
+        self._LT = np.ascontiguousarray(model.L.T)
+        self._hover = np.array([u.mass * u.g, 0.0, 0.0, 0.0])
+        self._lo = np.ascontiguousarray(qm.ctrl_range[:, 0])
+        self._hi = np.ascontiguousarray(qm.ctrl_range[:, 1])
+        self._ext_torque = np.asarray(cfg.external_torque, dtype=float)
+        self._has_ext_torque = bool(np.any(self._ext_torque))
+        self._general_mu = unc.H_mu is not None and not isinstance(unc.H_mu, SumOfSinusoids)
+        self._dist = DisturbanceStream(model, self.n, unc, seed=seed, purpose=purpose, substeps=self.substeps,
+                                       h=self.h, block=cfg.block, external_force=np.asarray(cfg.external_force))
+        self._has_wrench = self._dist.has_wrench or self._general_mu or unc.H_sigma is not None
+        self._has_force = self._dist.has_force
+        # Work buffers.
+        N = self.n
+        self._qq = np.empty((N, 4, 4))
+        self._R = np.empty((N, 9))
+        self._R3 = self._R.reshape(N, 3, 3)
+        self._tmp = np.empty(N)
+        self._tmp2 = np.empty(N)
+        self._u = np.empty((N, 4))
+        self._c = np.empty((N, 4))
+        self._w = np.empty((N, 4))
+        self._U_last: Optional[np.ndarray] = None
+        self._xbuf = (np.zeros((N, 12)), np.zeros((N, 12)))
+        self.x = self._xbuf[1]
+        self.t = 0.0
+        self._k = 0
+        self._ready = False
+
+    # --- state ---------------------------------------------------------------------------------
+    def _measure(self, out: np.ndarray, psi_prev: np.ndarray) -> None:
+        """The 12-state into ``out`` (N, 12) and the rotation matrix into self._R, from the simulation state."""
+        np.copyto(out[:, 0:3], self._pos)
+        np.copyto(out[:, 3:6], self._lin)
+        np.copyto(out[:, 9:12], self._ang)
+        q = self._quat
+        np.multiply(q[:, :, None], q[:, None, :], out=self._qq)
+        np.matmul(self._qq.reshape(self.n, 16), _QQ_TO_R, out=self._R)
+        R, t, t2 = self._R, self._tmp, self._tmp2
+        np.arctan2(R[:, 7], R[:, 8], out=out[:, 6])
+        np.negative(R[:, 6], out=t)
+        np.clip(t, -1.0, 1.0, out=t)
+        np.arcsin(t, out=out[:, 7])
+        # psi within pi of the previous step's (continuous yaw): psi = raw + 2 pi round((prev - raw) / 2 pi).
+        np.arctan2(R[:, 3], R[:, 0], out=t)
+        np.subtract(psi_prev, t, out=t2)
+        t2 *= 1.0 / _TWO_PI
+        np.rint(t2, out=t2)
+        t2 *= _TWO_PI
+        np.add(t, t2, out=out[:, 8])
+
+    def _write_state(self, x0: np.ndarray, ids: Optional[np.ndarray]) -> None:
+        qpos, qvel = qpos_qvel_from_state(x0 if ids is None else x0[ids])
+        rows = slice(None) if ids is None else ids
+        self._pos[rows] = qpos[:, 0:3]
+        self._quat[rows] = qpos[:, 3:7]
+        self._lin[rows] = qvel[:, 0:3]
+        self._ang[rows] = qvel[:, 3:6]
+        self._sim.commit(ids)
+
+    def reset(self, x0: np.ndarray) -> np.ndarray:
+        x0 = np.asarray(x0, dtype=float)
+        if x0.shape != (self.n, 12):
+            raise ValueError(f"x0 must have shape ({self.n}, 12), got {x0.shape}")
+        if not np.isfinite(x0).all():
+            raise ValueError("x0 must be finite")
+        self._sim.reset(None)
+        self._write_state(x0, None)
+        self.x = self._xbuf[1]
+        self._measure(self.x, x0[:, 8])
+        self._dist.reset()
+        self.t = 0.0
+        self._k = 0
+        self._U_last = None
+        self._clip = np.zeros((self.n, 4), dtype=np.int64)
+        self._clip_frozen = np.zeros((self.n, 4), dtype=np.int64)
+        self._retired = np.zeros(self.n, dtype=bool)
+        self._bad = np.zeros(self.n, dtype=bool)
+        self._any_bad = False
+        self._warn_prev = np.array(self._sim.warnings, dtype=np.int64)
+        self._warn_total = int(self._warn_prev.sum())
+        self._warn_counts = np.zeros((self.n, len(WARNING_NAMES)), dtype=np.int64)
+        self._errors: list[str] = []
+        self._ever_flagged = np.zeros(self.n, dtype=bool)
+        self._ready = True
+        return self.x.copy()
+
+    # --- one control interval ------------------------------------------------------------------
+    def step(self, U: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:
+        """Advance by dt with U (N, 4) held; returns the (substeps, N, 12) states after each physics step."""
+        if not self._ready:
+            raise RuntimeError("call reset(x0) before step()")
+        N, sub, k = self.n, self.substeps, self._k
+        if out is None:
+            out = np.empty((sub, N, 12))
+        dist = self._dist
+        B = dist.block
+        if k % B == 0 and (dist.has_wrench or dist.has_force or dist.keep_increments):
+            dist.fill(k // B)
+        if U is not self._U_last:  # the reference is held for many control steps
+            np.matmul(U, self._LT, out=self._c)
+            self._c += self._hover
+            self._U_last = U
+        x_prev = self.x
+        u, ctrl, R3 = self._u, self._ctrl, self._R3
+        for i in range(sub):
+            j = (k % B) * sub + i
+            # Control: u = -K x + L U + m g e_1, clipped to the actuators' ranges (counted).
+            np.matmul(x_prev, self._nKT, out=u)
+            u += self._c
+            np.clip(u, self._lo, self._hi, out=ctrl)
+            self._clip += u != ctrl
+            # Disturbance wrench through xfrc_applied (world frame, at the centre of mass).
+            if self._has_wrench:
+                w = self._wrench(j, x_prev, (k * sub + i) * self.h)
+                np.multiply(R3[:, :, 2], w[:, 0:1], out=self._xf_force)
+                if self._has_force:
+                    self._xf_force += dist.force[j]
+                np.einsum("nij,nj->ni", R3, w[:, 1:4], out=self._xf_torque)
+                if self._has_ext_torque:
+                    self._xf_torque += self._ext_torque
+            else:
+                if self._has_force:
+                    np.copyto(self._xf_force, dist.force[j])
+                if self._has_ext_torque:
+                    np.copyto(self._xf_torque, self._ext_torque)
+            failed, msg = self._sim.step()
+            # Measured state: the loop's own (two buffers: the previous one gives the yaw branch).
+            xi = self._xbuf[(k * sub + i) % 2]
+            self._measure(xi, x_prev[:, 8])
+            np.copyto(out[i], xi)
+            if failed is not None:
+                self._flag(failed, msg)
+            warn = self._sim.warnings
+            total = int(warn.sum())
+            if total != self._warn_total:
+                self._on_warnings(warn, total)
+            if self._any_bad:  # reported, never hidden: NaN from the failing step on, until quarantined
+                out[i][self._bad] = np.nan
+            x_prev = xi
+        self.x = x_prev
+        self._k = k + 1
+        self.t = self._k * self.dt
+        return out
+
+    def _wrench(self, j: int, x: np.ndarray, t: float) -> np.ndarray:
+        """Body-frame input-channel wrench (N, 4) at physics step j of the current block."""
+        dist, unc = self._dist, self.uncertainty
+        if not (self._general_mu or unc.H_sigma is not None):
+            return dist.wrench[j]
+        w = self._w
+        if dist.wrench is not None:
+            np.copyto(w, dist.wrench[j])
+        else:
+            w[...] = 0.0
+        if self._general_mu:
+            w += np.asarray(unc.H_mu(x, t), dtype=float) @ self._LT
+        if unc.H_sigma is not None:
+            dWf = dist.increments[j]
+            w += np.einsum("nmw,nw->nm", unc.H_sigma(x), dWf / self.h) @ self._LT
+        return w
+
+    def _flag(self, ids: np.ndarray, message: str) -> None:
+        new = np.zeros(self.n, dtype=bool)
+        new[np.asarray(ids, dtype=np.int64)] = True
+        new &= ~self._bad
+        if new.any():
+            self._bad |= new
+            self._any_bad = True
+            self._ever_flagged |= new
+            if message and len(self._errors) < 10:
+                self._errors.append(message)
+
+    def _on_warnings(self, warn: np.ndarray, total: int) -> None:
+        warn = np.asarray(warn, dtype=np.int64)
+        rose = warn > self._warn_prev
+        self._warn_counts += np.where(rose, warn - self._warn_prev, 0)
+        self._warn_prev = warn.copy()
+        self._warn_total = total
+        self._flag(np.flatnonzero(rose.any(1)), "")
+
+    def quarantine(self, mask: np.ndarray, x0: np.ndarray) -> np.ndarray:
+        """Reset the masked (diverged) rollouts to x0; their clipping counts stop there."""
+        mask = np.asarray(mask, dtype=bool)
+        ids = np.flatnonzero(mask)
+        if ids.size == 0:
+            return self.x
+        newly = mask & ~self._retired
+        self._clip_frozen[newly] = self._clip[newly]
+        self._retired |= mask
+        self._sim.reset(ids.astype(np.int32))
+        self._write_state(np.asarray(x0, dtype=float), ids)
+        x = self.x
+        fresh = np.empty((self.n, 12))
+        self._measure(fresh, np.where(mask, x0[:, 8], x[:, 8]))
+        x[mask] = fresh[mask]
+        self._bad[mask] = False
+        self._any_bad = bool(self._bad.any())
+        self._warn_prev = np.array(self._sim.warnings, dtype=np.int64)
+        self._warn_total = int(self._warn_prev.sum())
+        return x.copy()
+
+    # --- reporting -------------------------------------------------------------------------------
+    def info(self) -> dict[str, Any]:
+        """Clipping and MuJoCo-warning counts of the run so far.
+
+        ``clip_counts``: physics steps at which each actuator's LQR command was clipped, summed over
+        rollouts (a diverged rollout counts until it was flagged); ``clip_fraction``: the same over
+        all physics steps of all rollouts; ``clip_counts_per_rollout`` (N, 4); ``warnings``: MuJoCo
+        warnings by name; ``flagged_by_mujoco``: rollouts reported diverged because of a MuJoCo
+        warning or error; ``errors``: the first MuJoCo error messages.
+        """
+        if not self._ready:
+            return {}
+        per = np.where(self._retired[:, None], self._clip_frozen, self._clip)
+        steps = max(self._k * self.substeps * self.n, 1)
+        names = ("thrust", "roll", "pitch", "yaw")
+        return {
+            "physics_timestep": self.h,
+            "substeps": self.substeps,
+            "ctrl_range": {nm: self.qm.ctrl_range[i].tolist() for i, nm in enumerate(names)},
+            "clip_counts": {nm: int(per[:, i].sum()) for i, nm in enumerate(names)},
+            "clip_fraction": {nm: float(per[:, i].sum() / steps) for i, nm in enumerate(names)},
+            "clip_counts_per_rollout": per,
+            "warnings": {nm: int(self._warn_counts[:, i].sum()) for i, nm in enumerate(WARNING_NAMES)
+                         if self._warn_counts[:, i].any()},
+            "flagged_by_mujoco": int(self._ever_flagged.sum()),
+            "errors": list(self._errors),
+        }
+
+    def close(self) -> None:
+        self._sim.close()
+
+
+def _factory(model: UAVModel, n: int, uncertainty: Uncertainty, *, seed: int, purpose: str,
+             **options: Any) -> MujocoPlant:
+    allowed = ("config", "task", "quadrotor")
+    unknown = sorted(set(options) - set(allowed))
+    if unknown:
+        raise ConfigError(f"mujoco plant: unknown plant option(s) {', '.join(map(repr, unknown))}; "
+                          f"allowed: {', '.join(allowed)} (MujocoConfig fields go inside 'config')")
+    return MujocoPlant(model, n, uncertainty, seed=seed, purpose=purpose, **options)
+
+
+def _register() -> None:
+    from ..rollout import register_plant
+
+    register_plant("mujoco", _factory)
+
+
+_register()

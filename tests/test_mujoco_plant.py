@@ -1,0 +1,515 @@
+"""The rigid-body plant (issue 5): model patching, linearization, hover, steps, expert, pairing, batching, errors."""
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+import scipy.linalg
+
+from drsil_mj.config import ConfigError
+from drsil_mj.evaluation.metrics import per_rollout
+from drsil_mj.evaluation.monte_carlo import evaluate, expert_reference
+from drsil_mj.initial_conditions import EVAL_LAW, sample_initial_conditions
+from drsil_mj.model import UAVModel
+from drsil_mj.plant.linear import LinearPlant
+from drsil_mj.plant.mujoco import (DisturbanceStream, MujocoConfig, MujocoPlant, euler_to_quat, quat_to_euler,
+                                   qpos_qvel_from_state, refine_increments, state_from_qpos_qvel)
+from drsil_mj.plant.noise import BrownianIncrements
+from drsil_mj.plant.quadrotor_model import DEFAULT_MODEL_PATH, QuadrotorModelError, build_quadrotor
+from drsil_mj.plant.uav import UAVConfig
+from drsil_mj.plant.uncertainty import SumOfSinusoids, Uncertainty, UncertaintyConfig
+from drsil_mj.rollout import rollout
+from drsil_mj.task import TaskConfig
+from drsil_mj.timing import TimingConfig
+
+ODD_UAV = UAVConfig(mass=1.3, J_x=0.012, J_y=0.011, J_z=0.021, g=9.7, psi_0=0.3)
+
+
+class Hold:
+    """Zero action: the reference stays d0."""
+
+    def act(self, s):
+        return np.zeros((s.shape[0], 4))
+
+
+def _hover(n, d):
+    """States at rest at the references d (n, 4)."""
+    x0 = np.zeros((n, 12))
+    x0[:, [0, 1, 2, 8]] = d
+    return x0
+
+
+def _run(plant, x0, U, steps):
+    plant.reset(x0)
+    out = np.stack([plant.step(U)[-1].copy() for _ in range(steps)], 1)
+    plant.close()
+    return out
+
+
+def _exact_closed_loop(model, x0, U, steps):
+    """The continuous-time closed loop x' = A_mu x + B_c U, sampled exactly every dt (reference held)."""
+    M = np.zeros((16, 16))
+    M[:12, :12], M[:12, 12:] = model.A_mu, model.B_c
+    E = scipy.linalg.expm(M * model.dt)
+    x, out = x0.copy(), []
+    for _ in range(steps):
+        x = x @ E[:12, :12].T + U @ E[:12, 12:].T
+        out.append(x)
+    return np.stack(out, 1)
+
+
+# --- the model file ------------------------------------------------------------------------------
+def test_model_is_patched_from_the_configs_and_the_file_documents_the_defaults():
+    qm = build_quadrotor(ODD_UAV, thrust_to_weight=2.5, max_roll_pitch_moment=1.2, max_yaw_moment=0.7,
+                         task=TaskConfig(radius=0.6, altitude=1.5))
+    m = qm.model
+    b = qm.body_id
+    assert m.body_mass[b] == 1.3
+    np.testing.assert_array_equal(m.body_inertia[b], [0.012, 0.011, 0.021])
+    np.testing.assert_array_equal(m.body_ipos[b], 0.0)
+    np.testing.assert_array_equal(m.opt.gravity, [0, 0, -9.7])
+    np.testing.assert_allclose(qm.ctrl_range, [[0, 2.5 * 1.3 * 9.7], [-1.2, 1.2], [-1.2, 1.2], [-0.7, 0.7]])
+    assert m.opt.timestep == 0.002 and m.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
+    assert m.opt.density == 0.0 and m.opt.viscosity == 0.0  # no fluid drag by default
+    # The body's mass is the inertial alone: every other body is the world.
+    assert m.body_subtreemass[0] == 1.3
+    # Markers follow the task: circle segments at radius 0.6, altitude 1.5; all collision-free.
+    seg = [i for i in range(m.ngeom) if m.geom(i).name.startswith("reference_circle")]
+    assert len(seg) == 64
+    radii = np.hypot(m.geom_pos[seg, 0], m.geom_pos[seg, 1])
+    np.testing.assert_allclose(radii, 0.6, rtol=1e-12)  # tangent segments touch the circle at their midpoints
+    np.testing.assert_allclose(m.geom_pos[seg, 2], 1.5)
+    for i in range(m.ngeom):
+        if m.geom_group[i] in (1, 2):
+            assert m.geom_contype[i] == 0 and m.geom_conaffinity[i] == 0, m.geom(i).name
+    for cam in ("top_down", "chase"):
+        m.camera(cam)
+    # The unpatched file holds the defaults of UAVConfig and MujocoConfig, so it is truthful when viewed alone.
+    raw = mujoco.MjModel.from_xml_path(str(DEFAULT_MODEL_PATH))
+    u, c = UAVConfig(), MujocoConfig()
+    assert raw.body("quadrotor").mass[0] == u.mass
+    np.testing.assert_array_equal(raw.body("quadrotor").inertia, u.inertia)
+    np.testing.assert_array_equal(raw.opt.gravity, [0, 0, -u.g])
+    assert raw.opt.timestep == c.timestep
+    np.testing.assert_allclose(raw.actuator_ctrlrange, build_quadrotor(u).ctrl_range, rtol=1e-12)
+
+
+def _variant(tmp_path, old, new):
+    text = DEFAULT_MODEL_PATH.read_text()
+    assert old in text
+    p = tmp_path / f"variant{len(list(tmp_path.iterdir()))}.xml"
+    p.write_text(text.replace(old, new))
+    return p
+
+
+def test_bad_model_files_are_rejected_naming_what_is_missing(tmp_path):
+    garbage = tmp_path / "garbage.xml"
+    garbage.write_text("<mujoco><worldbody><body name='quadrotor'></worldbody>")
+    with pytest.raises(QuadrotorModelError, match="garbage.xml does not parse as MJCF"):
+        build_quadrotor(UAVConfig(), path=garbage)
+    no_yaw = _variant(tmp_path, '<general name="yaw" site="imu" gear="0 0 0 0 0 1" ctrlrange="-1 1"/>', "")
+    with pytest.raises(QuadrotorModelError, match="lacks the actuator 'yaw'"):
+        build_quadrotor(UAVConfig(), path=no_yaw)
+    no_site = _variant(tmp_path, '<site name="imu"', '<site name="gps"')
+    with pytest.raises(QuadrotorModelError, match="lacks the site 'imu'"):
+        build_quadrotor(UAVConfig(), path=no_site)
+    no_body = _variant(tmp_path, 'name="quadrotor"', 'name="drone"')
+    with pytest.raises(QuadrotorModelError, match="lacks the body 'quadrotor'"):
+        build_quadrotor(UAVConfig(), path=no_body)
+    bad_gear = _variant(tmp_path, 'name="roll" site="imu" gear="0 0 0 1 0 0"', 'name="roll" site="imu" gear="0 0 0 0 1 0"')
+    with pytest.raises(QuadrotorModelError, match="actuator 'roll' must have gear 0 0 0 1 0 0"):
+        build_quadrotor(UAVConfig(), path=bad_gear)
+    off_com = _variant(tmp_path, '<site name="imu" pos="0 0 0"', '<site name="imu" pos="0.05 0 0"')
+    with pytest.raises(QuadrotorModelError, match="must sit at the centre of mass"):
+        build_quadrotor(UAVConfig(), path=off_com)
+    with pytest.raises(ConfigError, match="MujocoConfig.model_path = .* is not an existing file"):
+        MujocoConfig(model_path=str(tmp_path / "nonesuch.xml"))
+    # Through the plant and the rollout, before any step.
+    with pytest.raises(QuadrotorModelError, match="lacks the actuator 'yaw'"):
+        rollout(UAVModel(), Hold(), _hover(1, [[0, 0, 1, 0]]), plant="mujoco",
+                plant_options={"config": MujocoConfig(model_path=str(no_yaw))})
+
+
+def test_config_is_validated_naming_the_field_and_range(model):
+    cases = [
+        (dict(timestep=0.02), r"MujocoConfig.timestep must lie in \(0.0, 0.01\]"),
+        (dict(timestep=0.0), r"MujocoConfig.timestep must lie in"),
+        (dict(integrator="verlet"), "MujocoConfig.integrator must be one of 'euler'"),
+        (dict(nthread=-1), "MujocoConfig.nthread must be an integer >= 0"),
+        (dict(backend="gpu"), "MujocoConfig.backend must be one of 'batch', 'serial'"),
+        (dict(thrust_to_weight=0.9), r"MujocoConfig.thrust_to_weight must lie in \(1.0, 10.0\]"),
+        (dict(max_yaw_moment=0.0), r"MujocoConfig.max_yaw_moment must lie in \(0.0, 100.0\]"),
+        (dict(air_density=-1.0), "MujocoConfig.air_density must be >= 0"),
+        (dict(external_force=(1.0, 2.0)), r"MujocoConfig.external_force must be three numbers"),
+        (dict(external_torque=(0.0, math.nan, 0.0)), r"MujocoConfig.external_torque\[1\] must be finite"),
+        (dict(block=0), "MujocoConfig.block must be an integer >= 1"),
+    ]
+    for kw, msg in cases:
+        with pytest.raises(ConfigError, match=msg):
+            MujocoConfig(**kw)
+    with pytest.raises(ConfigError, match="unknown option.*'nthreads'.*allowed: model_path"):
+        MujocoConfig.from_dict({"nthreads": 2})
+    assert MujocoConfig.from_dict(MujocoConfig(nthread=2).to_dict()) == MujocoConfig(nthread=2)
+    with pytest.raises(ConfigError, match="unknown plant option.*'nthread'"):
+        rollout(model, Hold(), _hover(1, [[0, 0, 1, 0]]), plant="mujoco", plant_options={"nthread": 1})
+
+
+def test_physics_timestep_must_divide_the_control_interval(model):
+    with pytest.raises(ConfigError, match=r"TimingConfig.dt \(the control interval\) = 0.01 must be a positive "
+                                          r"integer multiple of MujocoConfig.timestep \(the physics step\) = 0.003"):
+        MujocoPlant(model, 2, config=MujocoConfig(timestep=0.003))
+    with pytest.raises(ConfigError, match="must be a positive integer multiple of MujocoConfig.timestep"):
+        rollout(model, Hold(), _hover(1, [[0, 0, 1, 0]]), plant="mujoco",
+                plant_options={"config": {"timestep": 0.0015}})
+    # 0.0025 divides 0.01: accepted, 4 physics steps per control step.
+    assert MujocoPlant(model, 1, config=MujocoConfig(timestep=0.0025)).substeps == 4
+
+
+# --- state mapping ------------------------------------------------------------------------------
+def test_state_mapping_matches_mujoco_conventions(rng):
+    eta = np.column_stack([rng.uniform(-1.2, 1.2, 50), rng.uniform(-1.4, 1.4, 50), rng.uniform(-3.1, 3.1, 50)])
+    q = euler_to_quat(eta)
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, rtol=1e-14)
+    np.testing.assert_allclose(quat_to_euler(q), eta, atol=1e-12)
+    # Z-Y-X: R = Rz(psi) Ry(theta) Rx(phi), against MuJoCo's own quaternion -> matrix.
+    for k in range(5):
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, q[k])
+        ph, th, ps = eta[k]
+        Rx = np.array([[1, 0, 0], [0, math.cos(ph), -math.sin(ph)], [0, math.sin(ph), math.cos(ph)]])
+        Ry = np.array([[math.cos(th), 0, math.sin(th)], [0, 1, 0], [-math.sin(th), 0, math.cos(th)]])
+        Rz = np.array([[math.cos(ps), -math.sin(ps), 0], [math.sin(ps), math.cos(ps), 0], [0, 0, 1]])
+        np.testing.assert_allclose(R.reshape(3, 3), Rz @ Ry @ Rx, atol=1e-14)
+    # qvel[3:6] of a free joint is the body rate: the Euler angles move as eta' = W(eta) omega_body.
+    m = build_quadrotor(UAVConfig(), visuals=False).model
+    d = mujoco.MjData(m)
+    x = np.zeros(12)
+    x[6:9] = [0.3, -0.2, 1.0]
+    x[9:12] = [0.4, -0.7, 0.9]
+    qpos, qvel = qpos_qvel_from_state(x[None])
+    h = 1e-7
+    qnext = qpos[0].copy()
+    mujoco.mj_integratePos(m, qnext, qvel[0], h)
+    rate = (quat_to_euler(qnext[3:7]) - x[6:9]) / h
+    ph, th = x[6], x[7]
+    W = np.array([[1, math.sin(ph) * math.tan(th), math.cos(ph) * math.tan(th)],
+                  [0, math.cos(ph), -math.sin(ph)],
+                  [0, math.sin(ph) / math.cos(th), math.cos(ph) / math.cos(th)]])
+    np.testing.assert_allclose(rate, W @ x[9:12], rtol=1e-5)
+    d.qpos[:], d.qvel[:] = qpos[0], qvel[0]
+    np.testing.assert_allclose(state_from_qpos_qvel(d.qpos, d.qvel)[0], x, atol=1e-14)
+    # Yaw is continuous: within pi of a reference.
+    x2 = x.copy()
+    x2[8] = 3.0 + 2 * math.pi
+    qp, qv = qpos_qvel_from_state(x2[None])
+    assert state_from_qpos_qvel(qp, qv, psi_ref=np.array([8.0]))[0, 8] == pytest.approx(x2[8], abs=1e-12)
+    assert state_from_qpos_qvel(qp, qv)[0, 8] == pytest.approx(3.0, abs=1e-12)
+
+
+def test_yaw_is_unwrapped_through_pi():
+    model = UAVModel(UAVConfig(psi_0=3.2))
+    plant = MujocoPlant(model, 1)
+    xs = _run(plant, _hover(1, [[0, 0, 1, 3.05]]), np.array([[0, 0, 1, 3.35]]), 300)
+    psi = xs[0, :, 8]
+    assert psi[-1] == pytest.approx(3.35, abs=1e-4) and np.abs(np.diff(psi)).max() < 0.05
+
+
+# --- linearization -------------------------------------------------------------------------------
+@pytest.mark.parametrize("uav", [UAVConfig(), ODD_UAV], ids=["paper", "odd"])
+def test_transition_jacobians_at_hover_match_A_q_B_q_up_to_the_integrators_dt2_terms(uav):
+    """mjd_transitionFD (Euler) at hover vs the paper's A_q, B_q in the 12-state coordinates.
+
+    At hover the tangent coordinates of MuJoCo's free joint (position, local rotation vector,
+    world velocity, body rate) equal (p, eta - eta_0, v, omega) to first order, so the 12-state
+    Jacobians are the tangent ones permuted. MuJoCo's Euler integrator is semi-implicit
+    (v+ = v + h a, q+ = q + h v+), so in exact arithmetic its transition matrices are
+        A_h = I + h A_q + h^2 N A_q,   B_h = h B_q + h^2 N B_q,
+    with N the kinematic part of A_q (p' = v, eta' = omega). The test checks (1) A_h, B_h to the
+    finite differences' accuracy (centred, eps = 1e-6: ~1e-9 here, tolerance 1e-7 relative to the
+    entries' scale), and (2) that the only deviation from the Euler map I + h A_q, h B_q of the
+    paper is that h^2 term: max |deviation| = h^2 max|N A_q| = h^2 g max(|cos psi_0|, |sin psi_0|) (A) and
+    h^2 max|N B_q| = h^2 / min(J) (B): 3.9e-5 and 4e-4 at the paper's values.
+    """
+    model = UAVModel(uav)
+    qm = build_quadrotor(uav, visuals=False)
+    m, h = qm.model, qm.timestep
+    d = mujoco.MjData(m)
+    x = np.zeros(12)
+    x[2], x[8] = 1.0, uav.psi_0
+    qpos, qvel = qpos_qvel_from_state(x[None])
+    d.qpos[:], d.qvel[:] = qpos[0], qvel[0]
+    d.ctrl[:] = [uav.mass * uav.g, 0, 0, 0]
+    A = np.zeros((12, 12))
+    B = np.zeros((12, 4))
+    mujoco.mjd_transitionFD(m, d, 1e-6, True, A, B, None, None)
+    perm = [0, 1, 2, 6, 7, 8, 3, 4, 5, 9, 10, 11]  # paper index -> tangent index (pos, rot, vel, angvel)
+    A12, B12 = A[np.ix_(perm, perm)], B[perm]
+    N = np.zeros((12, 12))
+    N[0:3, 3:6] = N[6:9, 9:12] = np.eye(3)
+    A_h = np.eye(12) + h * model.A_q + h * h * N @ model.A_q
+    B_h = h * model.B_q + h * h * N @ model.B_q
+    np.testing.assert_allclose(A12, A_h, rtol=0, atol=1e-7 * h * np.abs(model.A_q).max())
+    np.testing.assert_allclose(B12, B_h, rtol=0, atol=1e-7 * h * np.abs(model.B_q).max())
+    dA = np.abs(A12 - (np.eye(12) + h * model.A_q)).max()
+    dB = np.abs(B12 - h * model.B_q).max()
+    s, c = abs(math.sin(uav.psi_0)), abs(math.cos(uav.psi_0))
+    assert dA == pytest.approx(h * h * uav.g * max(s, c), rel=1e-5)
+    assert dB == pytest.approx(h * h / min(uav.J_x, uav.J_y, uav.J_z), rel=1e-5)
+
+
+# --- closed-loop behaviour ---------------------------------------------------------------------
+@pytest.mark.parametrize("uav", [UAVConfig(), ODD_UAV], ids=["paper", "odd"])
+def test_hover_holds_position(uav):
+    """No disturbance: 10 s at rest at d (any position, yaw psi_0) drifts < 1 mm.
+
+    With the wrong mass or gravity the thrust offset would leave a steady altitude error
+    Delta m g / K_z (0.29 m for 0.3 kg), so this also checks that the model follows UAVConfig.
+    """
+    model = UAVModel(uav)
+    d = np.array([[0.0, 0.0, 1.0, uav.psi_0], [0.4, -0.7, 1.2, uav.psi_0], [-0.8, 0.0, 0.5, uav.psi_0]])
+    plant = MujocoPlant(model, 3)
+    xs = _run(plant, _hover(3, d), d, 1000)
+    drift = np.abs(xs[:, :, 0:3] - d[:, None, 0:3]).max()
+    assert drift < 1e-3
+    assert np.abs(xs[:, :, 8] - uav.psi_0).max() < 1e-3
+    assert sum(plant.info()["clip_counts"].values()) == 0
+
+
+def test_small_reference_steps_give_the_same_response_on_both_plants(model):
+    """2 cm steps in x, y, z and a 0.02 rad yaw step from hover, 5 s, compared every dt.
+
+    Both plants discretize the same continuous closed loop x' = A_mu x + B_c d: the linear one
+    by Euler at dt = 0.01 (the paper's), the rigid body at h = 0.002 with the LQR every step.
+    The rigid body stays within 2% of the step of the exact continuous response (measured:
+    0.6% in position, 1.7% altitude coupling from the thrust tilt, 1.6% in yaw), so what is
+    left between the plants is the linear plant's Euler error: < 5% of the step for the
+    position steps (measured 4.6%), and for the yaw step, whose closed-loop poles
+    -15.8 +- 15.8j make Euler at dt = 0.01 6.6% off the continuous response, at most that
+    error plus the rigid body's 2% (measured 6.1%).
+    """
+    size = np.array([0.02, 0.02, 0.02, 0.02])
+    d0 = np.tile([0.0, 0.0, 1.0, 0.0], (4, 1))
+    d1 = d0 + np.diag(size)
+    x0 = _hover(4, d0)
+    mj = _run(MujocoPlant(model, 4), x0, d1, 500)
+    lin = _run(LinearPlant(model, 4), x0, d1, 500)
+    cont = _exact_closed_loop(model, x0, d1, 500)
+    ref = [0, 1, 2, 8]
+    dev_lin = np.abs(mj[..., ref] - lin[..., ref]).max(axis=(1, 2)) / size
+    dev_cont = np.abs(mj[..., ref] - cont[..., ref]).max(axis=(1, 2)) / size
+    euler = np.abs(lin[..., ref] - cont[..., ref]).max(axis=(1, 2)) / size
+    print(f"\nstep response, max deviation / step (x, y, z, yaw steps): rigid vs linear {np.round(dev_lin, 4)}, "
+          f"rigid vs continuous {np.round(dev_cont, 4)}, linear (Euler) vs continuous {np.round(euler, 4)}")
+    assert (dev_cont < 0.02).all()
+    assert (dev_lin[:3] < 0.05).all()
+    assert dev_lin[3] <= euler[3] + 0.02
+    # Every step settles at its reference on both plants.
+    np.testing.assert_allclose(mj[:, -1][:, ref], d1, atol=1e-5)
+
+
+def test_constant_epistemic_uncertainty_is_a_reference_offset_on_the_rigid_body():
+    """A constant H_mu enters as the wrench L H: thrust along body z, body moments rotated to world.
+
+    As on the linear plant, the closed loop then settles at x = S (d + H). At yaw 0.7 rad a moment
+    applied about the wrong axes (e.g. not rotated to world) would settle elsewhere. Both the fast
+    path (a SumOfSinusoids with zero frequency) and the general one (any callable) are checked.
+    """
+    uav = UAVConfig(psi_0=0.7)
+    model = UAVModel(uav)
+    H = np.array([0.02, -0.03, 0.04, 0.05])
+    d = np.array([[0.1, -0.2, 1.0, 0.7]] * 2)
+    amp = np.zeros((2, 4, 2))
+    amp[:, :, 0] = H
+    sines = SumOfSinusoids(amplitude=amp, frequency=np.zeros((2, 4, 2)), phase=np.full((2, 4, 2), np.pi / 2))
+    for h_mu in (sines, lambda x, t: np.tile(H, (x.shape[0], 1))):
+        plant = MujocoPlant(model, 2, Uncertainty(H_mu=h_mu, aleatoric=False))
+        xs = _run(plant, _hover(2, d), d, 1000)
+        np.testing.assert_allclose(xs[:, -1][:, [0, 1, 2, 8]], d + H, atol=2e-4)
+
+
+def test_aleatoric_noise_is_the_linear_plants_brownian_path(model):
+    """Same seed: the rigid body's noise force integrates to the linear plant's sigma_v dW over each dt.
+
+    From hover, over the first control step v_x and v_y change only through the noise force
+    (the tilt it causes adds g theta dt ~ 1e-5 against sigma_v dW ~ 1e-2) and v_z also through the
+    thrust feedback K_vz / m = 4.5 / s (a few % over 0.01 s); the linear plant's change is exactly
+    sigma_v dW.
+    """
+    n = 64
+    unc = Uncertainty(aleatoric=True)
+    x0 = _hover(n, np.tile([0, 0, 1, 0], (n, 1)))
+    U = x0[:, [0, 1, 2, 8]]
+    mj = MujocoPlant(model, n, unc, seed=5, purpose="test")
+    lin = LinearPlant(model, n, unc, seed=5, purpose="test")
+    dv_mj = _run(mj, x0, U, 1)[:, 0, 3:6]
+    dv_lin = _run(lin, x0, U, 1)[:, 0, 3:6]
+    dW = BrownianIncrements(5, n, 6, model.dt, "test").next()
+    np.testing.assert_allclose(dv_lin, model.uav.sigma_v * dW[:, 0:3], rtol=1e-12)
+    np.testing.assert_allclose(dv_mj[:, :2], dv_lin[:, :2], rtol=0, atol=2e-3 * np.abs(dv_lin).max())
+    np.testing.assert_allclose(dv_mj[:, 2], dv_lin[:, 2], rtol=0, atol=5e-2 * np.abs(dv_lin).max())
+    # A different seed gives a different path.
+    other = _run(MujocoPlant(model, n, unc, seed=6, purpose="test"), x0, U, 1)[:, 0, 3:6]
+    assert np.abs(other - dv_mj).max() > 10 * np.abs(dv_mj[:, :2] - dv_lin[:, :2]).max()
+
+
+def test_disturbance_stream_bridges_the_coarse_increments(model):
+    n, block = 4000, 3
+    unc = Uncertainty(aleatoric=True)
+    s = DisturbanceStream(model, n, unc, seed=2, purpose="test", substeps=5, h=0.002, block=block,
+                          external_force=np.array([0.5, 0.0, -1.0]))
+    s.fill(0)
+    coarse = BrownianIncrements(2, n, 6, model.dt, "test", chunk=block).block()
+    u = model.uav
+    dv = (s.force - [0.5, 0.0, -1.0]) * (0.002 / (u.mass * u.sigma_v))  # back to dW_v,i
+    dw = s.wrench[..., 1:4] * (0.002 / (u.inertia * u.sigma_eta))  # back to dW_w,i (no epistemic part here)
+    fine = np.concatenate([dv, dw], -1).reshape(block, 5, n, 6)
+    np.testing.assert_allclose(fine.sum(1), coarse, rtol=0, atol=1e-15)
+    # Each bridged increment is N(0, h): variance within 5 standard errors (sqrt(2 / samples)).
+    var = fine.reshape(-1, 6).var(0)
+    np.testing.assert_allclose(var, 0.002, rtol=5 * math.sqrt(2 / (block * 5 * n)))
+    # Consecutive sub-increments of one step are uncorrelated (the bridge is the conditional law:
+    # correlation -1 / (s - 1) between them given the sum, 0 unconditionally).
+    a, b = fine[:, 0].ravel(), fine[:, 1].ravel()
+    assert abs(np.corrcoef(a, b)[0, 1]) < 5 / math.sqrt(a.size)
+    with pytest.raises(RuntimeError, match="in order"):
+        s.fill(2)
+    # refine_increments itself: exact sums.
+    Z = np.random.default_rng(0).normal(size=(5, 7, 6))
+    dW = np.random.default_rng(1).normal(size=(7, 6))
+    np.testing.assert_allclose(refine_increments(dW, Z).sum(0), dW, atol=1e-14)
+
+
+def test_expert_flies_the_circle_with_the_linear_plants_imitation_gap(model, task, expert):
+    """Nominal (no uncertainty), 8 evaluation starts, 15 s.
+
+    The imitation gap's reference is the expert on the nominal linear plant, so there it is 0
+    by construction. On the rigid body it is the plants' difference. Stated tolerance: 2 cm in
+    3-D (measured 1.1-1.3 cm), 5 mm horizontally (measured 2 mm), 1 cm after the first 3 s.
+    Where it comes from: in the first 2 s the expert's transient tilts the body up to 0.3 rad,
+    and the rigid body loses 1 - cos(tilt) (up to 4%) of its vertical thrust, which the linear
+    model does not have; the altitude loop (and the expert's altitude integral) turns it into a
+    cm-level altitude excursion. Tracking is as good as on the linear plant (< 1 mm RMS).
+    """
+    x0, d0 = sample_initial_conditions(EVAL_LAW, task, 8, 0, "evaluate")
+    ref = expert_reference(model, task, x0, d0)
+    lin = rollout(model, expert, x0, d0, plant="linear")
+    mj = rollout(model, expert, x0, d0, plant="mujoco")
+    g_lin = per_rollout(lin, ref, task)
+    g_mj = per_rollout(mj, ref, task)
+    np.testing.assert_array_equal(g_lin.imitation_gap, 0.0)
+    dp = mj.control_states[..., 0:3] - ref.control_states[..., 0:3]
+    late = mj.t[:: mj.substeps] >= 3.0
+    print(f"\nexpert imitation gap, nominal: linear {g_lin.imitation_gap.max():.4g} m, rigid body mean "
+          f"{g_mj.imitation_gap.mean():.4g} m, max {g_mj.imitation_gap.max():.4g} m, horizontal max "
+          f"{np.linalg.norm(dp[..., :2], axis=-1).max():.3g} m, after 3 s {np.linalg.norm(dp[:, late], axis=-1).max():.3g} m")
+    assert g_mj.imitation_gap.max() < 0.02
+    assert np.linalg.norm(dp[..., :2], axis=-1).max() < 0.005
+    assert np.linalg.norm(dp[:, late], axis=-1).max() < 0.01
+    assert np.sqrt(g_mj.tracking_mse.max()) < 1e-3 and np.sqrt(g_lin.tracking_mse.max()) < 1e-3
+    assert task.radial_error(mj.positions[:, mj.t >= 5.0]).max() < 0.01  # DESIGN.md's expert requirement
+    assert not mj.diverged.any() and sum(mj.info["clip_counts"].values()) == 0
+
+
+def test_side_by_side_monte_carlo_with_uncertainty(model, task, expert):
+    """The expert under the paper's uncertainty on both plants, paired seed by seed (N = 32).
+
+    Printed: every metric with its 95% bootstrap interval on both plants. Asserted only what the
+    pairing implies: the same initial conditions, no divergence, and per-rollout imitation gaps
+    that move together (correlation > 0.8: the same epistemic realization and Brownian path
+    drive both; unpaired draws would give ~0). How close the values are is reported, not asserted.
+    """
+    unc = UncertaintyConfig()
+    ev = {p: evaluate(expert, model=model, task=task, plant=p, uncertainty=unc, n=32, seed=0, n_bootstrap=500)
+          for p in ("linear", "mujoco")}
+    lines = ["", "| metric | linear | mujoco |", "|---|---|---|"]
+    for key, v in ev["linear"].metrics.items():
+        if isinstance(v, dict):
+            w = ev["mujoco"].metrics[key]
+            lines.append(f"| {key} | {v['value']:.4g} [{v['ci95'][0]:.4g}, {v['ci95'][1]:.4g}] | "
+                         f"{w['value']:.4g} [{w['ci95'][0]:.4g}, {w['ci95'][1]:.4g}] |")
+    info = ev["mujoco"].trajectory.info
+    lines.append(f"rigid-body clipping fraction {info['clip_fraction']}")
+    print("\n".join(lines))
+    a, b = ev["linear"].stats.imitation_gap, ev["mujoco"].stats.imitation_gap
+    print(f"per-rollout imitation gap correlation {np.corrcoef(a, b)[0, 1]:.3f}")
+    np.testing.assert_allclose(ev["mujoco"].trajectory.x[:, 0], ev["linear"].trajectory.x[:, 0], atol=1e-15)
+    assert not ev["mujoco"].trajectory.diverged.any() and not ev["linear"].trajectory.diverged.any()
+    assert np.corrcoef(a, b)[0, 1] > 0.8
+
+
+# --- batching, bit for bit -----------------------------------------------------------------------
+def test_batched_path_equals_the_single_simulation_path_bit_for_bit(task, expert):
+    """mujoco.batch on 1 and 2 threads and one MjData per rollout (mj_step in a loop) give identical bits."""
+    model = UAVModel(timing=TimingConfig(horizon=1.0))
+    x0, d0 = sample_initial_conditions(EVAL_LAW, task, 6, 3, "evaluate")
+    runs = {}
+    for name, cfg in {"batch1": MujocoConfig(nthread=1), "batch2": MujocoConfig(nthread=2),
+                      "serial": MujocoConfig(backend="serial"),
+                      "visuals": MujocoConfig(nthread=2, simulate_visuals=True)}.items():
+        cfg = cfg.replace(external_force=(0.1, -0.2, 0.3), external_torque=(0.0, 0.01, -0.02))
+        runs[name] = rollout(model, expert, x0, d0, plant="mujoco", uncertainty=UncertaintyConfig(), seed=3,
+                             plant_options={"config": cfg})
+    base = runs["serial"]
+    assert np.isfinite(base.x).all() and np.abs(base.x[:, -1] - base.x[:, 0]).max() > 1e-3
+    for name, tr in runs.items():
+        np.testing.assert_array_equal(tr.x, base.x, err_msg=name)
+        np.testing.assert_array_equal(tr.info["clip_counts_per_rollout"], base.info["clip_counts_per_rollout"])
+    again = rollout(model, expert, x0, d0, plant="mujoco", uncertainty=UncertaintyConfig(), seed=4)
+    assert not np.array_equal(again.x, base.x)
+
+
+# --- divergence ----------------------------------------------------------------------------------
+def test_diverging_rollouts_are_flagged_not_hidden(model, tmp_path, monkeypatch):
+    """A MuJoCo warning (NaN wrench: MuJoCo resets that simulation) and a runaway are flagged diverged."""
+    monkeypatch.chdir(tmp_path)  # MuJoCo logs its warnings to ./MUJOCO_LOG.TXT
+
+    def poisoned(x, t):
+        H = np.zeros((x.shape[0], 4))
+        if t >= 0.5:
+            H[1] = np.nan  # rollout 1 only, from 0.5 s
+        return H
+
+    class Runaway:
+        def act(self, s):
+            a = np.zeros((s.shape[0], 4))
+            a[2, 0] = 5.0  # rollout 2's reference runs away
+            return a
+
+    x0 = _hover(4, np.tile([0, 0, 1, 0], (4, 1)))
+    tr = rollout(model, Runaway(), x0, plant="mujoco", uncertainty=Uncertainty(H_mu=poisoned, aleatoric=False))
+    assert tr.n == 4 and tr.diverged.tolist() == [False, True, True, False]
+    k = tr.diverged_step[1]
+    assert tr.t[k] == pytest.approx(0.5 + 0.002, abs=1e-12)  # the first state after the poisoned step
+    assert np.isnan(tr.x[1, k:]).all() and np.isfinite(tr.x[1, :k]).all()
+    assert np.isfinite(tr.x[[0, 3]]).all() and np.abs(tr.x[[0, 3], :, 0:3] - [0, 0, 1]).max() < 1e-9
+    assert tr.info["warnings"].get("mjWARN_BADQACC", 0) >= 1 and tr.info["flagged_by_mujoco"] >= 1
+
+
+# --- L1-DRAC on the rigid body -------------------------------------------------------------------
+def test_l1_drac_estimates_and_cancels_a_constant_external_force():
+    """A payload-like constant force F_z = -2 N and yaw torque 0.1 N m through MujocoConfig, 10 s hover.
+
+    Both are matched (they act through the thrust and yaw channels), i.e. the reference-channel
+    uncertainty sigma = (0, 0, F_z / L_zz, tau_z / L_psipsi) = (0, 0, -0.2, 0.01). Without L1-DRAC
+    the LQR settles at d + sigma (20 cm low). With it, U_L1 converges to -g sigma, g the
+    closed-form steady-state gain of the piecewise-constant law (0.95 at the defaults), and the
+    offset shrinks to (1 - g) sigma.
+    """
+    l1mod = pytest.importorskip("drsil_mj.control.l1_drac")
+    model = UAVModel(timing=TimingConfig(horizon=10.0))
+    cfg = MujocoConfig(external_force=(0.0, 0.0, -2.0), external_torque=(0.0, 0.0, 0.1))
+    x0 = _hover(2, np.array([[0.0, 0.0, 1.0, 0.0], [0.3, -0.4, 1.2, 0.0]]))
+    d = x0[:, [0, 1, 2, 8]]
+    sigma = np.array([0.0, 0.0, -2.0 / model.L[0, 2], 0.1 / model.L[3, 3]])
+    opts = {"config": cfg}
+    plain = rollout(model, Hold(), x0, plant="mujoco", plant_options=opts)
+    aug = rollout(model, Hold(), x0, plant="mujoco", l1=l1mod.L1Config(), plant_options=opts)
+    ref = [0, 1, 2, 8]
+    off_plain = plain.x[:, -1][:, ref] - d
+    off_aug = aug.x[:, -1][:, ref] - d
+    np.testing.assert_allclose(off_plain, np.tile(sigma, (2, 1)), atol=2e-3)
+    g = l1mod.steady_state_gain(l1mod.L1Config(), model.dt)
+    np.testing.assert_allclose(aug.u_l1[:, -1], np.tile(-g * sigma, (2, 1)), atol=0.03 * np.abs(sigma).max())
+    np.testing.assert_allclose(off_aug, np.tile((1 - g) * sigma, (2, 1)), atol=0.03 * np.abs(sigma).max())
+    assert np.abs(off_aug).max() < 0.1 * np.abs(off_plain).max()
