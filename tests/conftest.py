@@ -1,9 +1,14 @@
-import numpy as np
-import pytest
+import os
 
-from drsil_mj.model import UAVModel
-from drsil_mj.planner.expert import ExpertPlanner
-from drsil_mj.task import TaskConfig
+# Headless rendering for the dm_control environment's tests (EGL; OSMesa also works where installed).
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from drsil_mj.model import UAVModel  # noqa: E402
+from drsil_mj.planner.expert import ExpertPlanner  # noqa: E402
+from drsil_mj.task import TaskConfig  # noqa: E402
 
 
 @pytest.fixture(scope="session")

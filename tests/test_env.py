@@ -1,0 +1,159 @@
+"""The dm_control environment (issue 5): dm_env contract, full episodes, pairing with the rollout, errors."""
+
+import math
+
+import dm_env
+import numpy as np
+import pytest
+from absl.testing import absltest
+from dm_control.rl import control
+from dm_env import test_utils
+
+from drsil_mj import env as drsil_env
+from drsil_mj.config import ConfigError
+from drsil_mj.initial_conditions import EVAL_LAW, sample_initial_conditions
+from drsil_mj.model import UAVModel
+from drsil_mj.plant.mujoco import MujocoConfig
+from drsil_mj.plant.uncertainty import UncertaintyConfig
+from drsil_mj.planner.base import as_planner
+from drsil_mj.rollout import rollout
+
+
+class EnvironmentContractTest(test_utils.EnvironmentTestMixin, absltest.TestCase):
+    """dm_env's own conformance tests: specs, FIRST/MID/LAST, reward/discount, reset semantics.
+
+    Episodes of 1 s (10 steps) so that the 25 random actions cross episode ends.
+    """
+
+    def make_object_under_test(self):
+        return drsil_env.load(uncertainty=UncertaintyConfig(), seed=4, time_limit=1.0)
+
+    def make_action_sequence(self):
+        rng = np.random.default_rng(0)
+        for _ in range(25):
+            yield rng.normal(scale=0.02, size=4)
+
+
+def test_full_episode_with_random_actions_follows_the_dm_env_spec():
+    env = drsil_env.load(uncertainty=UncertaintyConfig(), seed=1)
+    assert isinstance(env, control.Environment)
+    assert env.control_timestep() == pytest.approx(0.1)
+    obs_spec, act_spec = env.observation_spec(), env.action_spec()
+    assert list(obs_spec) == ["state", "reference"] and act_spec.shape == (4,)
+    rng = np.random.default_rng(7)
+    ts = env.reset()
+    assert ts.first() and ts.reward is None and ts.discount is None
+    steps = [ts]
+    while not ts.last():
+        ts = env.step(rng.normal(scale=0.02, size=4))
+        steps.append(ts)
+    assert len(steps) == 151  # FIRST + 150 planner steps of 0.1 s = the 15 s horizon
+    assert env.physics.time() == pytest.approx(15.0)
+    assert all(s.mid() for s in steps[1:-1]) and steps[-1].last()
+    assert all(s.discount == 1.0 for s in steps[1:])  # truncation at the horizon keeps discount 1
+    for s in steps:
+        for key, spec in obs_spec.items():
+            spec.validate(s.observation[key])
+            assert np.isfinite(s.observation[key]).all()
+    rewards = np.array([s.reward for s in steps[1:]])
+    assert np.isfinite(rewards).all() and (rewards <= 0).all()
+    for s in steps[1:]:
+        env.reward_spec().validate(s.reward)
+        env.discount_spec().validate(s.discount)
+    # The reference accumulates the actions; the body follows the circle's neighbourhood.
+    assert np.abs(steps[-1].observation["state"][0:3] - [0, 0, 1]).max() < 2.0
+    # After LAST, step() starts the next episode (another initial condition).
+    nxt = env.step(np.zeros(4))
+    assert nxt.first()
+    assert not np.allclose(nxt.observation["state"], steps[0].observation["state"])
+
+
+def test_episode_e_is_rollout_e_of_an_evaluation_with_the_same_seed(expert):
+    """Same initial condition and epistemic realization; without noise, the same trajectory as rollout()."""
+    unc = UncertaintyConfig(aleatoric=False)
+    env = drsil_env.load(uncertainty=unc, seed=2, time_limit=2.0)
+    model = UAVModel()
+    x0, d0 = sample_initial_conditions(EVAL_LAW, env.task.task, 3, 2, "evaluate")
+    tr = rollout(model, expert, x0, d0, plant="mujoco", uncertainty=unc, seed=2)
+    act = as_planner(expert).act
+    for e in range(3):
+        ts = env.reset()
+        np.testing.assert_allclose(ts.observation["state"], tr.s[e, 0, :12], rtol=0, atol=1e-15)
+        states = [ts.observation["state"]]
+        while not ts.last():
+            s = np.concatenate([ts.observation["state"], ts.observation["reference"]])
+            ts = env.step(act(s[None])[0])
+            states.append(ts.observation["state"])
+        np.testing.assert_allclose(np.array(states[:-1]), tr.s[e, :20, :12], rtol=0, atol=1e-9)
+
+
+def test_flat_observation_is_the_planner_state():
+    env = drsil_env.load(flat_observation=True, seed=0, time_limit=0.5)
+    ts = env.reset()
+    (key,) = ts.observation
+    assert ts.observation[key].shape == (16,)
+    np.testing.assert_array_equal(ts.observation[key][12:], ts.observation[key][[0, 1, 2, 8]])
+
+
+def test_divergence_terminates_with_discount_zero_and_finite_observations():
+    env = drsil_env.load(seed=0)
+    ts = env.reset()
+    n = 0
+    while not ts.last():
+        ts = env.step(np.array([3.0, 0.0, 0.0, 0.0]))  # the reference runs away: 3 m per 0.1 s
+        n += 1
+    assert n < 150 and ts.discount == 0.0
+    assert all(np.isfinite(v).all() for v in ts.observation.values())
+    assert env.physics.diverged
+    assert env.step(np.zeros(4)).first()  # a new episode, not stuck
+
+
+def test_bad_actions_and_configs_are_rejected_clearly():
+    env = drsil_env.load(seed=0, time_limit=1.0)
+    env.reset()
+    with pytest.raises(ValueError, match=r"action must be Delta d of shape \(4,\).*got shape \(3,\)"):
+        env.step(np.zeros(3))
+    with pytest.raises(ValueError, match=r"action must be Delta d of shape \(4,\).*got shape \(1, 4\)"):
+        env.step(np.zeros((1, 4)))
+    with pytest.raises(ValueError, match="action must be finite"):
+        env.step(np.array([0.0, math.nan, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="action must be finite"):
+        env.step(np.array([0.0, 0.0, math.inf, 0.0]))
+    with pytest.raises(ValueError, match="action must be real numbers"):
+        env.step(np.array(["a", "b", "c", "d"]))
+    assert env.step(np.zeros(4)).mid()  # the bad calls changed nothing
+    with pytest.raises(ConfigError, match="must be a positive integer multiple of MujocoConfig.timestep"):
+        drsil_env.load(mujoco_config=MujocoConfig(timestep=0.003))
+    with pytest.raises(ConfigError, match="time_limit = 1.05 must be a positive integer multiple"):
+        drsil_env.load(time_limit=1.05)
+    with pytest.raises(ConfigError, match="uncertainty must be an UncertaintyConfig"):
+        drsil_env.load(uncertainty="yes")
+    with pytest.raises(ConfigError, match="seed must be a non-negative integer"):
+        drsil_env.load(seed=-1)
+
+
+def test_l1_option_runs_in_the_environment():
+    l1mod = pytest.importorskip("drsil_mj.control.l1_drac")
+    env = drsil_env.load(uncertainty=UncertaintyConfig(), l1=l1mod.L1Config(), seed=0, time_limit=1.0)
+    ts = env.reset()
+    while not ts.last():
+        ts = env.step(np.zeros(4))
+    assert ts.discount == 1.0 and np.isfinite(ts.observation["state"]).all()
+    assert np.abs(env.physics.l1.input()).max() > 0  # the adaptation is running
+    with pytest.raises(ConfigError, match="l1 must be an L1Config"):
+        drsil_env.load(l1={"omega": 5})
+
+
+@pytest.mark.parametrize("camera", ["top_down", "chase"])
+def test_renders_through_physics_render(camera):
+    env = drsil_env.load(seed=0, time_limit=0.5)
+    env.reset()
+    env.step(np.zeros(4))
+    try:
+        frame = env.physics.render(48, 64, camera_id=camera)
+    except Exception as e:  # no OpenGL backend on this machine
+        if "gl" in f"{type(e).__name__} {e}".lower() or "display" in str(e).lower() or "render" in str(e).lower():
+            pytest.skip(f"no usable OpenGL backend for rendering: {e}")
+        raise
+    assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8
+    assert frame.std() > 5  # not blank
