@@ -11,14 +11,14 @@
   Actuation: four "general" actuators with unit gain on the site "imu" at the centre of mass, so
   that ctrl is the physical input: the collective thrust (N) along body z and the roll, pitch and
   yaw moments (N m) about body x, y, z. No actuator dynamics (the paper's model has none).
-  Control ranges (defaults, for a 1 kg X-frame with 0.2 m arms and four 4.9 N rotors):
-    thrust   [0, 19.62] N    thrust-to-weight 2 (MujocoConfig.thrust_to_weight), never negative;
-    roll     [-1.5, 1.5] N m  +-2.45 N differential thrust about hover on each rotor pair at
-    pitch    [-1.5, 1.5] N m  0.2 m / sqrt(2) moment arms gives 1.39 N m ... 1.73 N m (+-2.45 N on
-                              all four): 1.5 N m (MujocoConfig.max_roll_pitch_moment);
-    yaw      [-1.0, 1.0] N m  MujocoConfig.max_yaw_moment; see its docstring: rotor drag torque of
-                              a real airframe of this size gives less, 1 N m covers the paper's
-                              epistemic yaw disturbance.
+  Control ranges (defaults, for a 1 kg X-frame with 0.2 m arms and four rotors of 4.9 N maximum thrust):
+    thrust   [0, 19.62] N      thrust-to-weight 2 (MujocoConfig.thrust_to_weight); rotors cannot push down;
+    roll     [-1.4, 1.4] N m   +-2.45 N about hover on each rotor, at 0.2 m / sqrt(2) from the roll and
+    pitch    [-1.4, 1.4] N m   pitch axes: 4 x 2.45 N x 0.1414 m = 1.39 N m (MujocoConfig.max_roll_pitch_moment);
+    yaw      [-1.0, 1.0] N m   MujocoConfig.max_yaw_moment. Rotor drag torque gives a real airframe of this
+                               size ~0.2-0.5 N m; 1 N m covers the paper's epistemic yaw disturbance
+                               (L H_psi up to 2 x 10 x 0.05 = 1 N m): under the paper's uncertainty the
+                               expert then clips yaw in < 1% of physics steps (counted), not constantly.
   The low-level LQR (u = -K x + L d + m g e_thrust) is applied by the plant every physics step and
   clipped to these ranges; clipping events are counted (MujocoPlant.info()).
 
@@ -26,10 +26,13 @@
   collides with one frame-sized box; every other geom of the body is visual only and massless
   (inertiafromgeom="false": the inertia is the <inertial> element alone).
 
-  Scene for offscreen rendering: a floor, a skybox, two lights, a top-down and a chase camera,
+  Scene for offscreen rendering (offscreen buffer up to 1920 x 1080): a floor, a skybox, two lights,
+  the cameras "top_down" (4.2 m above the origin, x right, y up) and "chase" (trackcom, behind and
+  above the body, looking towards +x +y where the unsafe region is),
   the reference circle (radius 0.8 m at 1 m altitude) as a ring of thin capsules, and the unsafe
   half-planes x > 0.8 and y > 0.8 as translucent red floor patches and walls, all collision-free
-  (contype = conaffinity = 0) in geom group 2.
+  (contype = conaffinity = 0) in geom group 2. Body visuals are group 1 (red rotors at the front,
+  +x), the collision box group 3 and the site group 4 (both hidden by default).
 -->
 <mujoco model="drsil_quadrotor">
   <compiler angle="degree" inertiafromgeom="false" autolimits="true"/>
@@ -114,8 +117,8 @@
 
   <actuator>
     <general name="thrust" site="imu" gear="0 0 1 0 0 0" ctrlrange="0 19.62"/>
-    <general name="roll" site="imu" gear="0 0 0 1 0 0" ctrlrange="-1.5 1.5"/>
-    <general name="pitch" site="imu" gear="0 0 0 0 1 0" ctrlrange="-1.5 1.5"/>
+    <general name="roll" site="imu" gear="0 0 0 1 0 0" ctrlrange="-1.4 1.4"/>
+    <general name="pitch" site="imu" gear="0 0 0 0 1 0" ctrlrange="-1.4 1.4"/>
     <general name="yaw" site="imu" gear="0 0 0 0 0 1" ctrlrange="-1 1"/>
   </actuator>
 </mujoco>

@@ -80,6 +80,8 @@ class Physics(dm_mujoco.Physics):
     def start_episode(self, x0: np.ndarray, d0: np.ndarray, uncertainty: Uncertainty, l1: Any,
                       noise_seed: int, purpose: str) -> None:
         """Put the body at x0 with reference d0, under this episode's uncertainty (and L1-DRAC)."""
+        if self.plant is not None:
+            self.plant.close()
         self.plant = MujocoPlant(self.uav_model, 1, uncertainty, seed=noise_seed, purpose=purpose,
                                  config=self.mujoco_config, quadrotor=self.quadrotor, datas=[self.data.ptr])
         self._x = self.plant.reset(np.asarray(x0, dtype=float).reshape(1, 12)).copy()

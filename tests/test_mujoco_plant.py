@@ -117,7 +117,8 @@ def test_bad_model_files_are_rejected_naming_what_is_missing(tmp_path):
     no_body = _variant(tmp_path, 'name="quadrotor"', 'name="drone"')
     with pytest.raises(QuadrotorModelError, match="lacks the body 'quadrotor'"):
         build_quadrotor(UAVConfig(), path=no_body)
-    bad_gear = _variant(tmp_path, 'name="roll" site="imu" gear="0 0 0 1 0 0"', 'name="roll" site="imu" gear="0 0 0 0 1 0"')
+    bad_gear = _variant(tmp_path, 'name="roll" site="imu" gear="0 0 0 1 0 0"',
+                        'name="roll" site="imu" gear="0 0 0 0 1 0"')
     with pytest.raises(QuadrotorModelError, match="actuator 'roll' must have gear 0 0 0 1 0 0"):
         build_quadrotor(UAVConfig(), path=bad_gear)
     off_com = _variant(tmp_path, '<site name="imu" pos="0 0 0"', '<site name="imu" pos="0.05 0 0"')
@@ -144,6 +145,7 @@ def test_config_is_validated_naming_the_field_and_range(model):
         (dict(external_force=(1.0, 2.0)), r"MujocoConfig.external_force must be three numbers"),
         (dict(external_torque=(0.0, math.nan, 0.0)), r"MujocoConfig.external_torque\[1\] must be finite"),
         (dict(block=0), "MujocoConfig.block must be an integer >= 1"),
+        (dict(background=1), "MujocoConfig.background must be true or false"),
     ]
     for kw, msg in cases:
         with pytest.raises(ConfigError, match=msg):
@@ -353,16 +355,42 @@ def test_aleatoric_noise_is_the_linear_plants_brownian_path(model):
     assert np.abs(other - dv_mj).max() > 10 * np.abs(dv_mj[:, :2] - dv_lin[:, :2]).max()
 
 
+def test_state_dependent_diffusion_enters_through_the_input_channels(model):
+    """H_sigma(x) dW enters as the wrench L H_sigma dW_i / h (DESIGN.md: B_c H_sigma dW on the linear plant).
+
+    H_sigma puts 1e-3 of the Brownian component 0 into the x_d channel, i.e. a white-noise pitch moment
+    1e-2 dW / h. Over the first control step the linear plant's pitch rate moves by B_c[q, x_d] dW; the
+    rigid body's by the same minus what its LQR (pitch-rate gain 0.26 / J_y = 26 / s, applied every
+    physics step) takes back within the step: with the rate at the start of each physics step growing
+    like the bridge's partial sums, 26 h (0 + 1 + 2 + 3 + 4) / 5 = 10% on average (20% at most).
+    """
+    n = 64
+    hs = np.zeros((n, 4, 6))
+    hs[:, 0, 0] = 1e-3  # 1 mm of x_d per unit dW: pitch-rate increments ~0.1 rad/s, no actuator clipping
+    unc = Uncertainty(H_mu=None, H_sigma=lambda x: hs, aleatoric=False)
+    x0 = _hover(n, np.tile([0, 0, 1, 0], (n, 1)))
+    U = x0[:, [0, 1, 2, 8]]
+    dq_mj = _run(MujocoPlant(model, n, unc, seed=9), x0, U, 1)[:, 0, 10]
+    dq_lin = _run(LinearPlant(model, n, unc, seed=9), x0, U, 1)[:, 0, 10]
+    np.testing.assert_allclose(dq_lin, 1e-3 * model.B_c[10, 0] * BrownianIncrements(9, n, 6, model.dt).next()[:, 0],
+                               rtol=1e-12)
+    ratio = np.sum(dq_mj * dq_lin) / np.sum(dq_lin * dq_lin)
+    print(f"\nH_sigma pitch-rate increment, rigid / linear: {ratio:.3f}")
+    assert 0.85 < ratio < 0.95
+    assert np.abs(dq_mj - ratio * dq_lin).max() < 0.2 * np.abs(dq_lin).max()
+    assert np.corrcoef(dq_mj, dq_lin)[0, 1] > 0.95
+
+
 def test_disturbance_stream_bridges_the_coarse_increments(model):
     n, block = 4000, 3
     unc = Uncertainty(aleatoric=True)
     s = DisturbanceStream(model, n, unc, seed=2, purpose="test", substeps=5, h=0.002, block=block,
-                          external_force=np.array([0.5, 0.0, -1.0]))
-    s.fill(0)
+                          external_force=np.array([0.5, 0.0, -1.0]), background=True)
+    blk = s.get(0)
     coarse = BrownianIncrements(2, n, 6, model.dt, "test", chunk=block).block()
     u = model.uav
-    dv = (s.force - [0.5, 0.0, -1.0]) * (0.002 / (u.mass * u.sigma_v))  # back to dW_v,i
-    dw = s.wrench[..., 1:4] * (0.002 / (u.inertia * u.sigma_eta))  # back to dW_w,i (no epistemic part here)
+    dv = (blk.force - [0.5, 0.0, -1.0]) * (0.002 / (u.mass * u.sigma_v))  # back to dW_v,i
+    dw = blk.wrench[..., 1:4] * (0.002 / (u.inertia * u.sigma_eta))  # back to dW_w,i (no epistemic part here)
     fine = np.concatenate([dv, dw], -1).reshape(block, 5, n, 6)
     np.testing.assert_allclose(fine.sum(1), coarse, rtol=0, atol=1e-15)
     # Each bridged increment is N(0, h): variance within 5 standard errors (sqrt(2 / samples)).
@@ -373,11 +401,14 @@ def test_disturbance_stream_bridges_the_coarse_increments(model):
     a, b = fine[:, 0].ravel(), fine[:, 1].ravel()
     assert abs(np.corrcoef(a, b)[0, 1]) < 5 / math.sqrt(a.size)
     with pytest.raises(RuntimeError, match="in order"):
-        s.fill(2)
+        s.get(2)
+    s.close()
     # refine_increments itself: exact sums.
-    Z = np.random.default_rng(0).normal(size=(5, 7, 6))
-    dW = np.random.default_rng(1).normal(size=(7, 6))
-    np.testing.assert_allclose(refine_increments(dW, Z).sum(0), dW, atol=1e-14)
+    Z = np.random.default_rng(0).normal(size=(2, 5, 7, 6))
+    dW = np.random.default_rng(1).normal(size=(2, 7, 6))
+    np.testing.assert_allclose(refine_increments(dW, Z).sum(1), dW, atol=1e-14)
+    shift = refine_increments(dW, Z) - Z  # one correction per step, shared by its sub-increments
+    np.testing.assert_allclose(shift, np.broadcast_to(shift[:, :1], shift.shape), atol=1e-14)
 
 
 def test_expert_flies_the_circle_with_the_linear_plants_imitation_gap(model, task, expert):
@@ -400,12 +431,12 @@ def test_expert_flies_the_circle_with_the_linear_plants_imitation_gap(model, tas
     np.testing.assert_array_equal(g_lin.imitation_gap, 0.0)
     dp = mj.control_states[..., 0:3] - ref.control_states[..., 0:3]
     late = mj.t[:: mj.substeps] >= 3.0
+    horizontal, after3 = np.linalg.norm(dp[..., :2], axis=-1).max(), np.linalg.norm(dp[:, late], axis=-1).max()
     print(f"\nexpert imitation gap, nominal: linear {g_lin.imitation_gap.max():.4g} m, rigid body mean "
           f"{g_mj.imitation_gap.mean():.4g} m, max {g_mj.imitation_gap.max():.4g} m, horizontal max "
-          f"{np.linalg.norm(dp[..., :2], axis=-1).max():.3g} m, after 3 s {np.linalg.norm(dp[:, late], axis=-1).max():.3g} m")
+          f"{horizontal:.3g} m, after 3 s {after3:.3g} m")
     assert g_mj.imitation_gap.max() < 0.02
-    assert np.linalg.norm(dp[..., :2], axis=-1).max() < 0.005
-    assert np.linalg.norm(dp[:, late], axis=-1).max() < 0.01
+    assert horizontal < 0.005 and after3 < 0.01
     assert np.sqrt(g_mj.tracking_mse.max()) < 1e-3 and np.sqrt(g_lin.tracking_mse.max()) < 1e-3
     assert task.radial_error(mj.positions[:, mj.t >= 5.0]).max() < 0.01  # DESIGN.md's expert requirement
     assert not mj.diverged.any() and sum(mj.info["clip_counts"].values()) == 0
@@ -440,12 +471,16 @@ def test_side_by_side_monte_carlo_with_uncertainty(model, task, expert):
 
 # --- batching, bit for bit -----------------------------------------------------------------------
 def test_batched_path_equals_the_single_simulation_path_bit_for_bit(task, expert):
-    """mujoco.batch on 1 and 2 threads and one MjData per rollout (mj_step in a loop) give identical bits."""
+    """mujoco.batch on 1 and 2 threads and one MjData per rollout (mj_step in a loop) give identical bits.
+
+    Also identical: disturbances generated on a worker thread or inline, and the model with or without
+    its massless, collision-free visual geoms.
+    """
     model = UAVModel(timing=TimingConfig(horizon=1.0))
     x0, d0 = sample_initial_conditions(EVAL_LAW, task, 6, 3, "evaluate")
     runs = {}
-    for name, cfg in {"batch1": MujocoConfig(nthread=1), "batch2": MujocoConfig(nthread=2),
-                      "serial": MujocoConfig(backend="serial"),
+    for name, cfg in {"batch1": MujocoConfig(nthread=1), "batch2": MujocoConfig(nthread=2, background=True),
+                      "serial": MujocoConfig(backend="serial", background=False),
                       "visuals": MujocoConfig(nthread=2, simulate_visuals=True)}.items():
         cfg = cfg.replace(external_force=(0.1, -0.2, 0.3), external_torque=(0.0, 0.01, -0.02))
         runs[name] = rollout(model, expert, x0, d0, plant="mujoco", uncertainty=UncertaintyConfig(), seed=3,
@@ -513,3 +548,21 @@ def test_l1_drac_estimates_and_cancels_a_constant_external_force():
     np.testing.assert_allclose(aug.u_l1[:, -1], np.tile(-g * sigma, (2, 1)), atol=0.03 * np.abs(sigma).max())
     np.testing.assert_allclose(off_aug, np.tile((1 - g) * sigma, (2, 1)), atol=0.03 * np.abs(sigma).max())
     assert np.abs(off_aug).max() < 0.1 * np.abs(off_plain).max()
+
+
+# --- command line -----------------------------------------------------------------------------------
+def test_cli_evaluates_on_the_rigid_body_with_its_settings_section(tmp_path, capsys):
+    from drsil_mj.presentation.cli import main
+
+    out = tmp_path / "ev"
+    assert main(["evaluate", "--plant", "mujoco", "--n", "3", "--uncertain", "--out", str(out),
+                 "--set", "timing.horizon=3.0", "--set", "mujoco.nthread=1", "--set", "mujoco.max_yaw_moment=0.9"]) == 0
+    import json
+
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["config"]["plant"] == "mujoco" and m["config"]["mujoco"]["max_yaw_moment"] == 0.9
+    assert m["plant_info"]["ctrl_range"]["yaw"] == [-0.9, 0.9] and m["n_rollouts"] == 3
+    assert main(["evaluate", "--plant", "mujoco", "--n", "2", "--out", str(tmp_path / "bad"),
+                 "--set", "mujoco.timestep=0.003"]) == 2
+    assert "multiple of MujocoConfig.timestep" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()

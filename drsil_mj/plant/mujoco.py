@@ -17,10 +17,12 @@ dt / timestep physics steps (5 at the defaults), and at every physics step:
    centre of mass:
    * epistemic: the input-channel wrench w = L H_mu(x, t) of the linear plant's
      B (U + H_mu), as a thrust w_1 along body z and body moments (w_2, w_3, w_4)
-     rotated to world (H_sigma likewise: L H_sigma(x) dW_i / h);
+     rotated to world (H_sigma likewise: L H_sigma(x) dW_i / h). H_mu is evaluated
+     at every physics step t = j h (the linear plant holds H_mu(k dt) over dt);
    * aleatoric: the force m sigma_v dW_v,i / h (world: v is world) and the torque
      R J sigma_eta dW_w,i / h (omega is a body rate), so that the velocity and
-     body-rate increments are sigma dW_i as in A_sigma dW;
+     body-rate increments are sigma dW_i as in A_sigma dW (DESIGN.md's
+     m sigma_v xi / sqrt(dt) with dt the physics step h and xi = dW_i / sqrt(h));
    * optionally a constant world-frame force and torque (``MujocoConfig.external_force`` /
      ``external_torque``), e.g. a payload, for L1-DRAC tests.
 4. **Step** all rollouts: :class:`mujoco.batch.Batch` on ``nthread`` threads,
@@ -36,8 +38,9 @@ initial conditions, epistemic realization and Brownian path, rollout by rollout.
 
 A rollout whose step raises a MuJoCo warning (MuJoCo then silently resets that
 simulation) or a MuJoCo error is reported with NaN states from that physics step
-on, so the closed loop flags it diverged and quarantines it; the warnings are
-counted in :meth:`MujocoPlant.info`. Nothing is hidden.
+on, so the closed loop flags it diverged and quarantines it (back to x0, where it is
+held: it is not simulated any further); the warnings are counted in
+:meth:`MujocoPlant.info`. Nothing is hidden.
 """
 
 from __future__ import annotations
@@ -46,6 +49,7 @@ import dataclasses
 import math
 import os
 from pathlib import Path
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, Optional, Sequence
 
 import mujoco
@@ -80,16 +84,18 @@ class MujocoConfig(Config):
     nthread: int = 0
     """Threads of the batched simulation (>= 0; 0: all CPUs). Results do not depend on it."""
     backend: str = "batch"
-    """"batch" (mujoco.batch, multi-threaded) or "serial" (one MjData per rollout, mj_step in a loop; reference path)."""
+    """"batch" (mujoco.batch, multi-threaded) or "serial" (one MjData per rollout, mj_step in a loop: the
+    single-simulation reference path, bit-identical)."""
     thrust_to_weight: float = 2.0
     """Thrust range [0, thrust_to_weight m g] N, thrust_to_weight in (1, 10]: 2 is a typical quadrotor."""
-    max_roll_pitch_moment: float = 1.5
-    """Roll and pitch moment range +-this (N m, in (0, 100]). Default: a 1 kg X-frame with 0.2 m arms and 4.9 N
-    rotors reaches (0.2 / sqrt 2) 4 (2.45 N) = 1.39 ... 1.73 N m around hover; the paper's case study asks <= 1.1 N m."""
+    max_roll_pitch_moment: float = 1.4
+    """Roll and pitch moment range +-this (N m, in (0, 100]). Default: the X-frame of the model (0.2 m arms) with four
+    4.9 N rotors, +-2.45 N about hover on each, gives (0.2 m / sqrt 2) 4 (2.45 N) = 1.39 N m; the paper's case
+    study asks at most 1.1 N m of the LQR."""
     max_yaw_moment: float = 1.0
     """Yaw moment range +-this (N m, in (0, 100]). Rotor drag torque gives a real airframe of this size ~0.2-0.5 N m;
-    1 N m covers the paper's epistemic yaw disturbance (L H_psi up to 2 x 10 x 0.05 = 1 N m), so the case study
-    compares plants rather than yaw saturation. Clipping is counted either way (MujocoPlant.info)."""
+    1 N m covers the paper's epistemic yaw disturbance (L H_psi up to 2 x 10 x 0.05 = 1 N m): under the paper's
+    uncertainty the expert clips yaw in < 1% of physics steps. Clipping is counted (MujocoPlant.info)."""
     air_density: float = 0.0
     """Air density for MuJoCo's fluid drag in kg/m^3 (>= 0; 0: no drag, the paper's model; 1.2: sea-level air)."""
     external_force: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -102,6 +108,10 @@ class MujocoConfig(Config):
     bit, faster steps). Rendering builds its own full model."""
     block: int = 20
     """Control steps whose disturbances (H_mu on the physics grid, bridged noise) are generated at once (>= 1)."""
+    background: bool = False
+    """Generate the next block of disturbances on a worker thread while the physics runs (the numbers are the same
+    either way). Off by default: no measurable gain on a 2-core machine where the batch uses both cores; it can
+    help where nthread leaves a core free."""
 
     def __post_init__(self) -> None:
         o = type(self).__name__
@@ -127,6 +137,8 @@ class MujocoConfig(Config):
         if not isinstance(self.simulate_visuals, bool):
             raise ConfigError(f"{o}.simulate_visuals must be true or false, got {self.simulate_visuals!r}")
         check_int(o, "block", self.block)
+        if not isinstance(self.background, bool):
+            raise ConfigError(f"{o}.background must be true or false, got {self.background!r}")
 
     def build(self, uav, *, task: Optional[TaskConfig] = None, visuals: Optional[bool] = None) -> QuadrotorModel:
         """The patched, validated model for ``uav`` (visual geoms per ``simulate_visuals`` unless given)."""
@@ -206,33 +218,51 @@ def qpos_qvel_from_state(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return qpos, qvel
 
 
-def refine_increments(dW: np.ndarray, Z: np.ndarray) -> np.ndarray:
-    """Brownian bridge: split each increment dW (..., N, n_w) into s sub-increments with the given sum.
+def refine_increments(dW: np.ndarray, Z: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:
+    """Brownian bridge: split each increment dW (B, N, n_w) into s sub-increments with the given sum.
 
-    Z (s, ..., N, n_w) holds iid N(0, h) draws; returns dW_i = Z_i - (sum_j Z_j - dW) / s, which are iid
-    N(0, h) conditioned on sum_i dW_i = dW (the conditional law of a Brownian path's increments).
+    Z (B, s, N, n_w) holds iid N(0, h) draws; returns dW_i = Z_i - (sum_j Z_j - dW) / s, i.e. iid N(0, h)
+    increments conditioned on sum_i dW_i = dW (the conditional law of a Brownian path's increments).
+    ``out`` may be Z itself (in place).
     """
-    s = Z.shape[0]
-    excess = Z.sum(axis=0)
+    s = Z.shape[1]
+    excess = Z.sum(axis=1)
     excess -= dW
-    excess /= s
-    return Z - excess
+    excess *= 1.0 / s
+    return np.subtract(Z, excess[:, None], out=out)
 
 
 # --- disturbances on the physics grid ------------------------------------------------------------
+class _Block:
+    """The disturbances of one block of B control steps, time-major over its J = B s physics steps."""
+
+    def __init__(self, B: int, J: int, n: int, n_w: int, has_wrench: bool, has_force: bool, noisy: bool,
+                 external_force: np.ndarray) -> None:
+        self.wrench = np.zeros((J, n, 4)) if has_wrench else None
+        self.force = np.zeros((J, n, 3)) if has_force else None
+        if self.force is not None:
+            self.force[...] = external_force
+        self.increments = np.empty((J, n, n_w)) if noisy else None
+        self.dW = np.empty((B, n, n_w)) if noisy else None
+        self.tmp3 = np.empty((J, n, 3)) if noisy else None
+
+
 class DisturbanceStream:
     """Per physics step, the input-channel wrench and the world force of the paper's uncertainty.
 
     Time-only H_mu (a SumOfSinusoids) and the Brownian noise are generated ``block``
-    control steps at a time on the physics grid t = j h: ``wrench[j]`` (N, 4) is the
-    body-frame (thrust, roll, pitch, yaw) wrench w = L H_mu(t_j) + (0, J sigma_eta dW_w,j / h),
-    and ``force[j]`` (N, 3) the world force m sigma_v dW_v,j / h + F_ext. State-dependent
-    parts (a callable H_mu, H_sigma) are added by the plant per step; ``increments[j]``
-    (N, n_w) are the bridged dW_j it needs for H_sigma.
+    control steps at a time on the physics grid t = j h. For block b, :meth:`get` returns
+    an object whose ``wrench[j]`` (N, 4) is the body-frame (thrust, roll, pitch, yaw) wrench
+    w = L H_mu(t_j) + (0, J sigma_eta dW_w,j / h), ``force[j]`` (N, 3) the world force
+    m sigma_v dW_v,j / h + F_ext, and ``increments[j]`` (N, n_w) the bridged dW_j (for the
+    state-dependent H_sigma, which the plant adds per step like a callable H_mu). Blocks are
+    generated strictly in order, so the numbers do not depend on ``background``: with it the
+    next block is generated on a worker thread while the simulation runs the current one
+    (the physics releases the GIL), in two alternating sets of buffers.
     """
 
     def __init__(self, model: UAVModel, n: int, uncertainty: Uncertainty, *, seed: int, purpose: str,
-                 substeps: int, h: float, block: int, external_force: np.ndarray) -> None:
+                 substeps: int, h: float, block: int, external_force: np.ndarray, background: bool = False) -> None:
         self.model, self.n, self.sub, self.h, self.block = model, int(n), int(substeps), float(h), int(block)
         self.seed, self.purpose = seed, purpose
         unc = uncertainty
@@ -240,52 +270,77 @@ class DisturbanceStream:
             unc.H_mu.on_grid(self.h, self.block * self.sub) if isinstance(unc.H_mu, SumOfSinusoids) else None)
         self.noisy = unc.aleatoric or unc.H_sigma is not None
         self.aleatoric = unc.aleatoric
-        self.keep_increments = unc.H_sigma is not None
         self.external_force = np.asarray(external_force, dtype=float)
         self.has_force = self.aleatoric or bool(np.any(self.external_force))
         self.has_wrench = self.grid is not None or self.aleatoric
+        self.active = self.has_wrench or self.has_force or self.noisy
+        """Whether there is anything to generate at all."""
         u = model.uav
         self._force_scale = u.mass * u.sigma_v / self.h
         self._torque_scale = u.inertia * u.sigma_eta / self.h
         self._LT = np.ascontiguousarray(model.L.T)
+        J, n_w = self.block * self.sub, model.n_w
+        self._bufs = [self._new_block(J, n_w) for _ in range(2 if background else 1)]
+        self._H = np.empty((J, self.n, 4)) if self.grid is not None else None
+        self._background = background and self.active
+        self._pool: Optional[ThreadPoolExecutor] = None
+        self._next: Optional[Future] = None
         self.reset()
 
+    def _new_block(self, J: int, n_w: int) -> _Block:
+        return _Block(self.block, J, self.n, n_w, self.has_wrench, self.has_force, self.noisy, self.external_force)
+
     def reset(self) -> None:
+        """Start again from block 0 with fresh generators (the same numbers as the first time)."""
+        self.close()
         self._b = -1
-        n_w = self.model.n_w
         if self.noisy:
+            n_w = self.model.n_w
             self._coarse = BrownianIncrements(self.seed, self.n, n_w, self.model.dt, self.purpose,
                                               stream="aleatoric", chunk=self.block)
             self._fine = BrownianIncrements(self.seed, self.n, n_w, self.h, self.purpose,
                                             stream="aleatoric_fine", chunk=self.block * self.sub)
-        J = self.block * self.sub
-        self.wrench = np.zeros((J, self.n, 4)) if self.has_wrench else None
-        self.force = np.zeros((J, self.n, 3)) if self.has_force else None
-        if self.force is not None:
-            self.force[...] = self.external_force
-        self.increments = None
+        if self._background:
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mujoco-disturbance")
+            self._next = self._pool.submit(self._fill, 0)
 
-    def fill(self, b: int) -> None:
-        """Generate block b (control steps [b B, (b + 1) B)); blocks are generated in order."""
+    def get(self, b: int) -> _Block:
+        """The disturbances of block b (control steps [b B, (b + 1) B)); b = 0, 1, 2, ... in order."""
         if b != self._b + 1:
             raise RuntimeError(f"disturbance blocks must be generated in order: {b} after {self._b}")
         self._b = b
+        if self._next is None:
+            return self._fill(b)
+        blk = self._next.result()
+        self._next = self._pool.submit(self._fill, b + 1)
+        return blk
+
+    def _fill(self, b: int) -> _Block:
+        blk = self._bufs[b % len(self._bufs)]
         B, s, n, n_w = self.block, self.sub, self.n, self.model.n_w
         if self.grid is not None:
-            H = self.grid.values(b * B * s)  # (B s, N, 4)
-            np.matmul(H, self._LT, out=self.wrench)
-        elif self.wrench is not None:
-            self.wrench[...] = 0.0
+            H = self.grid.values(b * B * s, out=self._H)  # (B s, N, 4)
+            np.matmul(H.reshape(-1, 4), self._LT, out=blk.wrench.reshape(-1, 4))
+        elif blk.wrench is not None:
+            blk.wrench[...] = 0.0
         if self.noisy:
-            dW = self._coarse.block()  # (B, N, n_w): the linear plant's increments
-            Z = self._fine.block().reshape(B, s, n, n_w)
-            dWf = refine_increments(dW, Z.transpose(1, 0, 2, 3)).transpose(1, 0, 2, 3).reshape(B * s, n, n_w)
+            dW = self._coarse.block(out=blk.dW)  # (B, N, n_w): the linear plant's increments
+            Z = self._fine.block(out=blk.increments)  # (B s, N, n_w), iid N(0, h)
+            refine_increments(dW, Z.reshape(B, s, n, n_w), out=Z.reshape(B, s, n, n_w))  # bridged in place
             if self.aleatoric:
-                np.multiply(dWf[..., 0:3], self._force_scale, out=self.force)
-                self.force += self.external_force
-                self.wrench[..., 1:4] += dWf[..., 3:6] * self._torque_scale
-            if self.keep_increments:
-                self.increments = dWf
+                np.multiply(Z[..., 0:3], self._force_scale, out=blk.force)
+                if np.any(self.external_force):
+                    blk.force += self.external_force
+                np.multiply(Z[..., 3:6], self._torque_scale, out=blk.tmp3)
+                blk.wrench[..., 1:4] += blk.tmp3
+        return blk
+
+    def close(self) -> None:
+        """Stop the worker thread, if any (also done by reset)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+            self._next = None
 
 
 # --- stepping backends ---------------------------------------------------------------------------
@@ -303,9 +358,10 @@ class _BatchBackend:
         self.xfrc = self.batch.bind("xfrc_applied")
         self.warnings = self.batch.warning[:, :, 1]  # (lastinfo, number) per warning: the counts
 
-    def step(self) -> tuple[Optional[np.ndarray], str]:
+    def step(self, ids: Optional[np.ndarray] = None) -> tuple[Optional[np.ndarray], str]:
+        """One physics step of the simulations ``ids`` (None: all); returns the ids that raised and a message."""
         try:
-            self.batch.step()
+            self.batch.step(ids)
         except self._error as e:
             return e.ids, str(e)
         return None, ""
@@ -340,9 +396,10 @@ class _SerialBackend:
             self.qpos[i], self.qvel[i] = d.qpos, d.qvel
             self.warnings[i] = d.warning.number[: len(WARNING_NAMES)]
 
-    def step(self) -> tuple[Optional[np.ndarray], str]:
+    def step(self, ids: Optional[np.ndarray] = None) -> tuple[Optional[np.ndarray], str]:
         m, failed, msg = self.model, [], ""
-        for i, d in enumerate(self.datas):
+        for i in range(len(self.datas)) if ids is None else ids:
+            d = self.datas[i]
             d.ctrl[:] = self.ctrl[i]
             d.xfrc_applied[:] = self.xfrc[i]
             try:
@@ -439,19 +496,27 @@ class MujocoPlant:
         self._has_ext_torque = bool(np.any(self._ext_torque))
         self._general_mu = unc.H_mu is not None and not isinstance(unc.H_mu, SumOfSinusoids)
         self._dist = DisturbanceStream(model, self.n, unc, seed=seed, purpose=purpose, substeps=self.substeps,
-                                       h=self.h, block=cfg.block, external_force=np.asarray(cfg.external_force))
+                                       h=self.h, block=cfg.block, external_force=np.asarray(cfg.external_force),
+                                       background=cfg.background)
+        self._blk: Optional[_Block] = None
         self._has_wrench = self._dist.has_wrench or self._general_mu or unc.H_sigma is not None
         self._has_force = self._dist.has_force
         # Work buffers.
         N = self.n
-        self._qq = np.empty((N, 4, 4))
-        self._R = np.empty((N, 9))
-        self._R3 = self._R.reshape(N, 3, 3)
+        # Component-major (SoA) work arrays: numpy's inner loops then run over the N rollouts.
+        self._qT = np.empty((4, N))
+        self._qqT = np.empty((4, 4, N))
+        self._RT = np.empty((9, N))  # rows R_11, R_12, ..., R_33 of each rollout's rotation matrix
+        self._RT3 = self._RT.reshape(3, 3, N)
+        self._MT = np.ascontiguousarray(_QQ_TO_R.T)
+        self._rot = np.empty((3, 3, N))
         self._tmp = np.empty(N)
         self._tmp2 = np.empty(N)
         self._u = np.empty((N, 4))
         self._c = np.empty((N, 4))
         self._w = np.empty((N, 4))
+        self._uc = np.empty((N, 4))
+        self._clipped = np.empty((N, 4), dtype=bool)
         self._U_last: Optional[np.ndarray] = None
         self._xbuf = (np.zeros((N, 12)), np.zeros((N, 12)))
         self.x = self._xbuf[1]
@@ -461,20 +526,22 @@ class MujocoPlant:
 
     # --- state ---------------------------------------------------------------------------------
     def _measure(self, out: np.ndarray, psi_prev: np.ndarray) -> None:
-        """The 12-state into ``out`` (N, 12) and the rotation matrix into self._R, from the simulation state."""
+        """The 12-state into ``out`` (N, 12) and the rotation matrices into self._RT, from the simulation state."""
         np.copyto(out[:, 0:3], self._pos)
         np.copyto(out[:, 3:6], self._lin)
         np.copyto(out[:, 9:12], self._ang)
-        q = self._quat
-        np.multiply(q[:, :, None], q[:, None, :], out=self._qq)
-        np.matmul(self._qq.reshape(self.n, 16), _QQ_TO_R, out=self._R)
-        R, t, t2 = self._R, self._tmp, self._tmp2
-        np.arctan2(R[:, 7], R[:, 8], out=out[:, 6])
-        np.negative(R[:, 6], out=t)
-        np.clip(t, -1.0, 1.0, out=t)
-        np.arcsin(t, out=out[:, 7])
+        qT = self._qT
+        np.copyto(qT, self._quat.T)
+        np.multiply(qT[:, None, :], qT[None, :, :], out=self._qqT)
+        np.matmul(self._MT, self._qqT.reshape(16, self.n), out=self._RT)
+        R, t, t2 = self._RT, self._tmp, self._tmp2
+        np.arctan2(R[7], R[8], out=out[:, 6])
+        np.maximum(R[6], -1.0, out=t)  # |R_31| <= 1 up to rounding
+        np.minimum(t, 1.0, out=t)
+        np.arcsin(t, out=t)
+        np.negative(t, out=out[:, 7])
         # psi within pi of the previous step's (continuous yaw): psi = raw + 2 pi round((prev - raw) / 2 pi).
-        np.arctan2(R[:, 3], R[:, 0], out=t)
+        np.arctan2(R[3], R[0], out=t)
         np.subtract(psi_prev, t, out=t2)
         t2 *= 1.0 / _TWO_PI
         np.rint(t2, out=t2)
@@ -507,6 +574,7 @@ class MujocoPlant:
         self._clip = np.zeros((self.n, 4), dtype=np.int64)
         self._clip_frozen = np.zeros((self.n, 4), dtype=np.int64)
         self._retired = np.zeros(self.n, dtype=bool)
+        self._active: Optional[np.ndarray] = None  # ids still simulated (None: all)
         self._bad = np.zeros(self.n, dtype=bool)
         self._any_bad = False
         self._warn_prev = np.array(self._sim.warnings, dtype=np.int64)
@@ -527,36 +595,43 @@ class MujocoPlant:
             out = np.empty((sub, N, 12))
         dist = self._dist
         B = dist.block
-        if k % B == 0 and (dist.has_wrench or dist.has_force or dist.keep_increments):
-            dist.fill(k // B)
+        if k % B == 0 and dist.active:
+            self._blk = dist.get(k // B)
+        blk = self._blk
         if U is not self._U_last:  # the reference is held for many control steps
             np.matmul(U, self._LT, out=self._c)
             self._c += self._hover
             self._U_last = U
         x_prev = self.x
-        u, ctrl, R3 = self._u, self._ctrl, self._R3
+        u, ctrl, RT3 = self._u, self._ctrl, self._RT3
+        force_T, torque_T = self._xf_force.T, self._xf_torque.T
         for i in range(sub):
             j = (k % B) * sub + i
             # Control: u = -K x + L U + m g e_1, clipped to the actuators' ranges (counted).
             np.matmul(x_prev, self._nKT, out=u)
             u += self._c
-            np.clip(u, self._lo, self._hi, out=ctrl)
-            self._clip += u != ctrl
+            uc = self._uc
+            np.maximum(u, self._lo, out=uc)
+            np.minimum(uc, self._hi, out=uc)
+            np.copyto(ctrl, uc)
+            np.not_equal(u, uc, out=self._clipped)
+            np.add(self._clip, self._clipped, out=self._clip)
             # Disturbance wrench through xfrc_applied (world frame, at the centre of mass).
             if self._has_wrench:
                 w = self._wrench(j, x_prev, (k * sub + i) * self.h)
-                np.multiply(R3[:, :, 2], w[:, 0:1], out=self._xf_force)
+                np.multiply(RT3[:, 2], w[:, 0], out=force_T)  # thrust along body z, in world
                 if self._has_force:
-                    self._xf_force += dist.force[j]
-                np.einsum("nij,nj->ni", R3, w[:, 1:4], out=self._xf_torque)
+                    self._xf_force += blk.force[j]
+                np.multiply(RT3, w[:, 1:4].T, out=self._rot)  # body moments rotated to world: R tau
+                np.sum(self._rot, axis=1, out=torque_T)
                 if self._has_ext_torque:
                     self._xf_torque += self._ext_torque
             else:
                 if self._has_force:
-                    np.copyto(self._xf_force, dist.force[j])
+                    np.copyto(self._xf_force, blk.force[j])
                 if self._has_ext_torque:
                     np.copyto(self._xf_torque, self._ext_torque)
-            failed, msg = self._sim.step()
+            failed, msg = self._sim.step(self._active)
             # Measured state: the loop's own (two buffers: the previous one gives the yaw branch).
             xi = self._xbuf[(k * sub + i) % 2]
             self._measure(xi, x_prev[:, 8])
@@ -577,18 +652,18 @@ class MujocoPlant:
 
     def _wrench(self, j: int, x: np.ndarray, t: float) -> np.ndarray:
         """Body-frame input-channel wrench (N, 4) at physics step j of the current block."""
-        dist, unc = self._dist, self.uncertainty
+        blk, unc = self._blk, self.uncertainty
         if not (self._general_mu or unc.H_sigma is not None):
-            return dist.wrench[j]
+            return blk.wrench[j]
         w = self._w
-        if dist.wrench is not None:
-            np.copyto(w, dist.wrench[j])
+        if blk is not None and blk.wrench is not None:
+            np.copyto(w, blk.wrench[j])
         else:
             w[...] = 0.0
         if self._general_mu:
             w += np.asarray(unc.H_mu(x, t), dtype=float) @ self._LT
         if unc.H_sigma is not None:
-            dWf = dist.increments[j]
+            dWf = blk.increments[j]
             w += np.einsum("nmw,nw->nm", unc.H_sigma(x), dWf / self.h) @ self._LT
         return w
 
@@ -612,14 +687,20 @@ class MujocoPlant:
         self._flag(np.flatnonzero(rose.any(1)), "")
 
     def quarantine(self, mask: np.ndarray, x0: np.ndarray) -> np.ndarray:
-        """Reset the masked (diverged) rollouts to x0; their clipping counts stop there."""
+        """Put the masked (diverged) rollouts back to x0 and stop simulating them.
+
+        The closed loop never records them again, so they are held at x0 rather than flown on
+        (where they could diverge again, overflow and fill the log with MuJoCo warnings); their
+        clipping and warning counts stop at the divergence.
+        """
         mask = np.asarray(mask, dtype=bool)
         ids = np.flatnonzero(mask)
         if ids.size == 0:
-            return self.x
+            return self.x.copy()
         newly = mask & ~self._retired
         self._clip_frozen[newly] = self._clip[newly]
         self._retired |= mask
+        self._active = np.flatnonzero(~self._retired).astype(np.int32)
         self._sim.reset(ids.astype(np.int32))
         self._write_state(np.asarray(x0, dtype=float), ids)
         x = self.x
@@ -661,6 +742,8 @@ class MujocoPlant:
         }
 
     def close(self) -> None:
+        """Stop the disturbance worker thread (a later reset starts it again)."""
+        self._dist.close()
         self._sim.close()
 
 

@@ -152,7 +152,7 @@ def build_quadrotor(
     timestep: float = 0.002,
     integrator: str = "euler",
     thrust_to_weight: float = 2.0,
-    max_roll_pitch_moment: float = 1.5,
+    max_roll_pitch_moment: float = 1.4,
     max_yaw_moment: float = 1.0,
     air_density: float = 0.0,
     task: Optional[TaskConfig] = None,
