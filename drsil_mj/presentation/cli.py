@@ -141,6 +141,9 @@ def _evaluate_run(args: argparse.Namespace) -> int:
                   plant_options=plant_options, progress=True)
     ev.metrics["config"] = {"policy": args.policy, "plant": args.plant, "uncertain": args.uncertain,
                             "l1": args.l1, **{k: v.to_dict() for k, v in cfg.items()}}
+    plant_info = {k: v for k, v in ev.trajectory.info.items() if not isinstance(v, np.ndarray)}
+    if plant_info:  # the MuJoCo plant's actuator clipping and MuJoCo warnings
+        ev.metrics["plant_info"] = plant_info
     out = ev.save(args.out)
     print(_metrics_table(ev.metrics))
     print(f"wrote {out / 'metrics.json'} and {out / 'trajectories.npz'}")
