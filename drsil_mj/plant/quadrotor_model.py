@@ -97,7 +97,9 @@ class QuadrotorModel:
 
 def _parse(path: Path) -> mujoco.MjSpec:
     if not path.is_file():
-        raise QuadrotorModelError(f"quadrotor model file {path} does not exist")
+        hint = ("; the repository's assets/ folder ships with a source checkout (pip install -e .), otherwise "
+                "set MujocoConfig.model_path") if path == DEFAULT_MODEL_PATH else ""
+        raise QuadrotorModelError(f"quadrotor model file {path} does not exist{hint}")
     try:
         return mujoco.MjSpec.from_file(str(path))
     except Exception as e:  # mujoco raises ValueError for parse errors; be explicit about the file
