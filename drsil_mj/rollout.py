@@ -8,8 +8,8 @@ One function serves every planner (expert or learned, any object with
 with or without uncertainty and L1-DRAC. Everything is batched over a leading
 rollout axis; rollout i's randomness depends only on (seed, purpose, i).
 
-A rollout whose state turns non-finite or leaves ``RolloutConfig``'s bounds is
-flagged ``diverged`` (its recorded states are NaN from then on); it is never
+A rollout whose state turns non-finite or leaves ``RolloutConfig``'s bounds at any
+physics step is flagged ``diverged`` (its recorded states are NaN from then on); it is never
 dropped, and every metric reports the diverged rate.
 """
 
@@ -271,14 +271,16 @@ def rollout(
 
 
 def _out_of_bounds(block: np.ndarray, cfg: RolloutConfig) -> np.ndarray:
-    """(N,) rollouts with a non-finite state anywhere in a (T, N, 12) block, or out of bounds at its end.
+    """(N,) rollouts with a non-finite or out-of-bounds state anywhere in a (T, N, 12) block.
 
-    Non-finite values persist, and so does a real divergence, so one whole-block sum and a
-    look at the last state suffice; per-rollout work happens only when they trip.
+    A few whole-block reductions decide whether any state of any rollout is out of bounds (NaN
+    propagates through max/min and sum); only then are the rollouts examined one by one. Every
+    physics step is checked, and the result for a rollout never depends on the others.
     """
-    last = block[-1]
-    if (np.isfinite(block.sum()) and np.abs(last[:, 0:3]).max() <= cfg.position_bound
-            and np.abs(last[:, 6:8]).max() <= cfg.tilt_bound):
+    pos, tilt = block[..., 0:3], block[..., 6:8]
+    inside = (np.isfinite(block.sum()) and pos.max() <= cfg.position_bound and -pos.min() <= cfg.position_bound
+              and tilt.max() <= cfg.tilt_bound and -tilt.min() <= cfg.tilt_bound)
+    if inside:
         return np.zeros(block.shape[1], dtype=bool)
     return _bad(block, cfg).any(0)
 

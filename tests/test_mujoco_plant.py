@@ -308,6 +308,14 @@ def test_small_reference_steps_give_the_same_response_on_both_plants(model):
     assert dev_lin[3] <= euler[3] + 0.02
     # Every step settles at its reference on both plants.
     np.testing.assert_allclose(mj[:, -1][:, ref], d1, atol=1e-5)
+    # With the linear plant's Euler step as fine as the physics step (dt = 0.002), every channel,
+    # yaw included, agrees within 5 % of the step: the 6 % at dt = 0.01 is the paper's discretization.
+    fine = UAVModel(timing=TimingConfig(dt=0.002, planner_period=0.1, horizon=1.0))
+    mj_f = _run(MujocoPlant(fine, 4), x0, d1, 2500)
+    lin_f = _run(LinearPlant(fine, 4), x0, d1, 2500)
+    dev_f = np.abs(mj_f[..., ref] - lin_f[..., ref]).max(axis=(1, 2)) / size
+    print(f"at dt = 0.002: rigid vs linear {np.round(dev_f, 4)}")
+    assert (dev_f < 0.05).all()
 
 
 def test_constant_epistemic_uncertainty_is_a_reference_offset_on_the_rigid_body():

@@ -83,3 +83,45 @@ def test_bad_inputs_are_rejected(model, expert):
         rollout(model, expert, np.full((2, 12), np.nan))
     with pytest.raises(Exception, match="plant must be one of"):
         rollout(model, expert, np.zeros((2, 12)), plant="nonesuch")
+
+
+def test_transient_excursion_is_flagged_whatever_the_other_rollouts_do(model):
+    """A tilt beyond the bound that recovers within a planner period is still caught, by itself."""
+    from drsil_mj.plant.linear import LinearPlant
+
+    class Kick(LinearPlant):
+        def step(self, U, out=None):
+            res = super().step(U, out)
+            if self._k == 13:  # mid-way through the second planner period
+                res[-1][0, 6] = 2.0  # rollout 0 tilts past 1.2 rad for one step...
+            elif self._k == 14:
+                res[-1][0, 6] = 0.0  # ...and comes back
+            return res
+
+    class Hold:
+        def act(self, s):
+            return np.zeros((s.shape[0], 4))
+
+    x0 = np.zeros((3, 12))
+    tr = rollout(model, Hold(), x0, plant=Kick(model, 3))
+    assert tr.diverged.tolist() == [True, False, False] and tr.diverged_step[0] == 13
+
+
+def test_metrics_skip_empty_windows_but_count_the_divergence(model, task):
+    from drsil_mj.evaluation.metrics import per_rollout, summarize
+
+    class Runaway:
+        def act(self, s):
+            a = np.zeros((s.shape[0], 4))
+            a[0, 0] = 50.0  # rollout 0 is out of bounds within the first planner period
+            return a
+
+    x0 = np.zeros((4, 12))
+    x0[:, 0], x0[:, 2] = -0.8, 1.0
+    tr = rollout(model, Runaway(), x0)
+    ref = rollout(model, Runaway(), x0)  # any reference on the same grid
+    stats = per_rollout(tr, ref, task)
+    assert np.isnan(stats.tracking_mse[0]) and np.isfinite(stats.tracking_mse[1:]).all()
+    m = summarize(stats, seed=0, n_bootstrap=50)
+    assert m["diverged_rate"]["value"] == 0.25 and m["n_diverged"] == 1
+    assert np.isfinite(m["tracking_rmse"]["value"])

@@ -13,13 +13,16 @@ The imitation gap compares positions at the control steps (every dt), where the
 expert's nominal deterministic rollout from the same initial condition is
 defined on either plant. A diverged rollout stays in every metric: its
 statistics are taken over its finite record (before it was flagged), and
-``diverged_rate`` / ``n_diverged`` report it. Intervals are percentile
+``diverged_rate`` / ``n_diverged`` report it; only where its record has no
+finite value in a metric's window (e.g. it diverged before the 2 s of
+``tracking_rmse``) does that one metric skip it. Intervals are percentile
 bootstraps over rollouts from a Generator derived from the evaluation's seed.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from typing import Any
 
 import numpy as np
@@ -59,7 +62,10 @@ def per_rollout(traj: Trajectory, expert: Trajectory, task: TaskConfig, tracking
     p_exp = expert.control_states[..., 0:3]
     if p_ctrl.shape != p_exp.shape:
         raise ValueError(f"expert reference on a different time grid: {p_exp.shape} vs {p_ctrl.shape}")
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        # A rollout that diverged early may have no finite value in a window: its statistic is NaN,
+        # and the summaries below skip it for that metric (diverged_rate still counts it).
+        warnings.simplefilter("ignore", RuntimeWarning)
         gap = np.nanmax(np.linalg.norm(p_ctrl - p_exp, axis=-1)[:, 1:], axis=1)
         pos = traj.positions
         finite = np.isfinite(pos).all(-1)
@@ -87,16 +93,23 @@ _STATISTICS = {
 
 
 def summarize(stats: PerRollout, seed: int, n_bootstrap: int = 1000) -> dict[str, Any]:
-    """Every metric as {"value", "ci95": [low, high]}, plus n_rollouts, n_diverged, seed."""
+    """Every metric as {"value", "ci95": [low, high]}, plus n_rollouts, n_diverged, seed.
+
+    A metric no rollout has finite data for (all diverged before its window) is null.
+    """
     n = len(stats.diverged)
     rng = generator(seed, "evaluate", 2_000_000)
     idx = rng.integers(0, n, size=(n_bootstrap, n))
     out: dict[str, Any] = {}
     for key, (field, fn) in _STATISTICS.items():
-        v = np.nan_to_num(getattr(stats, field), nan=0.0)
-        value = float(fn(v))
-        boot = np.array([fn(v[i]) for i in idx]) if n_bootstrap else np.array([value])
-        lo, hi = np.percentile(boot, [2.5, 97.5])
+        v = np.asarray(getattr(stats, field), dtype=float)
+        finite = np.isfinite(v)
+        if not finite.any():
+            out[key] = {"value": None, "ci95": [None, None]}  # JSON null: no rollout has data here
+            continue
+        value = float(fn(v[finite]))
+        boot = [fn(v[i][finite[i]]) for i in idx if finite[i].any()] if n_bootstrap else [value]
+        lo, hi = np.percentile(np.array(boot), [2.5, 97.5])
         out[key] = {"value": value, "ci95": [float(lo), float(hi)]}
     out["n_rollouts"] = int(n)
     out["n_diverged"] = int(stats.diverged.sum())

@@ -2,7 +2,7 @@
 
 Schema (DESIGN.md, "CLI"): ``{"cases": [{"plant", "case", "metrics"}], "config": {...}}`` where
 ``metrics`` holds every key of :data:`~drsil_mj.evaluation.metrics.METRIC_KEYS` as
-``{"value": float, "ci95": [low, high]}`` plus ``n_rollouts``, ``n_diverged`` and ``seed``
+``{"value": float, "ci95": [low, high]}`` (all three null where no rollout has data for it) plus ``n_rollouts``, ``n_diverged`` and ``seed``
 (integers). Extra keys per case (e.g. ``method``, sweep parameters) are allowed. Nothing that
 varies between runs of the same command (wall times, dates) goes into it, so the same seed on the
 same machine gives an identical file; timings go to a separate file.
@@ -78,9 +78,11 @@ def validate_summary(d: Any) -> None:
             if not isinstance(v, Mapping) or set(v) != {"value", "ci95"}:
                 _fail(f"{where}.metrics.{key}", "must be {'value': number, 'ci95': [low, high]}")
             nums = [v["value"], *v["ci95"]] if isinstance(v["ci95"], list) and len(v["ci95"]) == 2 else None
+            if nums == [None, None, None]:
+                continue  # no rollout had data for this metric (all diverged before its window)
             if nums is None or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
                                        for x in nums):
-                _fail(f"{where}.metrics.{key}", f"value and ci95 must be finite numbers, got {v!r}")
+                _fail(f"{where}.metrics.{key}", f"value and ci95 must be finite numbers (or all null), got {v!r}")
             if not v["ci95"][0] <= v["ci95"][1]:
                 _fail(f"{where}.metrics.{key}.ci95", f"low > high: {v['ci95']!r}")
         for key in ("n_rollouts", "n_diverged", "seed"):
@@ -116,6 +118,7 @@ def markdown_table(d: Mapping[str, Any],
     rows = [head, "|" + "---|" * (2 + len(keys))]
     for c in d["cases"]:
         m = c["metrics"]
-        cells = [f"{m[k]['value']:.3g} [{m[k]['ci95'][0]:.3g}, {m[k]['ci95'][1]:.3g}]" for k in keys]
+        cells = [f"{m[k]['value']:.3g} [{m[k]['ci95'][0]:.3g}, {m[k]['ci95'][1]:.3g}]" if m[k]["value"] is not None
+                 else "n/a" for k in keys]
         rows.append(f"| {c['plant']} | {c['case']} | " + " | ".join(cells) + " |")
     return "\n".join(rows)

@@ -156,6 +156,9 @@ def _metrics_table(m: dict[str, Any]) -> str:
     rows = ["| metric | value | 95% CI |", "|---|---|---|"]
     for k in METRIC_KEYS:
         v = m[k]
+        if v["value"] is None:
+            rows.append(f"| {k} | n/a | |")
+            continue
         rows.append(f"| {k} | {v['value']:.4g} | [{v['ci95'][0]:.4g}, {v['ci95'][1]:.4g}] |")
     rows.append(f"| n_rollouts | {m['n_rollouts']} | |")
     return "\n".join(rows)
