@@ -3,6 +3,7 @@
     drsil-mj model      print (or --json) the matrices and gains
     drsil-mj demos      generate the expert demonstrations
     drsil-mj evaluate   Monte Carlo evaluation of the expert or a trained policy
+    drsil-mj render     offscreen video (MP4 / GIF) of MuJoCo rollouts
 
 Every verb that writes takes ``--out PATH`` and ``--seed N`` and runs on its
 defaults with no other flag; ``--config FILE`` (JSON/TOML) and
@@ -20,6 +21,7 @@ from typing import Any, Callable, Optional, Sequence
 import numpy as np
 
 from ..config import ConfigError
+from . import cmd_render
 from .settings import build, load_settings, merge, parse_overrides
 
 __all__ = ["main"]
@@ -159,6 +161,7 @@ def _metrics_table(m: dict[str, Any]) -> str:
 
 
 VERBS["evaluate"] = (_evaluate_parser, _evaluate_run, "Monte Carlo evaluation of the expert or a trained policy")
+VERBS["render"] = (cmd_render.add_arguments, cmd_render.run, cmd_render.HELP)
 
 
 # --- entry point ---------------------------------------------------------------------------

@@ -1,0 +1,404 @@
+"""Offscreen videos (drsil_mj.presentation.video, ``drsil-mj render``): decode, content, layout, GL backends, errors.
+
+Renders are tiny (at most 160 x 120, a few dozen frames). They skip only when no offscreen GL
+backend works AND DRSIL_MJ_REQUIRE_GL is unset; CI sets it (.ci/run), so there they run or fail.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import imageio.v2 as iio2
+import imageio.v3 as iio3
+import numpy as np
+import pytest
+
+from drsil_mj.config import ConfigError
+from drsil_mj.evaluation.monte_carlo import evaluate
+from drsil_mj.model import UAVModel
+from drsil_mj.planner.expert import ExpertPlanner
+from drsil_mj.plant.mujoco import MujocoConfig
+from drsil_mj.plant.uav import UAVConfig
+from drsil_mj.plant.uncertainty import UncertaintyConfig
+from drsil_mj.presentation import video as V
+from drsil_mj.presentation.cli import main
+from drsil_mj.task import TaskConfig
+from drsil_mj.timing import TimingConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+REQUIRE_GL = bool(os.environ.get("DRSIL_MJ_REQUIRE_GL"))
+HORIZON = 3.0  # s: short rollouts (metrics need more than the 2 s before tracking is scored)
+
+
+def _no_gl(reason: str) -> None:
+    if REQUIRE_GL:
+        pytest.fail(f"DRSIL_MJ_REQUIRE_GL is set but {reason}")
+    pytest.skip(reason)
+
+
+@pytest.fixture(scope="session")
+def backend() -> V.GLBackend:
+    try:
+        return V.select_gl_backend(announce=None)
+    except V.GLBackendError as e:
+        _no_gl(f"no offscreen GL backend: {e}")
+
+
+@pytest.fixture(scope="session")
+def task() -> TaskConfig:
+    return TaskConfig()
+
+
+@pytest.fixture(scope="session")
+def evaluations(task):
+    """Expert on the rigid body, nominal and uncertain, 2 rollouts of 3 s each (seed 0)."""
+    model = UAVModel(timing=TimingConfig(horizon=HORIZON))
+    expert = ExpertPlanner(task)
+    nominal = evaluate(expert, model=model, task=task, plant="mujoco", n=2, seed=0)
+    uncertain = evaluate(expert, model=model, task=task, plant="mujoco", uncertainty=UncertaintyConfig(), n=2, seed=0)
+    return {"nominal": nominal, "uncertain": uncertain}
+
+
+def _read(path: Path) -> np.ndarray:
+    if path.suffix == ".gif":
+        frames = iio3.imread(path, index=None)
+        return frames[..., :3]
+    return np.stack([f for f in iio2.get_reader(path)])
+
+
+def _line_clip(p0, p1, seconds: float, h: float = 0.002) -> V.Clip:
+    """A synthetic record: straight flight from p0 to p1 at constant speed, level."""
+    t = np.arange(int(round(seconds / h)) + 1) * h
+    s = (t / t[-1])[:, None]
+    x = np.zeros((t.size, 12))
+    x[:, 0:3] = (1 - s) * np.asarray(p0, float) + s * np.asarray(p1, float)
+    return V.Clip(t=t, x=x)
+
+
+def _red_text(strip: np.ndarray) -> int:
+    """Pixels of red text in an overlay strip (the darkened scene behind it is never this red)."""
+    s = strip.astype(int)
+    return int(((s[..., 0] > 150) & (s[..., 0] - np.maximum(s[..., 1], s[..., 2]) > 70)).sum())
+
+
+def _renderer(task, backend, **cfg) -> V.ReplayRenderer:
+    qm = MujocoConfig().build(UAVConfig(), task=task, visuals=True)
+    return V.ReplayRenderer(qm, task, V.VideoConfig(**cfg), backend)
+
+
+def _to_pixels(xy: np.ndarray, task: TaskConfig, cfg: V.VideoConfig) -> np.ndarray:
+    """Where the orthographic top-down camera puts world (x, y): (u, v) pixels."""
+    scale = cfg.height / (cfg.view_span * task.radius)
+    u = cfg.width / 2 + (xy[..., 0] - task.center[0]) * scale
+    v = cfg.height / 2 - (xy[..., 1] - task.center[1]) * scale
+    return np.stack([u, v], -1)
+
+
+# --- a short render decodes, with the right frames ------------------------------------------------
+@pytest.mark.parametrize("suffix", [".mp4", ".gif"])
+def test_short_render_decodes_with_duration_times_fps_frames(tmp_path, backend, task, evaluations, suffix):
+    cfg = V.VideoConfig(width=96, height=72, fps=10, duration=2.0)
+    clip = V.Clip.from_trajectory(evaluations["uncertain"].trajectory, 0)
+    report = V.render_video([clip], tmp_path / f"short{suffix}", task=task, config=cfg, announce=None)
+    frames = _read(report.path)
+    assert frames.shape == (20, 72, 96, 3) and report.frames == 20
+    assert (report.width, report.height, report.backend) == (96, 72, backend.name)
+    for f in frames:  # not blank: a scene with contrast, not one flat colour
+        assert f.std() > 10 and f.max() - f.min() > 100
+    # it is a moving picture: consecutive frames differ (the body flies at ~0.7 m/s)
+    assert all(np.abs(a.astype(int) - b).mean() > 0.05 for a, b in zip(frames[:-1], frames[1:]))
+    assert set(report.seconds) >= {"render", "overlay", "encode", "total"}
+
+
+def test_drone_centroid_follows_recorded_xy(tmp_path, backend, task, evaluations):
+    """Top-down: the body's pixel centroid is a linear map of the recorded (x, y), with the camera's scale and signs."""
+    cfg = V.VideoConfig(width=160, height=120, fps=10, duration=HORIZON, trail=0.0, shadows=False)
+    tr = evaluations["uncertain"].trajectory
+    clip = V.Clip.from_trajectory(tr, 1)
+    far = V.Clip(t=clip.t, x=np.where(np.arange(12) < 2, 50.0, clip.x))  # the same record, body out of view
+    video = _read(V.render_video([clip], tmp_path / "v.mp4", task=task, config=cfg, announce=None).path)
+    empty = _read(V.render_video([far], tmp_path / "bg.mp4", task=task, config=cfg, announce=None).path)
+    body = np.abs(video.astype(int) - empty).sum(-1) > 60
+    body[:, cfg.height - V.overlay_height(cfg.height):] = False  # the overlay's numbers differ between the two
+    k = V.frame_indices(clip.t, V.frame_times(len(video), cfg.fps))
+    assert len(video) == len(empty) == 30
+    xy = clip.x[k, 0:2]
+    centroids = []
+    for m in body:
+        v, u = np.nonzero(m)
+        assert 20 < u.size < 2000, "the body must be visible, and only the body"
+        centroids.append((u.mean(), v.mean()))
+    uv = np.array(centroids)
+    X = np.column_stack([xy, np.ones(len(xy))])
+    coef, *_ = np.linalg.lstsq(X, uv, rcond=None)
+    resid = uv - X @ coef
+    r2 = 1 - (resid**2).sum(0) / ((uv - uv.mean(0)) ** 2).sum(0)
+    assert (r2 > 0.95).all(), r2
+    scale = cfg.height / (cfg.view_span * task.radius)  # 50 px/m
+    assert coef[0, 0] == pytest.approx(scale, rel=0.1) and abs(coef[1, 0]) < 0.1 * scale  # u grows with x only
+    assert coef[1, 1] == pytest.approx(-scale, rel=0.1) and abs(coef[0, 1]) < 0.1 * scale  # v falls with y only
+    np.testing.assert_allclose(uv, _to_pixels(xy, task, cfg), atol=3.0)  # and sits where the camera puts it
+    assert np.ptp(xy, axis=0).min() > 0.3  # the record really moved in both x and y
+
+
+def test_frames_sample_the_record_at_the_video_fps():
+    t = np.arange(7501) * 0.002
+    k = V.frame_indices(t, V.frame_times(450, 30))
+    np.testing.assert_array_equal(k[:4], [0, 17, 33, 50])  # nearest physics sample to i / 30 s
+    assert np.abs(t[k] - np.arange(450) / 30).max() <= 0.001 + 1e-12
+    assert V.VideoConfig(fps=30).n_frames(15.0) == 450 and V.VideoConfig(fps=10, duration=2.0).n_frames(15.0) == 20
+
+
+def test_replay_shows_recorded_state_and_holds_after_divergence(backend, task):
+    clip = _line_clip((-0.6, -0.2, 1.0), (0.2, 0.4, 1.0), 2.0)
+    x = clip.x.copy()
+    x[600:] = np.nan  # diverged at t = 1.2 s
+    diverged = V.Clip(t=clip.t, x=x)
+    with _renderer(task, backend, width=96, height=72, trail=0.0) as r:
+        a = r.render(diverged, 599)
+        b = r.render(diverged, 900)  # past the divergence: the last finite state is held
+        c = r.render(clip, 900)  # the finite record really is elsewhere at that time
+        again = r.render(diverged, 599)
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(a, again)  # deterministic, no hidden state
+    assert np.abs(a.astype(int) - c).sum() > 0
+    frames = list(V.render_frames(_renderer(task, backend, width=160, height=120, fps=10, trail=0.0), [diverged], 15))
+    strip = frames[-1][120 - V.overlay_height(120):]
+    assert _red_text(strip) > 10  # "DIVERGED at 1.20 s" in red
+    assert _red_text(frames[11][120 - V.overlay_height(120):]) == 0  # t = 1.1 s: before it, a green margin
+
+
+def test_trail_fades_behind_the_body_and_turns_yellow_past_a_constraint(backend, task):
+    clip = _line_clip((0.3, -0.3, 1.0), (1.1, -0.3, 1.0), 2.0)  # crosses x = 0.8 at t = 1.25 s
+    k = clip.t.size - 1
+    with _renderer(task, backend, width=160, height=120, trail=2.5, shadows=False) as r:
+        with_trail = r.render(clip, k).astype(int)
+    with _renderer(task, backend, width=160, height=120, trail=0.0, shadows=False) as r:
+        without = r.render(clip, k).astype(int)
+    cfg = V.VideoConfig(width=160, height=120)
+    diff = with_trail - without
+    mask = np.abs(diff).sum(-1) > 30
+    v, u = np.nonzero(mask)
+    path_px = _to_pixels(clip.x[::50, 0:2], task, cfg)
+    near = np.min(np.hypot(u[:, None] - path_px[None, :, 0], v[:, None] - path_px[None, :, 1]), axis=1)
+    assert u.size > 50 and (near < 4).all()  # trail pixels lie on the flown path only
+    row = int(round(_to_pixels(np.array([0.0, -0.3]), task, cfg)[1]))
+    def px(x):  # noqa: E306
+        return int(round(_to_pixels(np.array([x, -0.3]), task, cfg)[0]))
+    old, new = np.abs(diff[row, px(0.45)]).sum(), np.abs(diff[row, px(0.68)]).sum()
+    assert 0 < old < new  # older segments are more transparent
+    safe, unsafe = diff[row, px(0.7)], diff[row, px(0.95)]
+    assert safe[2] > safe[0]  # blue inside the safe set
+    assert unsafe[1] - unsafe[2] > 40  # yellow past x = 0.8
+
+
+def test_overlay_time_and_constraint_distance_red_when_violated(backend, task):
+    safe = _line_clip((0.5, 0.0, 1.0), (0.5, 0.0, 1.0), 1.0)  # margin 0.3 m
+    unsafe = _line_clip((0.9, 0.0, 1.0), (0.9, 0.0, 1.0), 1.0)  # 0.1 m past x = 0.8
+    cfg = dict(width=160, height=120, fps=10, trail=0.0)
+    h = V.overlay_height(120)
+
+    def strips(clip):
+        return [f[120 - h:] for f in V.render_frames(_renderer(task, backend, **cfg), [clip], 3)]
+
+    s_safe, s_unsafe = strips(safe), strips(unsafe)
+
+    assert _red_text(s_unsafe[0]) > 10 and _red_text(s_safe[0]) == 0
+    assert np.abs(s_safe[0][:, :60].astype(int) - s_safe[2][:, :60]).sum() > 0  # the time changes
+    assert task.violation_depth(unsafe.x[0, 0:3]) == pytest.approx(0.1)
+
+
+# --- mosaic -------------------------------------------------------------------------------------
+def test_mosaic_layout_panels_and_captions(tmp_path, backend, task, evaluations):
+    ev = evaluations
+    by_case = dict(zip(V.MOSAIC_CASES, [ev["nominal"], ev["uncertain"], ev["uncertain"], ev["nominal"]]))
+    cfg = V.VideoConfig(width=96, height=72, fps=5, duration=1.0)
+    report = V.render_mosaic(by_case, task, tmp_path / "mosaic.gif", config=cfg, announce=None)
+    lines = max(len(V.caption_lines(V.PANEL_TITLES[c], 96, 72)) for c in V.MOSAIC_CASES)
+    assert lines == 2  # "DR and safe TaSIL + L1-DRAC, with uncertainty" needs two lines on a 96-pixel panel
+    ch = V.caption_height(72, lines)
+    frames = _read(report.path)
+    assert frames.shape == (5, 2 * (72 + ch) + 2, 2 * 96 + 2, 3)
+    # Panel by panel, the raw mosaic frame is the single render of that case's rollout under its caption.
+    clips = [V.Clip.from_trajectory(by_case[c].trajectory, 0, caption=V.PANEL_TITLES[c]) for c in V.MOSAIC_CASES]
+    mosaic = next(V.render_frames(_renderer(task, backend, width=96, height=72, fps=5), clips, 5, columns=2))
+    bars = []
+    for j, c in enumerate(V.MOSAIC_CASES):
+        r, col = divmod(j, 2)
+        y, x = r * (72 + ch + 2), col * (96 + 2)
+        single = next(V.render_frames(_renderer(task, backend, width=96, height=72, fps=5),
+                                      [V.Clip.from_trajectory(by_case[c].trajectory, 0)], 5))
+        np.testing.assert_array_equal(mosaic[y + ch:y + ch + 72, x:x + 96], single)
+        bar = mosaic[y:y + ch, x:x + 96]
+        assert (bar.max(-1) > 150).sum() > 20  # caption text
+        bars.append(bar)
+    assert all(np.any(bars[0] != b) for b in bars[1:])  # four different captions
+    np.testing.assert_array_equal(mosaic[72 + ch:72 + ch + 2], 12)  # the gutter between rows
+    with pytest.raises(ConfigError, match="missing drs_tasil_l1_uncertain"):
+        V.render_mosaic({c: by_case[c] for c in V.MOSAIC_CASES[:3]}, task, tmp_path / "x.gif", config=cfg)
+
+
+def test_mosaic_captions_are_the_paper_figure_titles():
+    assert tuple(V.PANEL_TITLES) == V.MOSAIC_CASES
+    figures = pytest.importorskip("drsil_mj.presentation.figures")
+    assert V._PAPER_TITLES == figures.PANEL_TITLES and V.PANEL_TITLES is figures.PANEL_TITLES
+
+
+# --- GL backends --------------------------------------------------------------------------------
+def _cli(args, env_changes, tmp_path, timeout=300):
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    env.update({k: v for k, v in env_changes.items() if v is not None})
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    return subprocess.run([sys.executable, "-m", "drsil_mj", "render", *args], env=env, cwd=tmp_path,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+TINY = ["--set", f"timing.horizon={HORIZON}", "--duration", "1", "--width", "64", "--height", "48", "--fps", "5"]
+
+
+@pytest.mark.parametrize("gl", ["egl", "osmesa", None])
+def test_each_gl_backend_renders(tmp_path, gl):
+    """MUJOCO_GL=egl, =osmesa, and unset (auto: EGL first, printed) each give the same, correct video."""
+    name = gl or "auto"
+    r = _cli([*TINY, "--out", f"{name}.mp4"], {"MUJOCO_GL": gl}, tmp_path)
+    if r.returncode == 3 and "no usable offscreen GL backend" in r.stderr:
+        _no_gl(f"MUJOCO_GL={gl}: {r.stderr.strip()}")
+    assert r.returncode == 0, r.stderr
+    expected = gl or "egl"
+    assert f"GL backend: {expected} (" in r.stdout
+    if gl is None:
+        assert "MUJOCO_GL unset: first that works of egl, osmesa" in r.stdout
+    frames = _read(tmp_path / f"{name}.mp4")
+    assert frames.shape == (5, 48, 64, 3) and frames.std() > 10
+
+
+def test_egl_and_osmesa_draw_the_same_picture(tmp_path):
+    outs = {}
+    for gl in ("egl", "osmesa"):
+        r = _cli([*TINY, "--out", f"{gl}.gif"], {"MUJOCO_GL": gl}, tmp_path)
+        if r.returncode == 3:
+            _no_gl(f"MUJOCO_GL={gl}: {r.stderr.strip()}")
+        assert r.returncode == 0, r.stderr
+        outs[gl] = _read(tmp_path / f"{gl}.gif").astype(int)
+    assert np.abs(outs["egl"] - outs["osmesa"]).mean() < 2.0  # both Mesa: the same scene, pixel for pixel or close
+
+
+@pytest.mark.parametrize("env,named", [
+    ({"PYOPENGL_PLATFORM": "glx"}, ("tried egl (", "osmesa (")),  # auto: both backends tried, both unusable
+    ({"MUJOCO_GL": "bogus"}, ("MUJOCO_GL='bogus'",)),  # forced to an unusable value
+    ({"MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "osmesa"}, ("tried egl (",)),
+])
+def test_no_usable_gl_backend_is_a_clear_error(tmp_path, env, named):
+    r = _cli(["--out", "v.mp4"], env, tmp_path, timeout=120)
+    assert r.returncode == 3, (r.stdout, r.stderr)
+    err = r.stderr
+    assert "no usable offscreen GL backend" in err and "apt-get install" in err and "libosmesa6" in err
+    assert "libegl1" in err and all(s in err for s in named)
+    assert "Traceback" not in err and "rollout" not in err  # failed before any work
+    assert not (tmp_path / "v.mp4").exists()
+
+
+# --- options and files --------------------------------------------------------------------------
+@pytest.mark.parametrize("field,value,message", [
+    ("camera", "side", "camera (--camera) must be one of 'top_down', 'chase'"),
+    ("fps", 0, "fps (--fps) must be an integer in [1, 120]"),
+    ("fps", 2.5, "fps (--fps) must be an integer"),
+    ("width", 0, "width (--width) must be an integer in [16, 3840]"),
+    ("height", -4, "height (--height) must be an integer in [16, 2160]"),
+    ("duration", 0.0, "duration (--duration) must be > 0"),
+    ("duration", -1.0, "duration (--duration) must be > 0"),
+    ("trail", -1.0, "trail (--trail) must be >= 0"),
+    ("antialias", 3, "antialias (--antialias) must be one of 0, 2, 4, 8"),
+])
+def test_bad_video_options_name_the_option_and_range(field, value, message):
+    with pytest.raises(ConfigError) as e:
+        V.VideoConfig(**{field: value})
+    assert message in str(e.value)
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--camera", "side"], "--camera"),
+    (["--fps", "0"], "--fps"),
+    (["--fps", "-3"], "--fps"),
+    (["--width", "0"], "--width"),
+    (["--height", "0"], "--height"),
+    (["--width", "97"], "even frame size"),
+    (["--duration", "0"], "--duration"),
+    (["--duration", "99"], "exceeds the rollout's horizon 15 s"),
+    (["--n", "0"], "--n must be a positive integer"),
+    (["--rollout", "2", "--n", "2"], "--rollout index 2 is out of range for --n 2"),
+    (["--rollout", "x"], "--rollout must be an integer"),
+    (["--mosaic", "--rollout", "0,1", "--n", "2"], "one rollout per case"),
+    (["--mosaic", "--l1"], "--mosaic shows the paper's four cases"),
+    (["--case", "tasil_uncertain", "--uncertain"], "give either --case or --uncertain"),
+    (["--policy", "no/such/run"], "--policy must be 'expert' or an existing training run directory"),
+    (["--seed", "-1"], "--seed"),
+])
+def test_bad_cli_options_fail_before_any_work(tmp_path, capsys, monkeypatch, args, message):
+    import drsil_mj.evaluation.monte_carlo as mc
+
+    def no_work(*a, **k):
+        raise AssertionError("an evaluation started despite a bad option")
+
+    monkeypatch.setattr(mc, "evaluate", no_work)
+    out = tmp_path / "v.mp4"
+    assert main(["render", "--out", str(out), *args]) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_output_suffix_must_be_mp4_or_gif(tmp_path, capsys):
+    assert main(["render", "--out", str(tmp_path / "v.avi")]) == 2
+    assert "must end in .mp4 or .gif" in capsys.readouterr().err
+
+
+def test_interrupted_write_leaves_no_file(tmp_path):
+    def frames():
+        for i in range(3):
+            yield np.full((16, 16, 3), 40 * i, np.uint8)
+        raise KeyboardInterrupt
+
+    for suffix in (".mp4", ".gif"):
+        with pytest.raises(KeyboardInterrupt):
+            V.write_video(frames(), tmp_path / f"v{suffix}", fps=5)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_same_command_same_video(tmp_path, capsys, backend):
+    args = ["render", *TINY, "--uncertain", "--n", "2", "--rollout", "1", "--seed", "3"]
+    assert main([*args, "--out", str(tmp_path / "a.mp4")]) == 0
+    out = capsys.readouterr().out
+    assert "shown: rollout 1:" in out and "wrote" in out
+    assert main([*args, "--out", str(tmp_path / "b.mp4")]) == 0
+    assert (tmp_path / "a.mp4").read_bytes() == (tmp_path / "b.mp4").read_bytes()
+    assert main([*args[:-1], "4", "--out", str(tmp_path / "c.mp4")]) == 0  # another seed, another run
+    assert (tmp_path / "a.mp4").read_bytes() != (tmp_path / "c.mp4").read_bytes()
+
+
+def test_render_defaults_write_results_render_video_mp4(tmp_path, monkeypatch, capsys, backend):
+    """No flags but tiny sizes: the default output path and camera."""
+    monkeypatch.chdir(tmp_path)
+    assert main(["render", *TINY]) == 0
+    frames = _read(tmp_path / "results" / "render" / "video.mp4")
+    assert frames.shape == (5, 48, 64, 3)
+    assert "top_down camera" in capsys.readouterr().out
+
+
+def test_cli_mosaic_of_the_paper_cases(tmp_path, capsys, backend):
+    pytest.importorskip("drsil_mj.control.l1_drac")
+    out = tmp_path / "m.gif"
+    assert main(["render", "--mosaic", *TINY, "--out", str(out)]) == 0
+    ch = V.caption_height(48, max(len(V.caption_lines(t, 64, 48)) for t in V.PANEL_TITLES.values()))
+    assert _read(out).shape == (5, 2 * (48 + ch) + 2, 2 * 64 + 2, 3)
+    text = capsys.readouterr().out
+    assert text.count("shown: rollout 0:") == 4 and "Expert + L1-DRAC, with uncertainty" in text
+
+
+def test_l1_config_is_built_lazily():
+    l1 = pytest.importorskip("drsil_mj.control.l1_drac")
+    from drsil_mj.presentation.cmd_render import _l1_config
+
+    assert isinstance(_l1_config({}), l1.L1Config)
