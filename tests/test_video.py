@@ -115,14 +115,13 @@ def test_short_render_decodes_with_duration_times_fps_frames(tmp_path, backend, 
 
 def test_drone_centroid_follows_recorded_xy(tmp_path, backend, task, evaluations):
     """Top-down: the body's pixel centroid is a linear map of the recorded (x, y), with the camera's scale and signs."""
-    cfg = V.VideoConfig(width=160, height=120, fps=10, duration=HORIZON, trail=0.0, shadows=False)
+    cfg = V.VideoConfig(width=160, height=120, fps=10, duration=HORIZON, trail=0.0, shadows=False, overlay=False)
     tr = evaluations["uncertain"].trajectory
     clip = V.Clip.from_trajectory(tr, 1)
     far = V.Clip(t=clip.t, x=np.where(np.arange(12) < 2, 50.0, clip.x))  # the same record, body out of view
     video = _read(V.render_video([clip], tmp_path / "v.mp4", task=task, config=cfg, announce=None).path)
     empty = _read(V.render_video([far], tmp_path / "bg.mp4", task=task, config=cfg, announce=None).path)
-    body = np.abs(video.astype(int) - empty).sum(-1) > 60
-    body[:, cfg.height - V.overlay_height(cfg.height):] = False  # the overlay's numbers differ between the two
+    body = np.abs(video.astype(int) - empty).sum(-1) > 60  # (no overlay: its numbers would differ too)
     k = V.frame_indices(clip.t, V.frame_times(len(video), cfg.fps))
     assert len(video) == len(empty) == 30
     xy = clip.x[k, 0:2]
@@ -165,7 +164,8 @@ def test_replay_shows_recorded_state_and_holds_after_divergence(backend, task):
     np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(a, again)  # deterministic, no hidden state
     assert np.abs(a.astype(int) - c).sum() > 0
-    frames = list(V.render_frames(_renderer(task, backend, width=160, height=120, fps=10, trail=0.0), [diverged], 15))
+    with _renderer(task, backend, width=160, height=120, fps=10, trail=0.0) as r:
+        frames = list(V.render_frames(r, [diverged], 15))
     strip = frames[-1][120 - V.overlay_height(120):]
     assert _red_text(strip) > 10  # "DIVERGED at 1.20 s" in red
     assert _red_text(frames[11][120 - V.overlay_height(120):]) == 0  # t = 1.1 s: before it, a green margin
@@ -201,10 +201,8 @@ def test_overlay_time_and_constraint_distance_red_when_violated(backend, task):
     cfg = dict(width=160, height=120, fps=10, trail=0.0)
     h = V.overlay_height(120)
 
-    def strips(clip):
-        return [f[120 - h:] for f in V.render_frames(_renderer(task, backend, **cfg), [clip], 3)]
-
-    s_safe, s_unsafe = strips(safe), strips(unsafe)
+    with _renderer(task, backend, **cfg) as r:
+        s_safe, s_unsafe = ([f[120 - h:] for f in V.render_frames(r, [c], 3)] for c in (safe, unsafe))
 
     assert _red_text(s_unsafe[0]) > 10 and _red_text(s_safe[0]) == 0
     assert np.abs(s_safe[0][:, :60].astype(int) - s_safe[2][:, :60]).sum() > 0  # the time changes
@@ -224,13 +222,14 @@ def test_mosaic_layout_panels_and_captions(tmp_path, backend, task, evaluations)
     assert frames.shape == (5, 2 * (72 + ch) + 2, 2 * 96 + 2, 3)
     # Panel by panel, the raw mosaic frame is the single render of that case's rollout under its caption.
     clips = [V.Clip.from_trajectory(by_case[c].trajectory, 0, caption=V.PANEL_TITLES[c]) for c in V.MOSAIC_CASES]
-    mosaic = next(V.render_frames(_renderer(task, backend, width=96, height=72, fps=5), clips, 5, columns=2))
+    with _renderer(task, backend, width=96, height=72, fps=5) as renderer:
+        mosaic = next(V.render_frames(renderer, clips, 5, columns=2))
+        singles = [next(V.render_frames(renderer, [V.Clip.from_trajectory(by_case[c].trajectory, 0)], 5))
+                   for c in V.MOSAIC_CASES]
     bars = []
-    for j, c in enumerate(V.MOSAIC_CASES):
+    for j, single in enumerate(singles):
         r, col = divmod(j, 2)
         y, x = r * (72 + ch + 2), col * (96 + 2)
-        single = next(V.render_frames(_renderer(task, backend, width=96, height=72, fps=5),
-                                      [V.Clip.from_trajectory(by_case[c].trajectory, 0)], 5))
         np.testing.assert_array_equal(mosaic[y + ch:y + ch + 72, x:x + 96], single)
         bar = mosaic[y:y + ch, x:x + 96]
         assert (bar.max(-1) > 150).sum() > 20  # caption text
@@ -284,6 +283,23 @@ def test_egl_and_osmesa_draw_the_same_picture(tmp_path):
         assert r.returncode == 0, r.stderr
         outs[gl] = _read(tmp_path / f"{gl}.gif").astype(int)
     assert np.abs(outs["egl"] - outs["osmesa"]).mean() < 2.0  # both Mesa: the same scene, pixel for pixel or close
+
+
+def test_render_after_mujoco_was_imported_without_mujoco_gl(tmp_path, backend):
+    """MuJoCo binds its default Renderer's GL platform at import (glfw when MUJOCO_GL is unset); ours still works."""
+    code = ("import mujoco, numpy as np\n"
+            "from mujoco.rendering.classic import gl_context\n"
+            "print('bound', gl_context.GLContext.__module__)\n"
+            "from drsil_mj.presentation import video as V\n"
+            "t = np.arange(501) * 0.002; x = np.zeros((501, 12)); x[:, 0] = np.linspace(-0.5, 0.5, 501); x[:, 2] = 1\n"
+            "r = V.render_video([V.Clip(t, x)], 'late.gif', config=V.VideoConfig(width=64, height=48, fps=5))\n"
+            "print('frames', r.frames, r.backend)\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    r = subprocess.run([sys.executable, "-c", code], env=env, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "bound mujoco.glfw" in r.stdout and "frames 5 " in r.stdout
+    assert _read(tmp_path / "late.gif").shape == (5, 48, 64, 3)
 
 
 @pytest.mark.parametrize("env,named", [

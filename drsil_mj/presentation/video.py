@@ -370,7 +370,8 @@ def _fit_font(text: str, size: int, width: int) -> Any:
 
 
 def _font_size(height: int) -> int:
-    return int(min(28, max(8, round(height / 20))))
+    """Overlay text size in pixels for frames of ``height`` pixels (9 px at 150 and below, 24 px from 432)."""
+    return int(min(24, max(9, round(height / 18))))
 
 
 def overlay_height(height: int) -> int:
