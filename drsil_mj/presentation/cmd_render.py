@@ -65,7 +65,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     v.add_argument("--duration", type=float, help="seconds to show from t = 0 (default: the whole rollout)")
     v.add_argument("--trail", type=float, default=3.0, help="seconds of fading trail (default 3; 0: none)")
     v.add_argument("--antialias", type=int, default=0,
-                   help=f"multisample anti-aliasing samples, one of {', '.join(map(str, ANTIALIAS_SAMPLES))} (default 0)")
+                   help=f"multisample anti-aliasing: {', '.join(map(str, ANTIALIAS_SAMPLES))} samples (default 0)")
     v.add_argument("--no-overlay", action="store_true", help="no time / constraint-distance strip")
     v.add_argument("--no-shadows", action="store_true", help="no shadows (faster)")
 
@@ -115,7 +115,8 @@ def _l1_config(cfg: dict[str, Any]) -> Any:
     try:
         from ..control.l1_drac import L1Config
     except ImportError as e:
-        raise ConfigError(f"L1-DRAC was asked for but its layer (drsil_mj.control.l1_drac) is not available: {e}") from e
+        raise ConfigError(f"L1-DRAC was asked for, but its layer (drsil_mj.control.l1_drac) is not available: "
+                          f"{e}") from e
     return L1Config()
 
 

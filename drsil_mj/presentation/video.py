@@ -40,6 +40,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import importlib
@@ -71,7 +72,7 @@ GL_PACKAGES = {
     "egl": "libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0",
     "osmesa": "libosmesa6",
 }
-"""Debian / Ubuntu packages that provide each backend (EGL: Mesa's software renderer; a GPU driver's EGL also works)."""
+"""Debian / Ubuntu packages of each backend (EGL: Mesa's software renderer; a GPU driver's EGL also works)."""
 CAMERAS = ("top_down", "chase")
 FORMATS = (".mp4", ".gif")
 MAX_WIDTH, MAX_HEIGHT = 3840, 2160  # the renderer sizes the model's offscreen framebuffer to the frame
@@ -85,7 +86,7 @@ _PAPER_TITLES = {
     "tasil_l1_uncertain": "TaSIL + L1-DRAC, with uncertainty",
     "drs_tasil_l1_uncertain": "DR and safe TaSIL + L1-DRAC, with uncertainty",
 }
-"""The paper's Fig. 1 panel titles, as in :data:`drsil_mj.presentation.figures.PANEL_TITLES` (a test keeps them equal)."""
+"""The paper's Fig. 1 panel titles, as :data:`drsil_mj.presentation.figures.PANEL_TITLES` (a test keeps them equal)."""
 try:  # one source of truth where the figures module is installed
     from .figures import PANEL_TITLES
 except ImportError:  # pragma: no cover - the figures layer is not part of every installation
@@ -121,6 +122,7 @@ class GLBackend:
 _PROBE = r"""
 import importlib, sys
 import mujoco
+import numpy as np
 ctx = importlib.import_module("mujoco." + sys.argv[1]).GLContext(32, 32)
 ctx.make_current()
 from OpenGL import GL
@@ -135,7 +137,6 @@ mujoco.mjv_defaultFreeCamera(m, cam)
 mujoco.mjv_updateScene(m, d, mujoco.MjvOption(), None, cam, mujoco.mjtCatBit.mjCAT_ALL, scn)
 rect = mujoco.MjrRect(0, 0, 32, 32)
 mujoco.mjr_render(rect, scn, con)
-import numpy as np
 px = np.zeros((32, 32, 3), np.uint8)
 mujoco.mjr_readPixels(px, None, rect, con)
 assert px.any(), "rendered an all-black frame"
@@ -145,7 +146,7 @@ con.free()
 ctx.free()
 """
 _PROBE_TIMEOUT_S = 120.0
-_selected: dict[tuple[str, str], GLBackend] = {}
+_selected: Optional[GLBackend] = None
 
 
 def _probe(name: str) -> tuple[Optional[str], str]:
@@ -176,15 +177,15 @@ def select_gl_backend(announce: Optional[Callable[[str], None]] = print) -> GLBa
     Unset: EGL, then OSMesa, each probed in a short subprocess (a failed GL start-up can
     poison the process that tried it); ``MUJOCO_GL`` is then set to the choice, so that a
     ``mujoco`` or ``dm_control`` imported later in this process agrees. The result is cached
-    per (``MUJOCO_GL``, ``PYOPENGL_PLATFORM``) and ``announce``-d (printed) once.
+    while ``MUJOCO_GL`` stays the same, and ``announce``-d (printed) when chosen.
 
     Raises:
       GLBackendError: naming the backends tried, why each failed, and the packages to install.
     """
+    global _selected
     requested = os.environ.get("MUJOCO_GL", "").strip().lower()
-    key = (requested, os.environ.get("PYOPENGL_PLATFORM", ""))
-    if key in _selected:
-        return _selected[key]
+    if _selected is not None and requested == _selected.name:
+        return _selected
     if requested:
         if requested not in GL_BACKENDS:
             raise GLBackendError(
@@ -200,8 +201,7 @@ def select_gl_backend(announce: Optional[Callable[[str], None]] = print) -> GLBa
         if renderer is not None:
             if not requested:
                 os.environ["MUJOCO_GL"] = name
-            backend = GLBackend(name=name, renderer=renderer, how=how)
-            _selected[key] = backend
+            backend = _selected = GLBackend(name=name, renderer=renderer, how=how)
             if announce is not None:
                 announce(f"GL backend: {name} ({how}); OpenGL renderer: {renderer}")
             return backend
@@ -280,7 +280,8 @@ def check_output_path(path: "str | os.PathLike[str]", config: VideoConfig) -> Pa
     p = Path(path)
     suffix = p.suffix.lower()
     if suffix not in FORMATS:
-        raise ConfigError(f"the video path (--out) must end in {' or '.join(FORMATS)} (MP4: H.264, GIF); got {str(p)!r}")
+        raise ConfigError(f"the video path (--out) must end in {' or '.join(FORMATS)} (H.264 MP4 or GIF); "
+                          f"got {str(p)!r}")
     if suffix == ".mp4":
         odd = [f"{_flag(n)} = {getattr(config, n)}" for n in ("width", "height") if getattr(config, n) % 2]
         if odd:
@@ -443,8 +444,9 @@ def _caption_bar(text: str, width: int, panel_height: int, lines: int) -> np.nda
     step = int(math.ceil(1.15 * _caption_size(panel_height)))
     top = (bh - step * len(rows)) / 2
     for i, row in enumerate(rows):
-        l, t, r, b = draw.textbbox((0, 0), row, font=font)
-        draw.text(((width - (r - l)) / 2 - l, top + i * step + (step - (b - t)) / 2 - t), row, font=font, fill=_WHITE)
+        x0, y0, x1, y1 = draw.textbbox((0, 0), row, font=font)
+        draw.text(((width - (x1 - x0)) / 2 - x0, top + i * step + (step - (y1 - y0)) / 2 - y0), row, font=font,
+                  fill=_WHITE)
     return np.asarray(img)
 
 
@@ -482,7 +484,7 @@ class ReplayRenderer:
         self._mj, self._to_qpos = mujoco, qpos_qvel_from_state
         self.config, self.task, self.quadrotor = config, task, quadrotor
         self.backend = backend if backend is not None else select_gl_backend()
-        m = quadrotor.model
+        m = copy.copy(quadrotor.model)  # the camera and buffer settings below stay this renderer's own
         self.model = m
         self._data = mujoco.MjData(m)
         cam_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, config.camera)
@@ -503,7 +505,6 @@ class ReplayRenderer:
         self._option = mujoco.MjvOption()
         self._trail_stride = 1
         self._trail_segments = 0
-        self._scene_geoms = m.ngeom + 16
         self._ctx = None
         self._con = None
         w, h = config.width, config.height
@@ -656,7 +657,8 @@ def render_frames(renderer: ReplayRenderer, clips: Sequence[Clip], n_frames: int
 
 # --- encoding ------------------------------------------------------------------------------------
 def write_video(frames: Iterable[np.ndarray], path: "str | os.PathLike[str]", fps: int, *,
-                progress: Optional[Any] = None, timings: Optional[dict[str, float]] = None) -> tuple[Path, int, tuple[int, ...]]:
+                progress: Optional[Any] = None,
+                timings: Optional[dict[str, float]] = None) -> tuple[Path, int, tuple[int, ...]]:
     """Encode frames to ``path`` (MP4: H.264 yuv420p; GIF) atomically; returns (path, frames written, frame shape).
 
     ``timings["encode"]`` accumulates the seconds spent handing frames to the encoder and finishing the file
