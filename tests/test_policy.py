@@ -1,0 +1,87 @@
+"""The MLP policy: architecture, input normalization saved with it, seeded initialization."""
+
+import numpy as np
+import pytest
+import torch
+
+from drsil_mj.config import ConfigError
+from drsil_mj.demos import DemoConfig, generate_demonstrations
+from drsil_mj.planner.base import TorchPlanner
+from drsil_mj.planner.policy import MLPPolicy, PolicyConfig, input_statistics
+from drsil_mj.seeding import torch_generator
+
+
+@pytest.fixture(scope="module")
+def demos():
+    return generate_demonstrations(DemoConfig(n_rollouts=3, steps=40))
+
+
+def test_default_architecture_is_the_papers(demos):
+    pi = MLPPolicy.from_demonstrations(None, demos.s, torch_generator(0))
+    layers = list(pi.net)
+    assert [type(m).__name__ for m in layers] == ["Linear", "GELU", "Linear", "GELU", "Linear"]
+    assert [(m.in_features, m.out_features) for m in layers[::2]] == [(16, 32), (32, 32), (32, 4)]
+    assert pi(torch.zeros(7, 16)).shape == (7, 4)
+    assert pi(torch.zeros(2, 5, 16)).shape == (2, 5, 4)
+    assert all(p.dtype == torch.float32 for p in pi.parameters())
+
+
+def test_normalization_from_demonstrations_is_a_saved_buffer(demos):
+    pi = MLPPolicy.from_demonstrations(None, demos.s, torch_generator(0))
+    flat = demos.s.reshape(-1, 16)
+    mean, std = flat.mean(0), flat.std(0)
+    np.testing.assert_allclose(pi.input_mean.numpy(), mean, rtol=1e-6, atol=1e-7)
+    varying = std > 1e-6
+    # altitude, vertical velocity, yaw, yaw rate and their references do not vary: centred, not scaled
+    assert set(np.flatnonzero(~varying)) >= {2, 5, 8, 11, 14, 15}
+    np.testing.assert_allclose(pi.input_std.numpy()[varying], std[varying], rtol=1e-6)
+    np.testing.assert_array_equal(pi.input_std.numpy()[~varying], 1.0)
+    state = pi.state_dict()
+    assert "input_mean" in state and "input_std" in state
+    # a fresh policy loaded from the state_dict (default buffers 0 / 1) reproduces the outputs
+    other = MLPPolicy(PolicyConfig())
+    other.load_state_dict(state)
+    s = torch.as_tensor(demos.s[:, :5], dtype=torch.float32)
+    torch.testing.assert_close(other(s), pi(s), rtol=0, atol=0)
+
+
+def test_without_normalization_buffers_are_identity(demos):
+    pi = MLPPolicy.from_demonstrations(PolicyConfig(normalize=False), demos.s, torch_generator(0))
+    np.testing.assert_array_equal(pi.input_mean.numpy(), 0.0)
+    np.testing.assert_array_equal(pi.input_std.numpy(), 1.0)
+
+
+def test_seeded_initialization_and_zero_output_layer(demos):
+    cfg = PolicyConfig(zero_output=False)
+    a = MLPPolicy.from_demonstrations(cfg, demos.s, torch_generator(3))
+    b = MLPPolicy.from_demonstrations(cfg, demos.s, torch_generator(3))
+    c = MLPPolicy.from_demonstrations(cfg, demos.s, torch_generator(4))
+    for pa, pb, pc in zip(a.parameters(), b.parameters(), c.parameters()):
+        assert torch.equal(pa, pb) and not torch.equal(pa, pc)
+    bound = 1 / np.sqrt(16)
+    assert a.net[0].weight.abs().max() <= bound
+    z = MLPPolicy.from_demonstrations(PolicyConfig(), demos.s, torch_generator(3))
+    assert torch.count_nonzero(z.net[-1].weight) == 0 and torch.count_nonzero(z.net[-1].bias) == 0
+    torch.testing.assert_close(z.net[0].weight, a.net[0].weight)  # same draws for the hidden layers
+    assert np.abs(TorchPlanner(z).act(demos.s[0])).max() == 0.0  # holds its reference
+
+
+def test_float64_policy_through_the_numpy_boundary(demos):
+    pi = MLPPolicy.from_demonstrations(PolicyConfig(dtype="float64", zero_output=False), demos.s, torch_generator(1))
+    out = TorchPlanner(pi).act(demos.s[0])
+    assert out.dtype == np.float64 and out.shape == (40, 4)
+    np.testing.assert_array_equal(out, pi(torch.from_numpy(demos.s[0])).detach().numpy())
+
+
+@pytest.mark.parametrize("kw, field", [
+    (dict(hidden=()), "hidden"), (dict(hidden=(32, 0)), "hidden[1]"), (dict(activation="swish"), "activation"),
+    (dict(dtype="float16"), "dtype"), (dict(std_floor=-1.0), "std_floor"), (dict(normalize=1), "normalize"),
+])
+def test_bad_policy_config(kw, field):
+    with pytest.raises(ConfigError, match=f"PolicyConfig.{field.split('[')[0]}"):
+        PolicyConfig(**kw)
+
+
+def test_statistics_need_planner_states():
+    with pytest.raises(ValueError, match=r"\(\.\.\., 16\)"):
+        input_statistics(np.zeros((3, 12)))
