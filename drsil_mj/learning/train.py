@@ -1,0 +1,392 @@
+"""Training an imitation policy: BC, TaSIL, DR-TaSIL, DRS-TaSIL (paper, Sections II-B and III).
+
+| method        | loss                                                           | paper     |
+|---------------|----------------------------------------------------------------|-----------|
+| ``bc``        | TaSIL of order p = 0                                           | Sec. II-A |
+| ``tasil``     | TaSIL of order p (default 1)                                   | eq. (3)   |
+| ``dr-tasil``  | TaSIL at the worst-case states of the W2 balls of radius rho_L | eq. (10)  |
+| ``drs-tasil`` | DR-TaSIL + lambda * the Wasserstein-CVaR safety penalty        | eq. (15)  |
+
+One function, :func:`train`, reads top to bottom: validate everything, build the
+data, rho_L, the policy and the optimizer, then loop over full-batch iterations
+(inner maximization, loss, step, dual update, log), then write the run directory:
+
+    RUN_DIR/policy.pt    the policy's state_dict (weights and input normalization), ``torch.load(weights_only=True)``
+    RUN_DIR/config.json  the full configuration (train, model, task, demonstrations, seed, rho_L and how it was obtained)
+    RUN_DIR/log.csv      one row per iteration: each loss term, achieved transport, gamma, constraint margins
+
+rho_L = rho + rho_a. rho (the L1-DRAC bound, a W2 distance) is a config value until
+the L1-DRAC layer supplies an estimate; rho_a is a config value or, when left unset,
+the Monte Carlo estimate of Proposition 1 (:mod:`drsil_mj.learning.rho`) under the
+*expert* before training (the learned policy does not exist yet; the paper's co-design
+loop is left open), over the position components by default (the constraints are on
+positions; see ``rho_a_components``). After training the same estimate under the
+trained policy is recorded in ``config.json`` for comparison.
+
+Defaults not fixed by the paper or DESIGN.md (aggregation smooth-max with temperature
+3e-3 and a zero-initialized output layer; rho = 0, rho_a over the position, lambda = 0.5)
+are justified with measurements in the README ("Learning") and by
+``benchmarks/sweep_imitation.py`` and ``benchmarks/sweep_safety.py``.
+
+Every random draw comes from the run's seed: the initial weights from
+``seeding.torch_generator(seed, "train")``, the rho_a Monte Carlo from the seed's
+"calibrate" streams; the inner maximization is deterministic.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import os
+import platform
+from pathlib import Path
+from typing import Any, Iterator, Optional
+
+import numpy as np
+import torch
+
+from ..config import (Config, ConfigError, check_choice, check_int, check_nonnegative, check_positive,
+                      check_range)
+from ..demos import Demonstrations
+from ..io import atomic_path, write_json, write_text
+from ..model import UAVModel
+from ..planner.expert import ExpertPlanner
+from ..planner.policy import MLPPolicy, PolicyConfig
+from ..seeding import torch_generator
+from ..task import TaskConfig
+from .dr_tasil import ASCENT_OBJECTIVES, GAMMA_MODES, PERTURB, WassersteinAdversary, dr_tasil_loss
+from .expert_data import ExpertData
+from .rho import COMPONENTS, estimate_rho_a
+from .safety import PENALTIES, SafetyConstraints, safe_loss, safety_penalty
+from .tasil import AGGREGATIONS, tasil_loss
+
+__all__ = ["METHODS", "RUN_FORMAT", "TrainConfig", "TrainResult", "resolve_device", "resolve_rho", "train"]
+
+METHODS = ("bc", "tasil", "dr-tasil", "drs-tasil")
+RUN_FORMAT = "drsil-mj/train-run/v1"
+SCHEDULES = ("cosine", "constant")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig(Config):
+    """Everything that defines a training run (the seed and device are given to :func:`train`)."""
+
+    method: str = "tasil"
+    """One of bc, tasil, dr-tasil, drs-tasil."""
+    p: Optional[int] = None
+    """TaSIL order in {0, 1, 2}; unset: 0 for bc, 1 otherwise (paper); bc allows only 0."""
+    aggregation: str = "smooth-max"
+    """Over time: mean, max (eq. 3) or smooth-max (log-sum-exp, an upper bound of eq. 3's max)."""
+    temperature: float = 3e-3
+    """Smooth-max temperature tau (> 0), in the units of each term (m per planner step for the values)."""
+    iterations: int = 1000
+    """Full-batch optimizer steps (>= 1); paper: 1000."""
+    lr: float = 1e-3
+    """AdamW learning rate (> 0)."""
+    weight_decay: float = 1e-2
+    """AdamW decoupled weight decay (>= 0)."""
+    schedule: str = "cosine"
+    """Learning-rate schedule: cosine (decay to 0 over the iterations) or constant."""
+    policy: PolicyConfig = PolicyConfig()
+    """Network architecture, normalization and dtype."""
+    rho: float = 0.0
+    """rho (m, >= 0): W2 bound between the L1-augmented true system and the nominal stochastic one (0 until
+    the L1-DRAC layer estimates it)."""
+    rho_a: Optional[float] = None
+    """rho_a (m, >= 0) of Proposition 1; unset: estimated by Monte Carlo under the expert before training."""
+    rho_a_components: str = "position"
+    """State entries of the rho_a estimate: position (p) or state (all of x)."""
+    rho_a_initial: int = 16
+    """Initial conditions of the rho_a Monte Carlo (>= 1)."""
+    rho_a_noise: int = 16
+    """Noise realizations per initial condition of the rho_a Monte Carlo (>= 1)."""
+    delta_s: float = 0.1
+    """Risk level delta_s of the chance constraints, in (0, 1)."""
+    safety_weight: float = 0.5
+    """lambda (>= 0) of eq. (15); drs-tasil only (the paper's "lambda = 5" is L1-DRAC's lambda_s)."""
+    penalty: str = "relu"
+    """Penalty of the tightened constraints: relu (paper), elu or softplus."""
+    penalty_sharpness: float = 100.0
+    """kappa (1/m, > 0) of the elu / softplus penalties f(kappa Z) / kappa."""
+    safety_horizon: int = 1
+    """Planner steps of the nominal predictions penalized (>= 1); paper: 1."""
+    ascent_steps: int = 5
+    """Gradient-ascent steps of the inner maximization (>= 1); dr-tasil and drs-tasil."""
+    ascent_step_size: float = 1.0
+    """Ascent step as a fraction of 1 / (2 gamma), in (0, 1]."""
+    gamma: float = 1.0
+    """Initial Lagrange multiplier gamma of the transport constraint (> 0)."""
+    dual_rate: float = 0.5
+    """Dual update rate in [0, 1] of log gamma towards transport = rho_L (0: gamma fixed)."""
+    gamma_mode: str = "per-state"
+    """per-state (one gamma per expert state and order: eq. 10's balls) or shared (one per order)."""
+    perturb: str = "state"
+    """What the adversary perturbs: state (x, DESIGN.md) or all (x and d)."""
+    ascent_objective: str = "loss"
+    """What the ascent maximizes: loss (the per-state TaSIL loss, DESIGN.md) or value (its order-0 term)."""
+
+    def __post_init__(self) -> None:
+        o = type(self).__name__
+        check_choice(o, "method", self.method, METHODS)
+        if self.p is not None and (isinstance(self.p, bool) or self.p not in (0, 1, 2)):
+            raise ConfigError(f"{o}.p must be one of 0, 1, 2 (or unset); got {self.p!r}")
+        if self.method == "bc" and self.p not in (None, 0):
+            raise ConfigError(f"{o}.p = {self.p} with method 'bc': BC is TaSIL of order 0; use method 'tasil'")
+        check_choice(o, "aggregation", self.aggregation, AGGREGATIONS)
+        check_positive(o, "temperature", self.temperature)
+        check_int(o, "iterations", self.iterations)
+        check_positive(o, "lr", self.lr)
+        check_nonnegative(o, "weight_decay", self.weight_decay)
+        check_choice(o, "schedule", self.schedule, SCHEDULES)
+        if not isinstance(self.policy, PolicyConfig):
+            raise ConfigError(f"{o}.policy must be a PolicyConfig (a table of its fields)")
+        check_nonnegative(o, "rho", self.rho)
+        if self.rho_a is not None:
+            check_nonnegative(o, "rho_a", self.rho_a)
+        check_choice(o, "rho_a_components", self.rho_a_components, COMPONENTS)
+        check_int(o, "rho_a_initial", self.rho_a_initial)
+        check_int(o, "rho_a_noise", self.rho_a_noise)
+        check_range(o, "delta_s", self.delta_s, 0.0, 1.0, lo_open=True, hi_open=True)
+        check_nonnegative(o, "safety_weight (lambda)", self.safety_weight)
+        check_choice(o, "penalty", self.penalty, PENALTIES)
+        check_positive(o, "penalty_sharpness", self.penalty_sharpness)
+        check_int(o, "safety_horizon", self.safety_horizon)
+        check_int(o, "ascent_steps", self.ascent_steps)
+        check_range(o, "ascent_step_size", self.ascent_step_size, 0.0, 1.0, lo_open=True)
+        check_positive(o, "gamma", self.gamma)
+        check_range(o, "dual_rate", self.dual_rate, 0.0, 1.0)
+        check_choice(o, "gamma_mode", self.gamma_mode, GAMMA_MODES)
+        check_choice(o, "perturb", self.perturb, PERTURB)
+        check_choice(o, "ascent_objective", self.ascent_objective, ASCENT_OBJECTIVES)
+
+    @property
+    def order(self) -> int:
+        """The TaSIL order p actually used."""
+        return self.p if self.p is not None else (0 if self.method == "bc" else 1)
+
+    @property
+    def robust(self) -> bool:
+        """Whether the loss is the distributionally robust one (eq. 10)."""
+        return self.method in ("dr-tasil", "drs-tasil")
+
+    @property
+    def safe(self) -> bool:
+        """Whether the safety penalty (eq. 15) enters the loss."""
+        return self.method == "drs-tasil"
+
+
+@dataclasses.dataclass
+class TrainResult:
+    """What a training run produced."""
+
+    policy: MLPPolicy
+    """The trained policy (in eval mode, on the training device)."""
+    config: TrainConfig
+    log: list[dict[str, float]]
+    """One row per iteration (the CSV's columns)."""
+    rho: dict[str, Any]
+    """rho, rho_a, rho_L and where rho_a came from."""
+    run_dir: Optional[Path] = None
+
+
+def resolve_device(device: "str | torch.device") -> torch.device:
+    """A torch device; "cuda" where CUDA is unavailable is a clear error."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as e:
+        raise ConfigError(f"device must be cpu or cuda, got {device!r}") from e
+    if dev.type not in ("cpu", "cuda"):
+        raise ConfigError(f"device must be cpu or cuda, got {device!r}")
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("device 'cuda' was asked for but CUDA is not available on this machine; use --device cpu")
+    return dev
+
+
+def resolve_rho(config: TrainConfig, model: UAVModel, task: TaskConfig, expert: ExpertPlanner,
+                seed: int) -> dict[str, Any]:
+    """rho_L = rho + rho_a, with rho_a from the config or estimated under the expert."""
+    out: dict[str, Any] = {"rho": config.rho}
+    if config.rho_a is not None:
+        out.update(rho_a=config.rho_a, rho_a_source="config")
+    else:
+        est = estimate_rho_a(model, expert, task=task, n_initial=config.rho_a_initial, n_noise=config.rho_a_noise,
+                             seed=seed, components=config.rho_a_components)
+        if not math.isfinite(est.value):
+            raise ConfigError(f"the rho_a Monte Carlo under the expert diverged ({est.n_diverged} rollouts); "
+                              "set train.rho_a explicitly")
+        out.update(rho_a=est.value, rho_a_source="Monte Carlo under the expert", rho_a_estimate=est.to_dict())
+    out["rho_L"] = out["rho"] + out["rho_a"]
+    return out
+
+
+def _check_model_matches(demos: Demonstrations, model: UAVModel) -> None:
+    """The demonstrations must come from the model the safety term and rho_a use."""
+    gen = demos.config or {}
+    if "uav" in gen and gen["uav"] != model.uav.to_dict():
+        raise ConfigError("the demonstrations were generated with a different UAV configuration than the one "
+                          "given for training (compare their config's 'uav' with the settings' [uav])")
+    timing = gen.get("timing", {})
+    for key in ("dt", "planner_period"):
+        if key in timing and abs(timing[key] - getattr(model.timing, key)) > 1e-12:
+            raise ConfigError(f"the demonstrations' timing.{key} = {timing[key]} differs from the training "
+                              f"model's {getattr(model.timing, key)}")
+
+
+def train(
+    config: TrainConfig,
+    demos: Demonstrations,
+    *,
+    seed: int = 0,
+    out: "str | os.PathLike[str] | None" = None,
+    device: "str | torch.device" = "cpu",
+    model: Optional[UAVModel] = None,
+    task: Optional[TaskConfig] = None,
+    expert: Optional[ExpertPlanner] = None,
+    demos_source: str = "in-memory",
+    progress: bool = True,
+) -> TrainResult:
+    """Train ``config.method`` on ``demos``; write the run directory to ``out`` if given."""
+    # --- 0. everything is checked before any work -----------------------------------------
+    if not isinstance(config, TrainConfig):
+        raise TypeError(f"config must be a TrainConfig, got {type(config).__name__}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
+    dev = resolve_device(device)
+    model = model if model is not None else UAVModel()
+    task = task if task is not None else TaskConfig()
+    expert = expert if expert is not None else ExpertPlanner(task, planner_period=model.timing.planner_period)
+    if out is not None and Path(out).exists() and not Path(out).is_dir():
+        raise ConfigError(f"the run directory {out} exists and is not a directory")
+    _check_model_matches(demos, model)
+    p = config.order
+    dtype = config.policy.torch_dtype
+    data = ExpertData.from_demonstrations(demos, p, dtype=dtype, device=dev)
+    rho = resolve_rho(config, model, task, expert, int(seed))
+    rho_L = rho["rho_L"]
+
+    # --- 1. policy (normalized by the demonstrations), optimizer, schedule --------------------
+    policy = MLPPolicy.from_demonstrations(config.policy, demos.s, torch_generator(int(seed), "train")).to(dev)
+    optimizer = torch.optim.AdamW(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    if config.schedule == "cosine":
+        scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=config.iterations)
+    else:
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda _: 1.0)
+
+    # --- 2. the loss pieces: the W2 adversary (eq. 10) and the tightened constraints (eq. 14) ---
+    adversary = None
+    if config.robust:
+        adversary = WassersteinAdversary(data, p, rho_L, steps=config.ascent_steps,
+                                         step_size=config.ascent_step_size, gamma=config.gamma,
+                                         dual_rate=config.dual_rate, gamma_mode=config.gamma_mode,
+                                         perturb=config.perturb, objective=config.ascent_objective)
+    constraints = SafetyConstraints.build(model, task, rho_L, config.delta_s, dtype=dtype, device=dev)
+
+    # --- 3. full-batch iterations ---------------------------------------------------------------
+    safety_kw = dict(penalty=config.penalty, sharpness=config.penalty_sharpness, horizon=config.safety_horizon)
+    with _flush_denormals():
+        log: list[dict[str, float]] = []
+        iterations = range(1, config.iterations + 1)
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            iterations = bar = tqdm(iterations, desc=f"train {config.method}", unit="it", leave=False)
+        for it in iterations:
+            lr = optimizer.param_groups[0]["lr"]
+            # imitation loss: TaSIL at the expert states (eq. 3), or at the worst case of the W2 balls (eq. 10)
+            if adversary is not None:
+                terms = dr_tasil_loss(policy, data, adversary, config.aggregation, config.temperature)
+            else:
+                terms = tasil_loss(policy, data, p, config.aggregation, config.temperature)
+            # safety: tightened one-step predictions from the expert states (eq. 14); in the loss for drs-tasil
+            # (eq. 15), otherwise only measured for the log
+            if config.safe:
+                safety = safety_penalty(policy, data.s, constraints, **safety_kw)
+                loss = safe_loss(terms.total, safety, config.safety_weight)
+            else:
+                with torch.no_grad():
+                    safety = safety_penalty(policy, data.s, constraints, **safety_kw)
+                loss = terms.total
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            scheduler.step()
+            if adversary is not None:
+                adversary.update_dual(terms.ascent)
+
+            row = {"iteration": it, "lr": lr, "loss": float(loss.detach())}
+            for j, v in enumerate(terms.per_order.detach().tolist()):
+                row[f"order_{j}"] = v
+            row["safety_penalty"] = float(safety.penalty.detach())
+            if adversary is not None:
+                row["transport"] = float(terms.ascent.transport)
+                row["inner_gain"] = float(terms.ascent.inner_end - terms.ascent.inner_start)
+                row["gamma_median"] = float(adversary.gamma.median())
+            row["margin_max"] = safety.worst_margin
+            row["violation_fraction"] = safety.violation_fraction
+            log.append(row)
+            if not math.isfinite(row["loss"]):
+                raise FloatingPointError(f"training diverged at iteration {it}: loss = {row['loss']}")
+            if bar is not None and (it % 10 == 0 or it == config.iterations):
+                bar.set_postfix({k: f"{v:.3g}" for k, v in row.items() if k not in ("iteration", "lr")}, refresh=False)
+    policy.eval()
+
+    # --- 4. the run directory ---------------------------------------------------------------------
+    result = TrainResult(policy=policy, config=config, log=log, rho=rho)
+    if out is not None:
+        trained = estimate_rho_a(model, policy, task=task, n_initial=config.rho_a_initial,
+                                 n_noise=config.rho_a_noise, seed=int(seed), components=config.rho_a_components)
+        rho["rho_a_trained_policy"] = trained.to_dict()
+        result.run_dir = write_run(Path(out), result, seed=int(seed), device=str(dev), model=model, task=task,
+                                   demos=demos, demos_source=demos_source)
+    return result
+
+
+@contextlib.contextmanager
+def _flush_denormals() -> Iterator[None]:
+    """Flush subnormal floats to zero while training (CPU), then restore the default.
+
+    The double backward through GELU produces float32 subnormals (values below 1.2e-38),
+    on which x86 arithmetic is very slow: a TaSIL run measured several times slower
+    without this. Changing values below 1e-38 to 0 has no effect on the loss.
+    """
+    changed = torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        if changed:
+            torch.set_flush_denormal(False)
+
+
+
+
+def write_run(out: Path, result: TrainResult, *, seed: int, device: str, model: UAVModel, task: TaskConfig,
+              demos: Demonstrations, demos_source: str) -> Path:
+    """policy.pt, config.json and log.csv, each written atomically."""
+    out.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().to("cpu") for k, v in result.policy.state_dict().items()}
+    with atomic_path(out / "policy.pt", suffix=".pt") as tmp:
+        torch.save(state, tmp)
+    meta = {
+        "format": RUN_FORMAT,
+        "train": result.config.to_dict(),
+        "order": result.config.order,
+        "seed": seed,
+        "device": device,
+        "rho": result.rho,
+        "uav": model.uav.to_dict(),
+        "timing": model.timing.to_dict(),
+        "task": task.to_dict(),
+        "demos": {"source": demos_source, "n_rollouts": demos.n_rollouts, "steps": demos.steps,
+                  "generating_config": demos.config},
+        "final": result.log[-1],
+        "versions": {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__},
+    }
+    write_json(out / "config.json", meta)
+    columns = list(result.log[0])
+    lines = [",".join(columns)]
+    for row in result.log:
+        lines.append(",".join(str(row[c]) if c == "iteration" else f"{row[c]:.9g}" for c in columns))
+    write_text(out / "log.csv", "\n".join(lines) + "\n")
+    return out
