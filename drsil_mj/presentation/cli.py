@@ -20,6 +20,7 @@ from typing import Any, Callable, Optional, Sequence
 import numpy as np
 
 from ..config import ConfigError
+from . import cmd_train
 from .settings import build, load_settings, merge, parse_overrides
 
 __all__ = ["main"]
@@ -159,6 +160,7 @@ def _metrics_table(m: dict[str, Any]) -> str:
 
 
 VERBS["evaluate"] = (_evaluate_parser, _evaluate_run, "Monte Carlo evaluation of the expert or a trained policy")
+VERBS["train"] = (cmd_train.add_arguments, cmd_train.run, "train an imitation policy: bc, tasil, dr-tasil, drs-tasil")
 
 
 # --- entry point ---------------------------------------------------------------------------
