@@ -1,0 +1,254 @@
+"""Training: bad input is rejected before any work, runs are reproducible, run directories load back,
+and the trained policies do what the paper says (BC vs TaSIL; DRS-TaSIL vs TaSIL on the tightened set).
+
+The trained-policy tests share one training per configuration (module-scoped fixtures), on one torch
+thread so that a busy machine does not stall the intra-op thread pool.
+"""
+
+import copy
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from drsil_mj.config import ConfigError
+from drsil_mj.demos import DemoConfig, Demonstrations, generate_demonstrations
+from drsil_mj.evaluation.monte_carlo import evaluate
+from drsil_mj.learning.checkpoint import load_policy
+from drsil_mj.learning.safety import SafetyConstraints
+from drsil_mj.learning.train import TrainConfig, train
+from drsil_mj.presentation.cli import main
+
+SEEDS = (0, 1, 2)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def demos():
+    """The paper's demonstrations: 10 rollouts x 150 planner steps."""
+    return generate_demonstrations(DemoConfig())
+
+
+@pytest.fixture(scope="module")
+def small_demos():
+    return generate_demonstrations(DemoConfig(n_rollouts=2, steps=15))
+
+
+# --- bad input: clear errors before training starts ---------------------------------------------
+@pytest.mark.parametrize("kw, message", [
+    (dict(method="gail"), "TrainConfig.method must be one of 'bc', 'tasil', 'dr-tasil', 'drs-tasil'"),
+    (dict(p=3), "TrainConfig.p must be one of 0, 1, 2"),
+    (dict(p=-1), "TrainConfig.p must be one of 0, 1, 2"),
+    (dict(method="bc", p=1), "BC is TaSIL of order 0"),
+    (dict(delta_s=0.0), r"TrainConfig.delta_s must lie in \(0.0, 1.0\)"),
+    (dict(delta_s=1.0), r"TrainConfig.delta_s must lie in \(0.0, 1.0\)"),
+    (dict(rho=-0.01), "TrainConfig.rho must be >= 0"),
+    (dict(rho_a=-0.01), "TrainConfig.rho_a must be >= 0"),
+    (dict(safety_weight=-1.0), r"TrainConfig.safety_weight \(lambda\) must be >= 0"),
+    (dict(iterations=0), "TrainConfig.iterations"),
+    (dict(aggregation="sum"), "TrainConfig.aggregation"),
+    (dict(ascent_steps=0), "TrainConfig.ascent_steps"),
+    (dict(dual_rate=2.0), "TrainConfig.dual_rate"),
+])
+def test_bad_config_is_rejected_with_the_field_and_range(kw, message):
+    with pytest.raises(ConfigError, match=message):
+        TrainConfig(**kw)
+
+
+def test_bad_datasets_are_rejected_before_training(small_demos, tmp_path):
+    with pytest.raises(ValueError, match="'a' must have shape"):
+        Demonstrations(s=small_demos.s, a=small_demos.a[:, :3], jacobian=small_demos.jacobian, x=small_demos.x,
+                       t=small_demos.t, config={})
+    with pytest.raises(ValueError, match="'s' must have shape"):
+        Demonstrations(s=small_demos.s[..., :12], a=small_demos.a, jacobian=small_demos.jacobian,
+                       x=small_demos.x, t=small_demos.t, config={})
+    partial = tmp_path / "partial.npz"
+    np.savez(partial, format=np.array("drsil-mj/demonstrations/v1"), s=small_demos.s, a=small_demos.a)
+    with pytest.raises(ValueError, match="lacks the demonstrations field"):
+        Demonstrations.load(partial)
+    out = tmp_path / "run"
+    with pytest.raises(ConfigError, match="'hessian'"):  # p = 2 needs the expert Hessians
+        train(TrainConfig(p=2, rho_a=0.0), small_demos, out=out, progress=False)
+    assert not out.exists()
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match="CUDA is not available"):
+            train(TrainConfig(rho_a=0.0), small_demos, device="cuda", progress=False)
+
+
+def test_cli_rejects_bad_flags_before_work(tmp_path, capsys):
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit):
+        main(["train", "--method", "gail", "--out", str(out)])
+    for flags, message in [(["--p", "3"], "p must be one of 0, 1, 2"),
+                           (["--delta-s", "1.5"], "delta_s must lie in (0.0, 1.0)"),
+                           (["--lambda", "-1"], "safety_weight (lambda) must be >= 0"),
+                           (["--rho", "-0.1"], "rho must be >= 0"),
+                           (["--demos", str(tmp_path / "missing.npz")], "no demonstrations file"),
+                           (["--set", "train.bogus=1"], "unknown option"),
+                           (["--device", "tpu"], "device must be cpu or cuda")]:
+        assert main(["train", "--out", str(out), "--no-progress", *flags]) == 2, flags
+        assert message in capsys.readouterr().err, flags
+    assert not out.exists()
+
+
+# --- reproducibility, run directory, checkpoints ---------------------------------------------------
+def test_same_seed_same_numbers(small_demos):
+    cfg = TrainConfig(method="dr-tasil", iterations=15, rho_a=0.01)
+    a = train(cfg, small_demos, seed=4, progress=False)
+    b = train(cfg, small_demos, seed=4, progress=False)
+    c = train(cfg, small_demos, seed=5, progress=False)
+    assert a.log == b.log and a.log != c.log
+    for (k, va), vb in zip(a.policy.state_dict().items(), b.policy.state_dict().values()):
+        assert torch.equal(va, vb), k
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory, small_demos):
+    out = tmp_path_factory.mktemp("train") / "run"
+    result = train(TrainConfig(method="drs-tasil", iterations=12), small_demos, seed=2, out=out, progress=False)
+    return out, result
+
+
+def test_run_directory_holds_weights_config_and_log(run_dir):
+    out, result = run_dir
+    assert sorted(p.name for p in out.iterdir()) == ["config.json", "log.csv", "policy.pt"]
+    meta = json.loads((out / "config.json").read_text())
+    assert meta["train"] == result.config.to_dict() and meta["seed"] == 2 and meta["order"] == 1
+    assert meta["rho"]["rho_L"] == pytest.approx(meta["rho"]["rho"] + meta["rho"]["rho_a"])
+    assert meta["rho"]["rho_a_source"] == "Monte Carlo under the expert"
+    assert meta["rho"]["rho_a_trained_policy"]["convention"].startswith("W2 distance")
+    with open(out / "log.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 12 and [int(r["iteration"]) for r in rows] == list(range(1, 13))
+    for column in ("loss", "order_0", "order_1", "safety_penalty", "transport", "gamma_median", "margin_max",
+                   "violation_fraction"):
+        assert column in rows[0], column
+    assert float(rows[-1]["loss"]) == pytest.approx(result.log[-1]["loss"], rel=1e-8)
+    assert not list(out.glob(".*"))  # atomic writes leave no temporary behind
+
+
+def test_load_policy_round_trip_and_evaluate_cli(run_dir, tmp_path, capsys):
+    out, result = run_dir
+    policy = load_policy(out)
+    s = torch.randn(5, 16, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(policy(s), result.policy(s), rtol=0, atol=0)
+    assert not policy.training
+    code = main(["evaluate", "--policy", str(out), "--n", "3", "--out", str(tmp_path / "ev"),
+                 "--set", "timing.horizon=2.0"])
+    assert code == 0 and json.loads((tmp_path / "ev" / "metrics.json").read_text())["n_rollouts"] == 3
+
+
+def test_corrupted_or_missing_checkpoints_are_clear_errors(run_dir, tmp_path):
+    out, _ = run_dir
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "config.json").write_text((out / "config.json").read_text())
+    with pytest.raises(FileNotFoundError, match="lacks the checkpoint policy.pt"):
+        load_policy(bad)
+    data = (out / "policy.pt").read_bytes()
+    (bad / "policy.pt").write_bytes(data[: len(data) // 2])  # truncated
+    with pytest.raises(ValueError, match="not a readable policy checkpoint"):
+        load_policy(bad)
+    (bad / "policy.pt").write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="not a readable policy checkpoint"):
+        load_policy(bad)
+    torch.save({"net.0.weight": torch.zeros(3, 3)}, bad / "policy.pt")  # wrong architecture
+    with pytest.raises(ValueError, match="does not fit the architecture"):
+        load_policy(bad)
+    torch.save({"policy": Exploit()}, bad / "policy.pt")  # an arbitrary pickled object
+    with pytest.raises(ValueError, match="not a readable policy checkpoint"):
+        load_policy(bad)
+    (bad / "config.json").write_text("{not json")
+    with pytest.raises(ValueError, match="corrupted"):
+        load_policy(bad)
+    with pytest.raises(FileNotFoundError, match="no training run directory"):
+        load_policy(tmp_path / "nowhere")
+
+
+class Exploit:
+    """Stands for an arbitrary object in a pickle; weights_only loading must refuse it."""
+
+
+def test_cli_train_writes_a_run(tmp_path, capsys):
+    out = tmp_path / "cli"
+    code = main(["train", "--method", "dr-tasil", "--iterations", "5", "--ascent-steps", "2", "--rho-a", "0.01",
+                 "--set", "demos.n_rollouts=2", "--set", "demos.steps=10", "--hidden", "16", "16",
+                 "--set", "train.policy.activation=tanh",
+                 "--out", str(out), "--seed", "3", "--no-progress"])
+    assert code == 0
+    meta = json.loads((out / "config.json").read_text())
+    assert meta["train"]["method"] == "dr-tasil" and meta["train"]["ascent_steps"] == 2
+    assert meta["train"]["policy"]["hidden"] == [16, 16] and meta["train"]["policy"]["activation"] == "tanh"
+    assert meta["seed"] == 3
+    assert meta["demos"]["source"] == "generated in-process" and meta["demos"]["n_rollouts"] == 2
+    assert "rho_L = 0.01 m (rho 0 + rho_a 0.01, config)" in capsys.readouterr().out
+    assert load_policy(out).net[0].out_features == 16
+
+
+# --- what the trained policies do -------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def trained(demos, model, task):
+    """BC and TaSIL (p = 1, paper defaults), 3 training seeds each, evaluated on the nominal linear plant."""
+    out = {}
+    for method in ("bc", "tasil"):
+        for seed in SEEDS:
+            res = train(TrainConfig(method=method), demos, seed=seed, progress=False, model=model, task=task)
+            ev = evaluate(res.policy, model=model, task=task, n=100, seed=0, n_bootstrap=0)
+            out[method, seed] = (res, ev)
+    return out
+
+
+def test_tasil_imitates_within_3_cm_and_bc_is_worse(trained):
+    gaps = {k: ev.metrics["imitation_gap_mean"]["value"] for k, (_, ev) in trained.items()}
+    tasil = [gaps["tasil", s] for s in SEEDS]
+    bc = [gaps["bc", s] for s in SEEDS]
+    print(f"\nmean imitation gap (m), nominal linear plant, 100 evaluation rollouts, training seeds {SEEDS}:"
+          f"\n  tasil {np.round(tasil, 4).tolist()} mean {np.mean(tasil):.4f}"
+          f"\n  bc    {np.round(bc, 4).tolist()} mean {np.mean(bc):.4f}")
+    assert max(tasil) < 0.03
+    assert np.mean(bc) > np.mean(tasil)
+    assert all(trained[k][1].metrics["diverged_rate"]["value"] == 0.0 for k in trained)
+
+
+def test_dual_update_meets_rho_L_during_training(demos, model, task):
+    res = train(TrainConfig(method="dr-tasil", iterations=60), demos, seed=0, progress=False, model=model, task=task)
+    rho_L = res.rho["rho_L"]
+    for row in res.log[-10:]:
+        assert row["transport"] == pytest.approx(rho_L, rel=0.10)
+    assert all(row["inner_gain"] >= 0 for row in res.log)
+
+
+def test_drs_tasil_keeps_its_predictions_inside_the_tightened_set_more_often(trained, demos, model, task):
+    """On its own nominal rollouts, the fraction of planner states whose one-step prediction
+    z = A_p s + B_p pi(s) satisfies every tightened constraint (eq. 14), DRS-TaSIL vs TaSIL."""
+    tasil_res, tasil_ev = trained["tasil", 0]
+    drs_res = train(TrainConfig(method="drs-tasil"), demos, seed=0, progress=False, model=model, task=task)
+    drs_ev = evaluate(drs_res.policy, model=model, task=task, n=100, seed=0, n_bootstrap=0)
+    rho_L = drs_res.rho["rho_L"]
+    assert tasil_res.rho["rho_L"] == rho_L  # the same tightened set for both
+    cons = SafetyConstraints.build(model, task, rho_L, TrainConfig().delta_s, dtype=torch.float64)
+
+    def inside(res, ev):
+        s = torch.as_tensor(ev.trajectory.s)
+        with torch.no_grad():
+            Z = cons.values(cons.predict(copy.deepcopy(res.policy).double(), s))[0]
+        return float((Z.amax(-1) <= 0).double().mean())
+
+    f_drs, f_tasil = inside(drs_res, drs_ev), inside(tasil_res, tasil_ev)
+    m_drs, m_tasil = drs_ev.metrics, tasil_ev.metrics
+    print(f"\nrho_L = {rho_L:.4f} m, tightening {float(cons.margin[0]):.4f} m; one-step predictions inside the "
+          f"tightened set: drs-tasil {f_drs:.3f}, tasil {f_tasil:.3f}; nominal violation rate drs-tasil "
+          f"{m_drs['violation_rate']['value']:.2f}, tasil {m_tasil['violation_rate']['value']:.2f}; mean "
+          f"imitation gap drs-tasil {m_drs['imitation_gap_mean']['value']:.4f}, "
+          f"tasil {m_tasil['imitation_gap_mean']['value']:.4f}")
+    assert f_drs > f_tasil
+    assert m_drs["diverged_rate"]["value"] == 0.0
