@@ -1,0 +1,123 @@
+"""Time per training iteration of bc, tasil (p = 1), dr-tasil and drs-tasil (issue: learning, performance).
+
+On the default demonstrations (10 x 150 = 1500 samples, full batch), in one run:
+
+* ``train()``: the wall time of :func:`drsil_mj.learning.train.train` divided by its
+  iterations (what ``drsil-mj train`` costs: loss, backward, AdamW step, dual update, the
+  per-iteration log row with its constraint margins, and the small set-up);
+* ``core``: loss + backward + optimizer step only (plus the inner maximization for the
+  robust methods), the same library calls without the training loop's bookkeeping.
+
+Ratios are to bc. Best of ``--repeat`` interleaved measurements. rho_a is fixed
+(``--rho-a``) so that no Monte Carlo runs inside the timed region. Targets
+(issue 3): tasil <= 3x bc, dr-tasil <= (ascent steps + 3)x bc.
+
+    python benchmarks/bench_training.py [--iterations 100] [--repeat 3] [--threads 1] [--dtype float32]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+from drsil_mj.demos import generate_demonstrations
+from drsil_mj.learning.dr_tasil import WassersteinAdversary, dr_tasil_loss
+from drsil_mj.learning.expert_data import ExpertData
+from drsil_mj.learning.safety import SafetyConstraints, safe_loss, safety_penalty
+from drsil_mj.learning.tasil import tasil_loss
+from drsil_mj.learning.train import TrainConfig, _flush_denormals, train
+from drsil_mj.model import UAVModel
+from drsil_mj.planner.policy import MLPPolicy
+from drsil_mj.seeding import torch_generator
+from drsil_mj.task import TaskConfig
+
+CASES = {
+    "bc": dict(method="bc"),
+    "tasil (p=1)": dict(method="tasil"),
+    "dr-tasil": dict(method="dr-tasil"),
+    "drs-tasil": dict(method="drs-tasil"),
+    "dr-tasil, value ascent": dict(method="dr-tasil", ascent_objective="value"),
+}
+
+
+def core_step(cfg: TrainConfig, demos, model: UAVModel, task: TaskConfig, rho_L: float):
+    """A closure running one loss + backward + step of ``cfg`` with the library's loss functions."""
+    data = ExpertData.from_demonstrations(demos, cfg.order, dtype=cfg.policy.torch_dtype)
+    policy = MLPPolicy.from_demonstrations(cfg.policy, demos.s, torch_generator(0, "bench"))
+    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    adversary = (WassersteinAdversary(data, cfg.order, rho_L, steps=cfg.ascent_steps, objective=cfg.ascent_objective)
+                 if cfg.robust else None)
+    constraints = SafetyConstraints.build(model, task, rho_L, cfg.delta_s, dtype=cfg.policy.torch_dtype)
+
+    def step() -> None:
+        if adversary is not None:
+            terms = dr_tasil_loss(policy, data, adversary, cfg.aggregation, cfg.temperature)
+        else:
+            terms = tasil_loss(policy, data, cfg.order, cfg.aggregation, cfg.temperature)
+        loss = terms.total
+        if cfg.safe:
+            loss = safe_loss(loss, safety_penalty(policy, data.s, constraints), cfg.safety_weight)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if adversary is not None:
+            adversary.update_dual(terms.ascent)
+
+    return step
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--iterations", type=int, default=100, help="iterations per timed run (default 100)")
+    ap.add_argument("--repeat", type=int, default=3, help="interleaved repeats, best taken (default 3)")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch intra-op threads (default 1: stable timings on a shared machine; 0: torch's choice)")
+    ap.add_argument("--dtype", default="float32", choices=("float32", "float64"))
+    ap.add_argument("--rho-a", type=float, default=0.03, help="fixed rho_a (default 0.03)")
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    demos = generate_demonstrations()
+    model, task = UAVModel(), TaskConfig()
+    configs = {name: TrainConfig.from_dict({**kw, "rho_a": args.rho_a, "policy": {"dtype": args.dtype}})
+               for name, kw in CASES.items()}
+    rho_L = next(iter(configs.values())).rho + args.rho_a
+    n = args.iterations
+
+    def train_time(cfg: TrainConfig, iterations: int) -> float:
+        t = time.perf_counter()
+        train(cfg.replace(iterations=iterations), demos, seed=0, progress=False, model=model, task=task)
+        return time.perf_counter() - t
+
+    steps = {name: core_step(cfg, demos, model, task, rho_L) for name, cfg in configs.items()}
+    best_train = {name: float("inf") for name in configs}
+    best_core = {name: float("inf") for name in configs}
+    for name, cfg in configs.items():  # warm-up
+        train_time(cfg, 5)
+        with _flush_denormals():
+            for _ in range(3):
+                steps[name]()
+    for _ in range(args.repeat):
+        for name, cfg in configs.items():
+            best_train[name] = min(best_train[name], train_time(cfg, n) / n)
+            with _flush_denormals():
+                t = time.perf_counter()
+                for _ in range(n):
+                    steps[name]()
+                best_core[name] = min(best_core[name], (time.perf_counter() - t) / n)
+
+    print(f"{demos.n_samples} samples (full batch), {args.dtype}, {torch.get_num_threads()} torch threads, "
+          f"ascent steps {configs['dr-tasil'].ascent_steps}, best of {args.repeat} x {n} iterations")
+    print(f"| {'method':24s} | train() ms/it | ratio to bc | core ms/it | ratio to bc |")
+    print(f"|{'-' * 26}|---------------|-------------|------------|-------------|")
+    for name in configs:
+        print(f"| {name:24s} | {best_train[name] * 1e3:13.2f} | {best_train[name] / best_train['bc']:11.2f} | "
+              f"{best_core[name] * 1e3:10.2f} | {best_core[name] / best_core['bc']:11.2f} |")
+    k = configs["dr-tasil"].ascent_steps
+    print(f"targets: tasil <= 3x bc; dr-tasil <= (ascent steps + 3)x = {k + 3}x bc")
+
+
+if __name__ == "__main__":
+    main()
