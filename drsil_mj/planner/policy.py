@@ -13,12 +13,16 @@ is unknown from the data, so it is centred but left in physical units (sigma = 1
 
 The weights are initialized from an explicit ``torch.Generator`` (the run's seed,
 :func:`drsil_mj.seeding.torch_generator`) with PyTorch's default law for linear
-layers, U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weights and biases.
+layers, U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weights and biases; by default the
+output layer is then set to zero (``zero_output``), so training starts from the
+policy that holds its reference, with a zero Jacobian. With the paper's 1000
+iterations at lr 1e-3 this lowered TaSIL's mean imitation gap from 9.4 to 1.2 cm
+over three seeds (README, "Learning"; ``benchmarks/sweep_imitation.py``).
 
 dtype: float32 by default. The network is tiny and training is dominated by the
-per-sample Jacobians of TaSIL; on the 2-core CPU this project was developed on a
-TaSIL (p = 1) iteration on 1500 samples took about 3.9 ms in float32 against
-9.4 ms in float64 (``benchmarks/bench_training.py --dtype ...``). float64 is
+per-sample Jacobians of TaSIL; on the 2-core development machine a TaSIL (p = 1)
+iteration on the 1500 samples took 7.4 ms in float32 against 15.8 ms in float64
+(one torch thread, ``benchmarks/bench_training.py --dtype ...``). float64 is
 available for derivative checks.
 """
 
