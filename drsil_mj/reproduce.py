@@ -232,8 +232,13 @@ def _write_report(tmp: Path, summary: dict[str, Any], evaluations: dict[str, dic
     if len(evaluations) > 1:
         save(plant_comparison_figure(summary["cases"]), tmp / "plants.png")
     if cfg.video and "mujoco" in evaluations:
-        from .presentation.video import render_mosaic
+        from .presentation.figures import representative_rollout
+        from .presentation.video import VideoConfig, render_mosaic
 
-        log("  rendering the 2 x 2 mosaic video")
-        render_mosaic(evaluations["mujoco"], task, tmp / "mosaic.mp4")
+        evs = evaluations["mujoco"]
+        i = representative_rollout(evs["tasil_uncertain"])  # the rollout of the time plots
+        log(f"  rendering the 2 x 2 mosaic of rollout {i} (mosaic.mp4, and mosaic.gif for the README)")
+        render_mosaic(evs, task, tmp / "mosaic.mp4", rollout=i, config=VideoConfig(width=320, height=240, fps=30))
+        render_mosaic(evs, task, tmp / "mosaic.gif", rollout=i, config=VideoConfig(width=200, height=150, fps=10),
+                      announce=None)
     write_json(tmp / "provenance.json", {"command": command or " ".join(sys.argv), "versions": _versions()})

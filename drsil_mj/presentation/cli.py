@@ -22,6 +22,7 @@ import numpy as np
 
 from ..config import ConfigError
 from . import cmd_render
+from . import cmd_train
 from .settings import build, load_settings, merge, parse_overrides
 
 __all__ = ["main"]
@@ -175,6 +176,7 @@ from . import cmd_bench, cmd_reproduce  # noqa: E402
 VERBS["reproduce"] = (cmd_reproduce.add_arguments, cmd_reproduce.run,
                       "the whole paper on both plants: demos, training, calibration, evaluation, figures")
 VERBS["bench"] = (cmd_bench.add_arguments, cmd_bench.run, "run a benchmark suite from benchmarks/")
+VERBS["train"] = (cmd_train.add_arguments, cmd_train.run, "train an imitation policy: bc, tasil, dr-tasil, drs-tasil")
 
 
 # --- entry point ---------------------------------------------------------------------------
