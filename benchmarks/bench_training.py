@@ -53,9 +53,9 @@ def core_step(cfg: TrainConfig, demos, model: UAVModel, task: TaskConfig, rho_L:
 
     def step() -> None:
         if adversary is not None:
-            terms = dr_tasil_loss(policy, data, adversary, cfg.aggregation, cfg.temperature)
+            terms = dr_tasil_loss(policy, data, adversary, cfg.aggregation_used, cfg.temperature)
         else:
-            terms = tasil_loss(policy, data, cfg.order, cfg.aggregation, cfg.temperature)
+            terms = tasil_loss(policy, data, cfg.order, cfg.aggregation_used, cfg.temperature)
         loss = terms.total
         if cfg.safe:
             loss = safe_loss(loss, safety_penalty(policy, data.s, constraints), cfg.safety_weight)

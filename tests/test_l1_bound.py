@@ -19,7 +19,7 @@ def test_l1_shrinks_the_wasserstein_bound(estimate):
     assert estimate.rho < 0.75 * estimate.rho_without_l1
     assert estimate.floor < estimate.rho  # the estimate stands above the estimator's floor
     lo, hi = estimate.ci95
-    assert lo <= estimate.rho * 1.05 and hi >= estimate.rho * 0.95 and hi > lo
+    assert lo <= estimate.rho <= hi and hi > lo
     assert estimate.diverged == 0
 
 

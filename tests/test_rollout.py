@@ -122,6 +122,7 @@ def test_metrics_skip_empty_windows_but_count_the_divergence(model, task):
     ref = rollout(model, Runaway(), x0)  # any reference on the same grid
     stats = per_rollout(tr, ref, task)
     assert np.isnan(stats.tracking_mse[0]) and np.isfinite(stats.tracking_mse[1:]).all()
+    assert np.isnan(stats.imitation_gap[0]) and np.isfinite(stats.imitation_gap[1:]).all()
     m = summarize(stats, seed=0, n_bootstrap=50)
     assert m["diverged_rate"]["value"] == 0.25 and m["n_diverged"] == 1
     assert np.isfinite(m["tracking_rmse"]["value"])

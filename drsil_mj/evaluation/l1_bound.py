@@ -17,8 +17,10 @@ projection is 1-Lipschitz, so a full-state bound is valid but only more conserva
 full-state distance mixes m, m/s, rad and rad/s and is dominated by the body-rate noise and by
 the body-rate transient when the epistemic disturbance switches on at t = 0: measured with the
 expert (n_samples = 200), full state 0.43 with L1-DRAC vs 0.39 without, position 0.037 vs 0.077;
-a full-state rho_L ~ 0.5 would tighten x <= 0.8 by ~2 m and leave no feasible circle. Its 95 % interval is a bootstrap over rollouts (resampling both
-clouds) of the max over the ``bootstrap_times`` largest points of each curve. The same estimate
+a full-state rho_L ~ 0.5 would tighten x <= 0.8 by ~2 m and leave no feasible circle. Its 95 % interval is a basic (pivotal) bootstrap over rollouts (resampling
+both clouds) of the max over the ``bootstrap_times`` largest points of each curve: resamples
+repeat points, which biases their empirical W2 upward, and the basic interval corrects for
+that shift where the percentile interval would not even contain the estimate. The same estimate
 without L1-DRAC, and the estimator's floor (two independent samples of the nominal law itself),
 come with it. Together with rho_a (Proposition 1, :mod:`drsil_mj.learning.rho`) it gives the
 radius rho_L = rho + rho_a of the ambiguity set used for training; all in the W2-distance
@@ -170,8 +172,10 @@ def estimate_rho(
                 for j in top:
                     best = max(best, empirical_w2(a_cloud[ia, j], n_cloud[ib, j]))
             boot[b] = best
-        lo, hi = np.percentile(boot, [2.5, 97.5])
-        ci = (float(lo), float(hi))
+        # Basic (pivotal) interval: resampling duplicates points, which biases the empirical W2
+        # of a resample upward, so the percentile interval would sit above the estimate.
+        q_lo, q_hi = np.percentile(boot, [2.5, 97.5])
+        ci = (float(max(2 * rho - q_hi, 0.0)), float(2 * rho - q_lo))
     return RhoEstimate(rho=rho, ci95=ci, t=t, curves=curves_a, rho_without_l1=float(plain_a.max()),
                        curves_without_l1=plain_a, floor=float(max(floors)), diverged=diverged,
                        coordinates=cfg.coordinates)

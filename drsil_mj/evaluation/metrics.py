@@ -8,14 +8,25 @@
 | max_violation             | m_i = largest depth outside the safe set (m)    | max                   |
 | tracking_rmse             | e_i = mean of (||p_xy - c|| - R)^2 after 2 s     | sqrt(mean)            |
 | diverged_rate             | 1 if flagged diverged                           | mean                  |
+| tracking_rmse_far         | e_i over positions >= ``far`` from the unsafe set | sqrt(mean)          |
+| imitation_gap_far_mean    | g_i over expert positions >= ``far`` from it      | mean                |
+
+The last two are this project's additions (not in DESIGN.md's table): the paper
+claims that DRS-TaSIL "closely follows the expert along the bottom-left portion
+while intentionally deviating near unsafe regions". With ``far`` = R = 0.8 m the
+region at least that far from the unsafe set x > 0.8 or y > 0.8 is exactly the
+bottom-left quadrant x < 0, y < 0. ``tracking_rmse_far`` measures how closely the
+*path* follows the circle there; ``imitation_gap_far_mean`` compares positions at
+equal times there, so it also carries any lag in phase accumulated elsewhere.
 
 The imitation gap compares positions at the control steps (every dt), where the
 expert's nominal deterministic rollout from the same initial condition is
-defined on either plant. A diverged rollout stays in every metric: its
-statistics are taken over its finite record (before it was flagged), and
-``diverged_rate`` / ``n_diverged`` report it; only where its record has no
-finite value in a metric's window (e.g. it diverged before the 2 s of
-``tracking_rmse``) does that one metric skip it. Intervals are percentile
+defined on either plant. Diverged rollouts are never dropped: ``diverged_rate``
+and ``n_diverged`` count them, and the safety metrics include them over their
+finite record (they may well have left the safe set before diverging). The
+imitation gap and the tracking error, whose value over a cut-short record would
+flatter the policy, are taken over the rollouts that did not diverge (null when
+none did). Intervals are percentile
 bootstraps over rollouts from a Generator derived from the evaluation's seed.
 """
 
@@ -35,8 +46,10 @@ __all__ = ["METRIC_KEYS", "PerRollout", "per_rollout", "summarize", "evaluate_me
 
 METRIC_KEYS = (
     "imitation_gap_mean", "imitation_gap_p95", "violation_rate", "violation_time_fraction",
-    "max_violation", "tracking_rmse", "diverged_rate",
+    "max_violation", "tracking_rmse", "diverged_rate", "tracking_rmse_far", "imitation_gap_far_mean",
 )
+#: Distance from the unsafe set (m) beyond which a position is "away from the unsafe corner".
+FAR_DEFAULT = 0.8
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,12 +62,15 @@ class PerRollout:
     max_violation: np.ndarray
     tracking_mse: np.ndarray
     diverged: np.ndarray
+    tracking_mse_far: np.ndarray
+    imitation_gap_far: np.ndarray
 
     def take(self, idx: Any) -> "PerRollout":
         return PerRollout(**{f.name: getattr(self, f.name)[idx] for f in dataclasses.fields(self)})
 
 
-def per_rollout(traj: Trajectory, expert: Trajectory, task: TaskConfig, tracking_after: float = 2.0) -> PerRollout:
+def per_rollout(traj: Trajectory, expert: Trajectory, task: TaskConfig, tracking_after: float = 2.0,
+                far: float = FAR_DEFAULT) -> PerRollout:
     """Per-rollout statistics of ``traj`` against the expert's nominal rollout ``expert``."""
     if expert.n != traj.n:
         raise ValueError(f"the expert reference has {expert.n} rollouts, the evaluation {traj.n}")
@@ -77,8 +93,15 @@ def per_rollout(traj: Trajectory, expert: Trajectory, task: TaskConfig, tracking
         late = traj.t > tracking_after
         err = task.radial_error(pos[:, late])
         mse = np.nanmean(err**2, axis=1)
+        away = -depth[:, late] >= far  # positions at least `far` inside the safe set
+        mse_far = np.nanmean(np.where(away, err**2, np.nan), axis=1)
+        exp_away = -task.violation_depth(p_exp[:, 1:]) >= far
+        gap_far = np.nanmax(np.where(exp_away, np.linalg.norm(p_ctrl - p_exp, axis=-1)[:, 1:], np.nan), axis=1)
+    gap, gap_far = (np.where(traj.diverged, np.nan, v) for v in (gap, gap_far))
+    mse, mse_far = (np.where(traj.diverged, np.nan, v) for v in (mse, mse_far))
     return PerRollout(imitation_gap=gap, violated=violated.astype(float), violation_time_fraction=frac,
-                      max_violation=max_v, tracking_mse=mse, diverged=traj.diverged.astype(float))
+                      max_violation=max_v, tracking_mse=mse, diverged=traj.diverged.astype(float),
+                      tracking_mse_far=mse_far, imitation_gap_far=gap_far)
 
 
 _STATISTICS = {
@@ -89,6 +112,8 @@ _STATISTICS = {
     "max_violation": ("max_violation", np.max),
     "tracking_rmse": ("tracking_mse", lambda v: float(np.sqrt(np.mean(v)))),
     "diverged_rate": ("diverged", np.mean),
+    "tracking_rmse_far": ("tracking_mse_far", lambda v: float(np.sqrt(np.mean(v)))),
+    "imitation_gap_far_mean": ("imitation_gap_far", np.mean),
 }
 
 

@@ -24,9 +24,10 @@ positions; see ``rho_a_components``). After training the same estimate under the
 trained policy is recorded in ``config.json`` for comparison.
 
 Defaults not fixed by the paper or DESIGN.md (aggregation smooth-max with temperature
-3e-3 and a zero-initialized output layer; rho = 0, rho_a over the position, lambda = 0.5)
-are justified with measurements in the README ("Learning") and by
-``benchmarks/sweep_imitation.py`` and ``benchmarks/sweep_safety.py``.
+3e-3 for bc / tasil / dr-tasil and mean for drs-tasil, a zero-initialized output layer;
+rho = 0 unless calibrated, rho_a over the position, lambda = 0.6) are justified with
+measurements in the README ("Learning") and by ``benchmarks/sweep_imitation.py`` and
+``benchmarks/sweep_safety.py``.
 
 Every random draw comes from the run's seed: the initial weights from
 ``seeding.torch_generator(seed, "train")``, the rho_a Monte Carlo from the seed's
@@ -76,8 +77,9 @@ class TrainConfig(Config):
     """One of bc, tasil, dr-tasil, drs-tasil."""
     p: Optional[int] = None
     """TaSIL order in {0, 1, 2}; unset: 0 for bc, 1 otherwise (paper); bc allows only 0."""
-    aggregation: str = "smooth-max"
-    """Over time: mean, max (eq. 3) or smooth-max (log-sum-exp, an upper bound of eq. 3's max)."""
+    aggregation: Optional[str] = None
+    """Over time: mean, max (eq. 3) or smooth-max (log-sum-exp, an upper bound of eq. 3's max); unset: mean
+    for drs-tasil, smooth-max otherwise (see ``aggregation_used``)."""
     temperature: float = 3e-3
     """Smooth-max temperature tau (> 0), in the units of each term (m per planner step for the values)."""
     iterations: int = 1000
@@ -103,8 +105,9 @@ class TrainConfig(Config):
     """Noise realizations per initial condition of the rho_a Monte Carlo (>= 1)."""
     delta_s: float = 0.1
     """Risk level delta_s of the chance constraints, in (0, 1)."""
-    safety_weight: float = 0.5
-    """lambda (>= 0) of eq. (15); drs-tasil only (the paper's "lambda = 5" is L1-DRAC's lambda_s)."""
+    safety_weight: float = 0.6
+    """lambda (>= 0) of eq. (15); drs-tasil only (the paper's "lambda = 5" is L1-DRAC's lambda_s). 0.6 is the
+    smallest value of the README's lambda x seed grid with no violation on any seed (calibrated rho_L)."""
     penalty: str = "relu"
     """Penalty of the tightened constraints: relu (paper), elu or softplus."""
     penalty_sharpness: float = 100.0
@@ -133,7 +136,8 @@ class TrainConfig(Config):
             raise ConfigError(f"{o}.p must be one of 0, 1, 2 (or unset); got {self.p!r}")
         if self.method == "bc" and self.p not in (None, 0):
             raise ConfigError(f"{o}.p = {self.p} with method 'bc': BC is TaSIL of order 0; use method 'tasil'")
-        check_choice(o, "aggregation", self.aggregation, AGGREGATIONS)
+        if self.aggregation is not None:
+            check_choice(o, "aggregation", self.aggregation, AGGREGATIONS)
         check_positive(o, "temperature", self.temperature)
         check_int(o, "iterations", self.iterations)
         check_positive(o, "lr", self.lr)
@@ -159,6 +163,21 @@ class TrainConfig(Config):
         check_choice(o, "gamma_mode", self.gamma_mode, GAMMA_MODES)
         check_choice(o, "perturb", self.perturb, PERTURB)
         check_choice(o, "ascent_objective", self.ascent_objective, ASCENT_OBJECTIVES)
+
+    @property
+    def aggregation_used(self) -> str:
+        """The aggregation over time actually used.
+
+        Unset, drs-tasil aggregates by the mean and the other methods by the smooth max. A max over time
+        (eq. 3) charges only the worst sample, so a deviation that the safety term asks for near the unsafe
+        corner is free everywhere else up to the same level: trained that way the policy shrinks the whole
+        circle. With the mean every sample pays for its own deviation and the trade-off stays local (README,
+        "Learning"). For TaSIL at the DESIGN optimizer (AdamW, lr 1e-3, 1000 iterations) the smooth max fits
+        best (mean imitation gap 1.1 cm vs 7 cm for the mean).
+        """
+        if self.aggregation is not None:
+            return self.aggregation
+        return "mean" if self.method == "drs-tasil" else "smooth-max"
 
     @property
     def order(self) -> int:
@@ -296,9 +315,9 @@ def train(
             lr = optimizer.param_groups[0]["lr"]
             # imitation loss: TaSIL at the expert states (eq. 3), or at the worst case of the W2 balls (eq. 10)
             if adversary is not None:
-                terms = dr_tasil_loss(policy, data, adversary, config.aggregation, config.temperature)
+                terms = dr_tasil_loss(policy, data, adversary, config.aggregation_used, config.temperature)
             else:
-                terms = tasil_loss(policy, data, p, config.aggregation, config.temperature)
+                terms = tasil_loss(policy, data, p, config.aggregation_used, config.temperature)
             # safety: tightened one-step predictions from the expert states (eq. 14); in the loss for drs-tasil
             # (eq. 15), otherwise only measured for the log
             if config.safe:

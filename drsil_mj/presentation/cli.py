@@ -2,8 +2,12 @@
 
     drsil-mj model      print (or --json) the matrices and gains
     drsil-mj demos      generate the expert demonstrations
+    drsil-mj train      train a policy: bc, tasil, dr-tasil, drs-tasil
+    drsil-mj calibrate  estimate rho (L1-DRAC bound) and rho_a (Proposition 1): rho_L for training
     drsil-mj evaluate   Monte Carlo evaluation of the expert or a trained policy
+    drsil-mj reproduce  the whole paper on both plants into results/paper
     drsil-mj render     offscreen video (MP4 / GIF) of MuJoCo rollouts
+    drsil-mj bench      a benchmark suite from benchmarks/
 
 Every verb that writes takes ``--out PATH`` and ``--seed N`` and runs on its
 defaults with no other flag; ``--config FILE`` (JSON/TOML) and
@@ -21,8 +25,7 @@ from typing import Any, Callable, Optional, Sequence
 import numpy as np
 
 from ..config import ConfigError
-from . import cmd_render
-from . import cmd_train
+from . import cmd_bench, cmd_calibrate, cmd_render, cmd_reproduce, cmd_train
 from .settings import build, load_settings, merge, parse_overrides
 
 __all__ = ["main"]
@@ -168,15 +171,14 @@ def _metrics_table(m: dict[str, Any]) -> str:
 
 
 VERBS["evaluate"] = (_evaluate_parser, _evaluate_run, "Monte Carlo evaluation of the expert or a trained policy")
-VERBS["render"] = (cmd_render.add_arguments, cmd_render.run, cmd_render.HELP)
-
-
-from . import cmd_bench, cmd_reproduce  # noqa: E402
-
+# The verbs of the other layers live in their own modules (add_arguments, run).
+VERBS["train"] = (cmd_train.add_arguments, cmd_train.run, "train an imitation policy: bc, tasil, dr-tasil, drs-tasil")
+VERBS["calibrate"] = (cmd_calibrate.add_arguments, cmd_calibrate.run,
+                      "estimate rho (L1-DRAC bound) and rho_a (Proposition 1): rho_L for training")
 VERBS["reproduce"] = (cmd_reproduce.add_arguments, cmd_reproduce.run,
                       "the whole paper on both plants: demos, training, calibration, evaluation, figures")
+VERBS["render"] = (cmd_render.add_arguments, cmd_render.run, cmd_render.HELP)
 VERBS["bench"] = (cmd_bench.add_arguments, cmd_bench.run, "run a benchmark suite from benchmarks/")
-VERBS["train"] = (cmd_train.add_arguments, cmd_train.run, "train an imitation policy: bc, tasil, dr-tasil, drs-tasil")
 
 
 # --- entry point ---------------------------------------------------------------------------
@@ -191,7 +193,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
+    args.argv = argv  # the exact command, for the provenance of results
     _, run, _ = VERBS[args.verb]
     try:
         return run(args)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import shlex
-import sys
 
 from ..config import ConfigError
 
@@ -30,5 +29,5 @@ def run(args: argparse.Namespace) -> int:
     if args.out is None:
         raise ConfigError("--out must name a directory")
     reproduce(settings, out=args.out, seed=_seed(args.seed), cache=args.cache,
-              command="drsil-mj " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
+              command="drsil-mj " + " ".join(shlex.quote(a) for a in args.argv))
     return 0

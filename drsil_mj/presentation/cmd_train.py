@@ -26,7 +26,8 @@ __all__ = ["add_arguments", "run"]
 #: flag -> (TrainConfig field, type, help); the network's fields go to train.policy
 _FLAGS: tuple[tuple[str, str, Any, str], ...] = (
     ("--p", "p", int, "TaSIL order 0, 1 or 2 (default: 0 for bc, 1 otherwise)"),
-    ("--aggregation", "aggregation", str, "over time: mean, max (eq. 3) or smooth-max (default)"),
+    ("--aggregation", "aggregation", str, "over time: mean, max (eq. 3) or smooth-max (default: mean for drs-tasil, "
+     "smooth-max otherwise)"),
     ("--temperature", "temperature", float, "smooth-max temperature (default 3e-3)"),
     ("--iterations", "iterations", int, "full-batch iterations (default 1000)"),
     ("--lr", "lr", float, "AdamW learning rate (default 1e-3)"),

@@ -80,8 +80,10 @@ def paper_figure(evaluations: Mapping[str, Any], task: TaskConfig, title: str = 
             for p in exp[: min(10, len(exp))]:
                 ax.plot(p[:, 0], p[:, 1], lw=1.0, ls="--", color="k", alpha=0.8)
             m = ev.metrics
+            gap = m["imitation_gap_mean"]["value"]
             ax.text(0.02, 0.02, f"violation rate {m['violation_rate']['value']:.2f}\n"
-                    f"imitation gap {m['imitation_gap_mean']['value'] * 100:.1f} cm",
+                    + (f"imitation gap {gap * 100:.1f} cm" if gap is not None else "imitation gap n/a")
+                    + (f"\ndiverged {m['n_diverged']}/{m['n_rollouts']}" if m.get("n_diverged") else ""),
                     transform=ax.transAxes, fontsize=9, va="bottom",
                     bbox=dict(facecolor="white", alpha=0.7, edgecolor="none"))
         else:

@@ -1,0 +1,58 @@
+"""``drsil-mj calibrate``: rho_L = rho + rho_a for training, by Monte Carlo (paper, Sections III-A/B).
+
+rho: the L1-DRAC bound, the max over time of W2(true system + L1-DRAC, nominal stochastic
+system) under the given policy (:mod:`drsil_mj.evaluation.l1_bound`); rho_a: Proposition 1,
+W2(nominal stochastic, nominal deterministic) under the same policy (:mod:`drsil_mj.learning.rho`).
+Both on the position by default (``[rho] coordinates``), in the W2-distance convention. The
+result feeds ``drsil-mj train --method drs-tasil --set train.rho=RHO --set train.rho_a=RHO_A``
+(``reproduce`` does this step itself, under its TaSIL policy).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from .cli import _common
+
+    _common(p, writes=True, default_out="results/calibration.json")
+    p.add_argument("--policy", default="expert", help="'expert' or a training run directory (default: expert)")
+    p.add_argument("--plant", default="linear", choices=("linear", "mujoco"), help="plant (default: linear)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..config import ConfigError
+    from ..evaluation.l1_bound import estimate_rho
+    from ..io import write_json
+    from ..learning.rho import estimate_rho_a
+    from ..model import UAVModel
+    from .cli import _load_planner, _seed, _settings
+
+    seed = _seed(args.seed)
+    cfg = _settings(args)
+    rho_cfg = cfg["rho"]
+    if rho_cfg.coordinates not in ("position", "full"):
+        raise ConfigError("calibrate combines rho with rho_a, which is defined on 'position' or 'full' coordinates; "
+                          f"got rho.coordinates = {rho_cfg.coordinates!r}")
+    model = UAVModel(cfg["uav"], cfg["timing"])
+    planner = _load_planner(args.policy, cfg)
+    plant_options = {"config": cfg["mujoco"]} if args.plant == "mujoco" else None
+    print(f"estimating rho ({rho_cfg.n_initial} initial conditions x {rho_cfg.n_samples} rollouts per system) ...")
+    rho = estimate_rho(model, planner, task=cfg["task"], uncertainty=cfg["uncertainty"], l1=cfg["l1"],
+                       config=rho_cfg, seed=seed, plant=args.plant, plant_options=plant_options)
+    print("estimating rho_a (Proposition 1) ...")
+    rho_a = estimate_rho_a(model, planner, task=cfg["task"], seed=seed,
+                           components="position" if rho_cfg.coordinates == "position" else "state")
+    result = {"policy": args.policy, "plant": args.plant, "seed": seed, "coordinates": rho_cfg.coordinates,
+              "rho": rho.rho, "rho_ci95": list(rho.ci95), "rho_without_l1": rho.rho_without_l1,
+              "rho_floor": rho.floor, "rho_a": rho_a.value, "rho_L": rho.rho + rho_a.value,
+              "rho_estimate": rho.to_dict(), "rho_a_estimate": rho_a.to_dict(),
+              "config": {k: cfg[k].to_dict() for k in ("rho", "l1", "uncertainty", "uav", "timing", "task")}}
+    write_json(args.out, result)
+    print(json.dumps({k: result[k] for k in ("rho", "rho_ci95", "rho_without_l1", "rho_floor", "rho_a", "rho_L")},
+                     indent=2))
+    print(f"wrote {args.out}\nuse: drsil-mj train --method drs-tasil --set train.rho={rho.rho:.6g} "
+          f"--set train.rho_a={rho_a.value:.6g}")
+    return 0

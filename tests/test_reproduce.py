@@ -1,0 +1,149 @@
+"""reproduce: the paper's qualitative claims on both plants, the summary schema, determinism, atomicity.
+
+The claims (paper, Section IV and Fig. 1), from one seeded run of the pipeline with N = 50 rollouts
+per case and the defaults otherwise (training 1000 iterations, calibrated rho_L):
+
+1. TaSIL on the nominal system follows the circle: a small imitation gap;
+2. with uncertainty the gap grows;
+3. with L1-DRAC it shrinks again;
+4. DRS-TaSIL + L1-DRAC has a lower violation rate than the other two uncertain cases, below delta_s;
+   and away from the unsafe corner (the bottom-left quadrant, >= 0.8 m from the unsafe set) it follows
+   the circle about as closely as TaSIL + L1-DRAC: cross-track error within 2x.
+
+Measured (seed 0, printed by the test): on the linear plant the DRS path's bottom-left cross-track
+error is 1.5x TaSIL + L1's; its time-synchronized gap there is much larger (the expert's phase has no
+restoring force, so the lap lost near the corner stays lost; README, "Results"), and the test does
+not claim it. The same four claims hold on the rigid body.
+"""
+
+import json
+import math
+
+import pytest
+
+from drsil_mj.config import ConfigError
+from drsil_mj.evaluation.summary import validate_summary
+from drsil_mj.presentation.cli import main
+
+
+def _cases(summary, plant):
+    return {c["case"]: c["metrics"] for c in summary["cases"] if c["plant"] == plant}
+
+
+@pytest.fixture(scope="module")
+def paper(tmp_path_factory):
+    out = tmp_path_factory.mktemp("paper") / "paper"
+    assert main(["reproduce", "--out", str(out), "--n", "50", "--set", "reproduce.n_bootstrap=200"]) == 0
+    return out, json.loads((out / "summary.json").read_text())
+
+
+@pytest.mark.parametrize("plant", ["linear", "mujoco"])
+def test_the_papers_qualitative_claims(paper, plant):
+    _, summary = paper
+    m = _cases(summary, plant)
+    v = {case: {k: m[case][k]["value"] for k in m[case] if isinstance(m[case][k], dict)} for case in m}
+    print(f"\n{plant}: " + "; ".join(
+        f"{case}: gap {x['imitation_gap_mean']:.4f}, violation {x['violation_rate']:.2f}, far tracking "
+        f"{x['tracking_rmse_far']:.4f}, far gap {x['imitation_gap_far_mean']:.4f}" for case, x in v.items()))
+    nominal, unc, l1, drs = (v[c] for c in ("tasil_nominal", "tasil_uncertain", "tasil_l1_uncertain",
+                                            "drs_tasil_l1_uncertain"))
+    assert all(x["diverged_rate"] == 0.0 for x in v.values())
+    assert nominal["imitation_gap_mean"] < 0.03  # 1. (m)
+    assert unc["imitation_gap_mean"] > 3 * nominal["imitation_gap_mean"]  # 2.
+    assert l1["imitation_gap_mean"] < 0.8 * unc["imitation_gap_mean"]  # 3.
+    delta_s = summary["config"]["train_drs_tasil"]["delta_s"]
+    assert drs["violation_rate"] < min(unc["violation_rate"], l1["violation_rate"])  # 4.
+    assert drs["violation_rate"] < delta_s
+    assert drs["tracking_rmse_far"] < 2.0 * l1["tracking_rmse_far"]
+
+
+def test_summary_schema_and_report_files(paper):
+    out, summary = paper
+    validate_summary(summary)
+    assert {(c["plant"], c["case"]) for c in summary["cases"]} == {
+        (p, c) for p in ("linear", "mujoco")
+        for c in ("tasil_nominal", "tasil_uncertain", "tasil_l1_uncertain", "drs_tasil_l1_uncertain")}
+    for name in ("summary.csv", "summary.md", "fig1_linear.png", "fig1_mujoco.png", "time_linear.png",
+                 "time_mujoco.png", "plants.png", "provenance.json", "timings.json"):
+        assert (out / name).is_file(), name
+    cal = summary["config"]["calibration"]
+    rho_L = summary["config"]["rho_L"]
+    assert cal["rho"] > 0 and math.isclose(rho_L["rho_L"], rho_L["rho"] + rho_L["rho_a"])
+    assert math.isclose(rho_L["rho"], cal["rho"])
+    prov = json.loads((out / "provenance.json").read_text())
+    assert prov["command"].startswith("drsil-mj reproduce") and "torch" in prov["versions"]
+    assert not list(out.parent.glob(".paper.tmp-*"))
+
+
+def test_schema_rejects_what_it_should():
+    good = {"cases": [{"plant": "linear", "case": "x", "metrics": {
+        **{k: {"value": 0.1, "ci95": [0.0, 0.2]} for k in __import__("drsil_mj.evaluation.metrics",
+                                                                      fromlist=["METRIC_KEYS"]).METRIC_KEYS},
+        "n_rollouts": 3, "n_diverged": 0, "seed": 0}}], "config": {}}
+    validate_summary(good)
+    bad = json.loads(json.dumps(good))
+    del bad["cases"][0]["metrics"]["violation_rate"]
+    with pytest.raises(ValueError, match="missing metric 'violation_rate'"):
+        validate_summary(bad)
+    bad = json.loads(json.dumps(good))
+    bad["cases"][0]["plant"] = "gazebo"
+    with pytest.raises(ValueError, match="plant"):
+        validate_summary(bad)
+    bad = json.loads(json.dumps(good))
+    bad["cases"][0]["metrics"]["tracking_rmse"]["ci95"] = [0.3, 0.1]
+    with pytest.raises(ValueError, match="low > high"):
+        validate_summary(bad)
+
+
+TINY = ["--n", "6", "--plants", "linear", "--set", "train.iterations=30", "--set", "reproduce.n_bootstrap=20",
+        "--set", "rho.n_samples=20", "--set", "rho.n_initial=1", "--set", "rho.n_bootstrap=5",
+        "--set", "train.rho_a_initial=2", "--set", "train.rho_a_noise=2", "--set", "timing.horizon=3.0",
+        "--set", "demos.n_rollouts=2", "--set", "demos.steps=30"]
+
+
+def test_same_seed_gives_an_identical_summary(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert main(["reproduce", "--out", str(a), *TINY]) == 0
+    assert main(["reproduce", "--out", str(b), "--cache", str(tmp_path / "other-cache"), *TINY]) == 0
+    assert (a / "summary.json").read_bytes() == (b / "summary.json").read_bytes()
+    # A rerun reuses every finished stage and writes the same summary again.
+    assert main(["reproduce", "--out", str(a), *TINY]) == 0
+    assert (a / "summary.json").read_bytes() == (b / "summary.json").read_bytes()
+
+
+def test_an_interrupted_run_leaves_no_half_written_results(tmp_path, monkeypatch):
+    out = tmp_path / "paper"
+    assert main(["reproduce", "--out", str(out), *TINY]) == 0
+    before = (out / "summary.json").read_bytes()
+    import drsil_mj.evaluation.monte_carlo as mc
+
+    calls = {"n": 0}
+    real = mc.evaluate
+
+    def interrupted(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(mc, "evaluate", interrupted)
+    assert main(["reproduce", "--out", str(out), "--seed", "1", *TINY]) == 130
+    assert (out / "summary.json").read_bytes() == before  # the previous results are intact
+    assert not [p for p in tmp_path.rglob("*") if ".tmp-" in p.name]  # no half-written stage or report
+    monkeypatch.setattr(mc, "evaluate", real)
+    assert main(["reproduce", "--out", str(out), "--seed", "1", *TINY]) == 0  # resumes
+    assert json.loads((out / "summary.json").read_text())["config"]["seed"] == 1
+
+
+def test_bad_reproduce_options_fail_before_work(tmp_path, capsys):
+    assert main(["reproduce", "--out", str(tmp_path / "x"), "--n", "0"]) == 2
+    assert "n must be an integer >= 1" in capsys.readouterr().err
+    assert main(["reproduce", "--out", str(tmp_path / "x"), "--set", "train.method=gail"]) == 2
+    assert not (tmp_path / "x").exists()
+
+
+def test_reproduce_config_validation():
+    from drsil_mj.reproduce import ReproduceConfig
+
+    with pytest.raises(ConfigError, match="plants"):
+        ReproduceConfig(plants=("gazebo",))

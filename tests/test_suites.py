@@ -1,0 +1,123 @@
+"""Benchmark suites: validation before anything runs, a tiny end-to-end run, the shipped files."""
+
+import json
+
+import pytest
+
+from drsil_mj.config import ConfigError
+from drsil_mj.presentation.cli import main
+from drsil_mj.suites import SUITES_DIR, load_suite
+
+
+def _write(tmp_path, text, name="s.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize("name", ["paper", "uncertainty_sweep", "demos_sweep", "rho_sweep"])
+def test_shipped_suites_validate(name):
+    suite = load_suite(name)
+    assert suite.name == name and suite.plants == ("linear", "mujoco") and len(suite.training_seeds) == 3
+    assert suite.points()
+
+
+@pytest.mark.parametrize(
+    "text, fragment",
+    [
+        ('name = "x"\npolicies = ["tasil"]\ncolour = 1\n', "unknown key(s) 'colour'"),
+        ('name = "x"\npolicies = ["gail"]\n', "unknown policy 'gail'"),
+        ('name = "x"\n', "needs 'policies'"),
+        ('name = "x"\npolicies = ["tasil"]\nn = 0\n', "n: must be a positive integer"),
+        ('name = "x"\npolicies = ["tasil"]\nn = -5\n', "n: must be a positive integer"),
+        ('name = "x"\ncases = ["tasil_sunny"]\n', "unknown case 'tasil_sunny'"),
+        ('name = "x"\npolicies = ["tasil"]\nconditions = ["windy"]\n', "unknown condition 'windy'"),
+        ('name = "x"\npolicies = ["tasil"]\n[sweep]\n"uncertainty.amplitude_scale" = []\n', "non-empty list"),
+        ('name = "x"\npolicies = ["tasil"]\n[sweep]\n"uncertainty.amplitude_scale" = [-1.0]\n', "amplitude_scale"),
+        ('name = "x"\npolicies = ["tasil"]\n[sweep]\n"train.bogus" = [1]\n', "unknown option(s) 'bogus'"),
+        ('name = "x"\npolicies = ["tasil"]\n[figure]\nmetrics = ["speed"]\n', "unknown metric 'speed'"),
+        ('name = "x"\npolicies = ["tasil"]\nplants = ["gazebo"]\n', "plants"),
+        ('name = "x"\npolicies = ["tasil"\n', "does not parse"),
+    ],
+)
+def test_bad_suites_are_rejected_before_anything_runs(tmp_path, text, fragment):
+    with pytest.raises(ConfigError) as e:
+        load_suite(_write(tmp_path, text))
+    assert fragment in str(e.value)
+
+
+def test_unknown_suite_name_lists_the_known_ones():
+    with pytest.raises(ConfigError, match="known: .*paper"):
+        load_suite("no_such_suite")
+
+
+def test_bench_cli_errors_before_work(tmp_path, capsys):
+    p = _write(tmp_path, 'name = "x"\npolicies = ["tasil"]\nn = 0\n')
+    assert main(["bench", str(p), "--out", str(tmp_path / "out")]) == 2
+    assert "positive integer" in capsys.readouterr().err and not (tmp_path / "out").exists()
+    assert main(["bench", "paper", "--out", str(tmp_path / "out"), "--n", "0"]) == 2
+    assert main(["bench", "paper", "--out", str(tmp_path / "out"), "--set", "train.lr=-1"]) == 2
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_tiny_sweep_runs_end_to_end(tmp_path):
+    p = _write(tmp_path, """
+name = "tiny"
+plants = ["linear"]
+n = 4
+training_seeds = [0, 1]
+policies = ["bc", "tasil"]
+conditions = ["nominal", "uncertain_l1"]
+calibrate = false
+[sweep]
+"uncertainty.amplitude_scale" = [0.5, 2.0]
+[figure]
+metrics = ["violation_rate", "imitation_gap_mean"]
+[settings]
+train = { iterations = 20, rho_a = 0.03 }
+timing = { horizon = 2.0 }
+demos = { n_rollouts = 2, steps = 20 }
+""")
+    out = tmp_path / "out"
+    assert main(["bench", str(p), "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    rows = summary["cases"]
+    assert len(rows) == 2 * 2 * 2 * 2  # points x seeds x (method, condition) pairs x plants(1)
+    assert {r["uncertainty.amplitude_scale"] for r in rows} == {0.5, 2.0} and {r["seed"] for r in rows} == {0, 1}
+    assert (out / "tiny.png").is_file() and (out / "summary.csv").is_file()
+    # Training is shared by the evaluation-only sweep: one run per method and seed.
+    stages = [d.name for d in (tmp_path / ".cache" / "out").iterdir()]
+    assert sum(n.startswith("train-") for n in stages) == 2 * 2
+
+
+def test_the_suites_live_in_benchmarks():
+    assert SUITES_DIR.name == "benchmarks" and (SUITES_DIR / "paper.toml").is_file()
+
+
+def test_a_tiny_tradeoff_suite(tmp_path):
+    p = _write(tmp_path, """
+name = "tiny_rho"
+plants = ["linear"]
+n = 4
+training_seeds = [0]
+policies = ["drs-tasil"]
+conditions = ["uncertain_l1"]
+calibrate = false
+[sweep]
+"train.rho" = [0.0, 0.04]
+"train.safety_weight" = [0.3, 0.6]
+[figure]
+x = "train.rho"
+kind = "tradeoff"
+metrics = ["imitation_gap_mean", "violation_rate"]
+[settings]
+train = { iterations = 10, rho_a = 0.03 }
+timing = { horizon = 2.0 }
+demos = { n_rollouts = 2, steps = 20 }
+""")
+    out = tmp_path / "out"
+    assert main(["bench", str(p), "--out", str(out)]) == 0
+    rows = json.loads((out / "summary.json").read_text())["cases"]
+    assert {(r["train.rho"], r["train.safety_weight"]) for r in rows} == {(a, b) for a in (0.0, 0.04) for b in (0.3, 0.6)}
+    assert {round(r["rho_L"], 6) for r in rows} == {0.03, 0.07}
+    assert (out / "tiny_rho.png").is_file()
