@@ -213,6 +213,7 @@ def rollout(
     X_err = np.empty((C, n, 12)) if augmentation is not None else None
     diverged = np.zeros(n, dtype=bool)
     diverged_step = np.full(n, -1, dtype=np.int64)
+    check_buf = np.empty((spp * sub, n, 12))
 
     x = sim.reset(x0)
     X[0] = x
@@ -246,7 +247,7 @@ def rollout(
                 if augmentation is not None:
                     augmentation.update(x, d, out=X_err[c])
             block = X[1 + p * spp * sub: 1 + (p + 1) * spp * sub]
-            new = _out_of_bounds(block, cfg) & ~diverged
+            new = _out_of_bounds(block, cfg, out=check_buf) & ~diverged
             if new.any():
                 diverged_step[new] = 1 + p * spp * sub + _first_true(block, cfg)[new]
                 diverged |= new
@@ -270,16 +271,21 @@ def rollout(
 
 
 
-def _out_of_bounds(block: np.ndarray, cfg: RolloutConfig) -> np.ndarray:
+def _out_of_bounds(block: np.ndarray, cfg: RolloutConfig, out: Optional[np.ndarray] = None) -> np.ndarray:
     """(N,) rollouts with a non-finite or out-of-bounds state anywhere in a (T, N, 12) block.
 
-    A few whole-block reductions decide whether any state of any rollout is out of bounds (NaN
-    propagates through max/min and sum); only then are the rollouts examined one by one. Every
-    physics step is checked, and the result for a rollout never depends on the others.
+    One product with the per-column scale w (1/bound on the checked columns, 0 elsewhere) and
+    two whole-block reductions decide whether any state of any rollout is out of bounds: NaN
+    and inf survive the product (NaN * 0 is NaN) and propagate through max/min. Only then are
+    the rollouts examined one by one. Every physics step is checked, and the result for a
+    rollout never depends on the others.
     """
-    pos, tilt = block[..., 0:3], block[..., 6:8]
-    inside = (np.isfinite(block.sum()) and pos.max() <= cfg.position_bound and -pos.min() <= cfg.position_bound
-              and tilt.max() <= cfg.tilt_bound and -tilt.min() <= cfg.tilt_bound)
+    w = np.zeros(12)
+    w[0:3] = 1.0 / cfg.position_bound
+    w[6:8] = 1.0 / cfg.tilt_bound
+    with np.errstate(invalid="ignore"):  # inf * 0 = NaN: still caught below
+        scaled = np.multiply(block, w, out=out)
+        inside = scaled.max() <= 1.0 and scaled.min() >= -1.0
     if inside:
         return np.zeros(block.shape[1], dtype=bool)
     return _bad(block, cfg).any(0)

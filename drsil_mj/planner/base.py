@@ -38,7 +38,7 @@ class TorchPlanner:
             self.device = buffers[0].device if buffers else torch.device("cpu")
 
     def act(self, s: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
+        with torch.inference_mode():
             a = self.module(torch.as_tensor(s, dtype=self.dtype, device=self.device))
         return a.to(device="cpu", dtype=torch.float64).numpy()
 
