@@ -1,15 +1,16 @@
 """Resumable, atomically written pipeline stages.
 
 A stage is a named computation with JSON-able inputs. Its output directory is
-``CACHE/<name>-<key>`` where the key hashes the inputs (and the package version): a
-finished stage is reused whenever the same inputs come again, so an interrupted run
-resumes where it stopped. A stage writes into a temporary sibling directory that is
+``CACHE/<name>-<key>`` where the key hashes the inputs and the code (the package version
+and a hash of its source files): a finished stage is reused whenever the same inputs come
+again with the same code, so an interrupted run resumes where it stopped. A stage writes into a temporary sibling directory that is
 renamed into place only once the stage has finished, so an interruption never leaves a
 half-written stage behind; ``stage.json`` records the inputs and the wall time.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -18,13 +19,20 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-__all__ = ["StageCache", "replace_directory"]
+__all__ = ["StageCache", "code_version", "replace_directory"]
 
 
-def _version() -> str:
+@functools.lru_cache(maxsize=1)
+def code_version() -> str:
+    """The package version and a hash of its source: a stage is reused only with the same code."""
     from . import __version__
 
-    return __version__
+    h = hashlib.sha256()
+    root = Path(__file__).resolve().parent
+    for f in sorted(root.rglob("*.py")):
+        h.update(str(f.relative_to(root)).encode())
+        h.update(f.read_bytes())
+    return f"{__version__}+{h.hexdigest()[:12]}"
 
 
 class StageCache:
@@ -36,7 +44,7 @@ class StageCache:
         self.timings: dict[str, float] = {}
 
     def key(self, name: str, inputs: dict[str, Any]) -> str:
-        blob = json.dumps({"name": name, "inputs": inputs, "version": _version()}, sort_keys=True, default=str)
+        blob = json.dumps({"name": name, "inputs": inputs, "code": code_version()}, sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
     def run(self, name: str, inputs: dict[str, Any], fn: Callable[[Path], None]) -> Path:

@@ -19,7 +19,8 @@ def test_l1_shrinks_the_wasserstein_bound(estimate):
     assert estimate.rho < 0.75 * estimate.rho_without_l1
     assert estimate.floor < estimate.rho  # the estimate stands above the estimator's floor
     lo, hi = estimate.ci95
-    assert lo <= estimate.rho <= hi and hi > lo
+    # The estimate is biased upward at finite sample size; the interval is for the true rho.
+    assert lo <= estimate.rho_bias_corrected <= hi and hi > lo and lo <= estimate.rho
     assert estimate.diverged == 0
 
 

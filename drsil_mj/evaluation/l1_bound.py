@@ -20,7 +20,10 @@ expert (n_samples = 200), full state 0.43 with L1-DRAC vs 0.39 without, position
 a full-state rho_L ~ 0.5 would tighten x <= 0.8 by ~2 m and leave no feasible circle. Its 95 % interval is a basic (pivotal) bootstrap over rollouts (resampling
 both clouds) of the max over the ``bootstrap_times`` largest points of each curve: resamples
 repeat points, which biases their empirical W2 upward, and the basic interval corrects for
-that shift where the percentile interval would not even contain the estimate. The same estimate
+that shift where the percentile interval would not even contain the estimate. The empirical
+estimate itself is biased upward too (it is the max of noisy, positively biased distances), so
+the interval, and the bias-corrected estimate 2 rho_hat - mean(replicates) inside it, can lie
+wholly below rho_hat; training uses rho_hat, the conservative one. The same estimate
 without L1-DRAC, and the estimator's floor (two independent samples of the nominal law itself),
 come with it. Together with rho_a (Proposition 1, :mod:`drsil_mj.learning.rho`) it gives the
 radius rho_L = rho + rho_a of the ambiguity set used for training; all in the W2-distance
@@ -84,7 +87,11 @@ class RhoEstimate:
     """rho_hat = max_{xi, t} W2, with its interval, curves and reference values."""
 
     rho: float
+    """The empirical estimate (biased upward at finite sample size: conservative; what training uses)."""
     ci95: tuple[float, float]
+    """Basic-bootstrap 95 % interval for the true rho; it can lie wholly below ``rho``."""
+    rho_bias_corrected: float
+    """2 rho - mean of the bootstrap replicates: the bias-corrected estimate, inside ``ci95``."""
     t: np.ndarray
     """(T,) times of the curves."""
     curves: np.ndarray
@@ -100,7 +107,8 @@ class RhoEstimate:
     """The state coordinates compared."""
 
     def to_dict(self) -> dict[str, Any]:
-        return {"rho": self.rho, "ci95": list(self.ci95), "coordinates": self.coordinates,
+        return {"rho": self.rho, "ci95": list(self.ci95), "rho_bias_corrected": self.rho_bias_corrected,
+                "coordinates": self.coordinates,
                 "rho_without_l1": self.rho_without_l1,
                 "floor": self.floor, "diverged": self.diverged,
                 "t": self.t.tolist(), "curve_max_over_initial": self.curves.max(0).tolist(),
@@ -159,7 +167,7 @@ def estimate_rho(
         clouds.append((true_l1, nominal))
     curves_a, plain_a = np.array(curves), np.array(curves_plain)
     rho = float(curves_a.max())
-    ci = (rho, rho)
+    ci, corrected = (rho, rho), rho
     if cfg.n_bootstrap:
         rng = generator(seed, "calibrate", 3_000_000)
         boot = np.empty(cfg.n_bootstrap)
@@ -176,6 +184,7 @@ def estimate_rho(
         # of a resample upward, so the percentile interval would sit above the estimate.
         q_lo, q_hi = np.percentile(boot, [2.5, 97.5])
         ci = (float(max(2 * rho - q_hi, 0.0)), float(2 * rho - q_lo))
-    return RhoEstimate(rho=rho, ci95=ci, t=t, curves=curves_a, rho_without_l1=float(plain_a.max()),
+        corrected = float(max(2 * rho - boot.mean(), 0.0))
+    return RhoEstimate(rho=rho, ci95=ci, rho_bias_corrected=corrected, t=t, curves=curves_a, rho_without_l1=float(plain_a.max()),
                        curves_without_l1=plain_a, floor=float(max(floors)), diverged=diverged,
                        coordinates=cfg.coordinates)

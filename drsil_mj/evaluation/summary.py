@@ -112,7 +112,8 @@ def summary_csv(d: Mapping[str, Any]) -> str:
 
 def markdown_table(d: Mapping[str, Any],
                    keys: tuple[str, ...] = ("imitation_gap_mean", "violation_rate", "violation_time_fraction",
-                                            "max_violation", "tracking_rmse", "diverged_rate")) -> str:
+                                            "max_violation", "tracking_rmse", "tracking_rmse_far",
+                                            "diverged_rate")) -> str:
     """A Markdown table: one row per (plant, case), value [95 % CI] per metric."""
     head = "| plant | case | " + " | ".join(keys) + " |"
     rows = [head, "|" + "---|" * (2 + len(keys))]

@@ -46,12 +46,14 @@ def run(args: argparse.Namespace) -> int:
     rho_a = estimate_rho_a(model, planner, task=cfg["task"], seed=seed,
                            components="position" if rho_cfg.coordinates == "position" else "state")
     result = {"policy": args.policy, "plant": args.plant, "seed": seed, "coordinates": rho_cfg.coordinates,
-              "rho": rho.rho, "rho_ci95": list(rho.ci95), "rho_without_l1": rho.rho_without_l1,
+              "rho": rho.rho, "rho_ci95": list(rho.ci95), "rho_bias_corrected": rho.rho_bias_corrected,
+              "rho_without_l1": rho.rho_without_l1,
               "rho_floor": rho.floor, "rho_a": rho_a.value, "rho_L": rho.rho + rho_a.value,
               "rho_estimate": rho.to_dict(), "rho_a_estimate": rho_a.to_dict(),
               "config": {k: cfg[k].to_dict() for k in ("rho", "l1", "uncertainty", "uav", "timing", "task")}}
     write_json(args.out, result)
-    print(json.dumps({k: result[k] for k in ("rho", "rho_ci95", "rho_without_l1", "rho_floor", "rho_a", "rho_L")},
+    print(json.dumps({k: result[k] for k in ("rho", "rho_ci95", "rho_bias_corrected", "rho_without_l1", "rho_floor",
+                                             "rho_a", "rho_L")},
                      indent=2))
     print(f"wrote {args.out}\nuse: drsil-mj train --method drs-tasil --set train.rho={rho.rho:.6g} "
           f"--set train.rho_a={rho_a.value:.6g}")
