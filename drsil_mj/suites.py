@@ -264,7 +264,7 @@ def run_suite(
 
             rho_changes: dict[str, Any] = {}
             if suite.calibrate and any(r.method in ("dr-tasil", "drs-tasil") for r in suite.runs) and \
-                    f"train.rho" not in point:
+                    "train.rho" not in point:
                 tasil, d_tasil = trained("tasil")
                 cal_in = {**demos_in, "tasil": d_tasil.parent.name, "rho": cfg["rho"].to_dict(),
                           "uncertainty": cfg["uncertainty"].to_dict(), "l1": cfg["l1"].to_dict(), "seed": seed}

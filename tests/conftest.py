@@ -26,6 +26,34 @@ def expert(task) -> ExpertPlanner:
     return ExpertPlanner(task)
 
 
+@pytest.fixture(scope="session")
+def p2_demos():
+    """Small demonstrations with expert Hessians (3 x 20), for the TaSIL and DR-TaSIL loss tests."""
+    from drsil_mj.demos import DemoConfig, generate_demonstrations
+
+    return generate_demonstrations(DemoConfig(n_rollouts=3, steps=20, hessian=True))
+
+
+@pytest.fixture(scope="session")
+def p2_data(p2_demos):
+    """Those demonstrations as float64 expert data for orders up to p = 2."""
+    import torch
+
+    from drsil_mj.learning.expert_data import ExpertData
+
+    return ExpertData.from_demonstrations(p2_demos, 2, dtype=torch.float64)
+
+
+@pytest.fixture(scope="session")
+def p2_policy(p2_demos):
+    """A float64 policy with a random (non-zero) output layer, so every derivative is non-trivial."""
+    from drsil_mj.planner.policy import MLPPolicy, PolicyConfig
+    from drsil_mj.seeding import torch_generator
+
+    return MLPPolicy.from_demonstrations(PolicyConfig(dtype="float64", zero_output=False), p2_demos.s,
+                                         torch_generator(7))
+
+
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)

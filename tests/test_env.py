@@ -2,7 +2,6 @@
 
 import math
 
-import dm_env
 import numpy as np
 import pytest
 from absl.testing import absltest

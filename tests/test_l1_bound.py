@@ -1,6 +1,5 @@
 """The Monte Carlo estimate of the L1-DRAC bound rho."""
 
-import numpy as np
 import pytest
 
 from drsil_mj.config import ConfigError

@@ -10,85 +10,70 @@ from drsil_mj.config import ConfigError
 from drsil_mj.demos import DemoConfig, generate_demonstrations
 from drsil_mj.learning.expert_data import ExpertData
 from drsil_mj.learning.tasil import aggregate, policy_derivatives, tasil_loss
-from drsil_mj.planner.policy import MLPPolicy, PolicyConfig
-from drsil_mj.seeding import torch_generator
 
 
-@pytest.fixture(scope="module")
-def demos():
-    return generate_demonstrations(DemoConfig(n_rollouts=3, steps=20, hessian=True))
 
-
-@pytest.fixture(scope="module")
-def data(demos):
-    return ExpertData.from_demonstrations(demos, 2, dtype=torch.float64)
-
-
-@pytest.fixture(scope="module")
-def policy(demos):
-    """A float64 policy with a random (non-zero) output layer, so every derivative is non-trivial."""
-    return MLPPolicy.from_demonstrations(PolicyConfig(dtype="float64", zero_output=False), demos.s, torch_generator(7))
 
 
 @pytest.mark.parametrize("aggregation", ["mean", "max", "smooth-max"])
-def test_order_zero_is_plain_behaviour_cloning(policy, data, aggregation):
+def test_order_zero_is_plain_behaviour_cloning(p2_policy, p2_data, aggregation):
     with torch.no_grad():
-        err = torch.linalg.vector_norm(policy(data.s) - data.a, dim=-1)  # (n, L) plain BC errors
+        err = torch.linalg.vector_norm(p2_policy(p2_data.s) - p2_data.a, dim=-1)  # (n, L) plain BC errors
     expected = {"mean": err.mean(), "max": err.max(dim=1).values.mean(),
                 "smooth-max": (1e-3 * torch.logsumexp(err / 1e-3, dim=1)).mean()}[aggregation]
-    got = tasil_loss(policy, data, 0, aggregation, temperature=1e-3)
+    got = tasil_loss(p2_policy, p2_data, 0, aggregation, temperature=1e-3)
     assert got.per_order.shape == (1,)
     torch.testing.assert_close(got.total.detach(), expected, rtol=1e-14, atol=0)
 
 
-def test_jacobian_term_matches_finite_differences(policy, data):
-    s = data.s.reshape(-1, 16)[::7]  # a few states
-    value, jac = policy_derivatives(policy, s, 1)
+def test_jacobian_term_matches_finite_differences(p2_policy, p2_data):
+    s = p2_data.s.reshape(-1, 16)[::7]  # a few states
+    value, jac = policy_derivatives(p2_policy, s, 1)
     h = 1e-5
     fd = torch.empty_like(jac)
     with torch.no_grad():
         for k in range(16):
             e = torch.zeros(16, dtype=s.dtype)
             e[k] = h
-            fd[..., k] = (policy(s + e) - policy(s - e)) / (2 * h)
-        torch.testing.assert_close(value, policy(s), rtol=1e-14, atol=1e-15)
+            fd[..., k] = (p2_policy(s + e) - p2_policy(s - e)) / (2 * h)
+        torch.testing.assert_close(value, p2_policy(s), rtol=1e-14, atol=1e-15)
     # central differences: truncation O(h^2 f''') ~ 1e-10 plus rounding O(eps / h) ~ 1e-11
     torch.testing.assert_close(jac.detach(), fd, rtol=0, atol=1e-8)
     # and the loss's Jacobian term is || J_pi - J* ||_F of exactly this Jacobian
-    full = tasil_loss(policy, data, 1, "mean")
-    J = policy_derivatives(policy, data.s, 1)[1]
-    expected = torch.linalg.matrix_norm(J - data.jacobian).mean()
+    full = tasil_loss(p2_policy, p2_data, 1, "mean")
+    J = policy_derivatives(p2_policy, p2_data.s, 1)[1]
+    expected = torch.linalg.matrix_norm(J - p2_data.jacobian).mean()
     torch.testing.assert_close(full.per_order[1].detach(), expected.detach(), rtol=1e-14, atol=0)
 
 
-def test_hessian_term_matches_finite_differences_of_the_jacobian(policy, data):
-    s = data.s.reshape(-1, 16)[::11]
-    _, _, hess = policy_derivatives(policy, s, 2)
+def test_hessian_term_matches_finite_differences_of_the_jacobian(p2_policy, p2_data):
+    s = p2_data.s.reshape(-1, 16)[::11]
+    _, _, hess = policy_derivatives(p2_policy, s, 2)
     h = 1e-5
     fd = torch.empty_like(hess)
     for k in range(16):
         e = torch.zeros(16, dtype=s.dtype)
         e[k] = h
-        fd[..., k] = (policy_derivatives(policy, s + e, 1)[1] - policy_derivatives(policy, s - e, 1)[1]).detach() / (2 * h)
+        fd[..., k] = (policy_derivatives(p2_policy, s + e, 1)[1] - policy_derivatives(p2_policy, s - e, 1)[1]).detach() / (2 * h)
     torch.testing.assert_close(hess.detach(), fd, rtol=0, atol=1e-7)
     torch.testing.assert_close(hess.detach(), hess.detach().transpose(-1, -2), rtol=0, atol=1e-12)  # symmetric
 
 
 @pytest.mark.parametrize("p", [1, 2])
-def test_gradients_reach_every_weight_and_match_finite_differences(policy, data, p):
+def test_gradients_reach_every_weight_and_match_finite_differences(p2_policy, p2_data, p):
     # the derivative terms alone (order >= 1) must move every weight; only the output bias, on which no
     # derivative of pi depends, gets exactly zero
-    policy.zero_grad()
-    tasil_loss(policy, data, p, "mean").per_order[1:].sum().backward()
-    for name, prm in policy.named_parameters():
+    p2_policy.zero_grad()
+    tasil_loss(p2_policy, p2_data, p, "mean").per_order[1:].sum().backward()
+    for name, prm in p2_policy.named_parameters():
         if name == "net.4.bias":
             assert torch.count_nonzero(prm.grad) == 0
         else:
             assert prm.grad is not None and torch.count_nonzero(prm.grad) == prm.numel(), name
     # directional derivative of the full loss along a random direction v in weight space
-    params = list(policy.parameters())
-    policy.zero_grad()
-    tasil_loss(policy, data, p, "mean").total.backward()
+    params = list(p2_policy.parameters())
+    p2_policy.zero_grad()
+    tasil_loss(p2_policy, p2_data, p, "mean").total.backward()
     g = torch.Generator().manual_seed(0)
     v = [torch.randn(prm.shape, generator=g, dtype=prm.dtype) for prm in params]
     analytic = sum((prm.grad * vi).sum() for prm, vi in zip(params, v))
@@ -98,7 +83,7 @@ def test_gradients_reach_every_weight_and_match_finite_differences(policy, data,
         with torch.no_grad():
             for prm, vi in zip(params, v):
                 prm.add_(sign * eps * vi)
-        value = tasil_loss(policy, data, p, "mean").total.detach()
+        value = tasil_loss(p2_policy, p2_data, p, "mean").total.detach()
         with torch.no_grad():
             for prm, vi in zip(params, v):
                 prm.sub_(sign * eps * vi)
@@ -106,7 +91,7 @@ def test_gradients_reach_every_weight_and_match_finite_differences(policy, data,
 
     numeric = (loss_at(1) - loss_at(-1)) / (2 * eps)
     torch.testing.assert_close(analytic.detach(), numeric, rtol=1e-5, atol=1e-9)
-    policy.zero_grad()
+    p2_policy.zero_grad()
 
 
 def test_smooth_max_upper_bounds_the_papers_max():
@@ -120,22 +105,22 @@ def test_smooth_max_upper_bounds_the_papers_max():
     torch.testing.assert_close(aggregate(e, "mean"), e.mean(dim=(-2, -1)))
 
 
-def test_bad_order_aggregation_and_missing_hessians(policy, data, demos):
+def test_bad_order_aggregation_and_missing_hessians(p2_policy, p2_data, p2_demos):
     for p in (3, -1, 1.5, True):
         with pytest.raises(ConfigError, match="order p must be one of 0, 1, 2"):
-            tasil_loss(policy, data, p)
+            tasil_loss(p2_policy, p2_data, p)
     with pytest.raises(ConfigError, match="aggregation"):
-        tasil_loss(policy, data, 1, "median")
+        tasil_loss(p2_policy, p2_data, 1, "median")
     with pytest.raises(ConfigError, match="temperature"):
-        tasil_loss(policy, data, 1, "smooth-max", temperature=0.0)
+        tasil_loss(p2_policy, p2_data, 1, "smooth-max", temperature=0.0)
     no_hessian = generate_demonstrations(DemoConfig(n_rollouts=1, steps=5))
     with pytest.raises(ConfigError, match="'hessian'"):
         ExpertData.from_demonstrations(no_hessian, 2)
     assert ExpertData.from_demonstrations(no_hessian, 1).hessian is None
 
 
-def test_expert_data_keeps_rollouts_and_dtype(demos):
-    d = ExpertData.from_demonstrations(demos, 1)
+def test_expert_data_keeps_rollouts_and_dtype(p2_demos):
+    d = ExpertData.from_demonstrations(p2_demos, 1)
     assert d.s.shape == (3, 20, 16) and d.jacobian.shape == (3, 20, 4, 16) and d.s.dtype == torch.float32
-    np.testing.assert_allclose(d.a.numpy(), demos.a, rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(d.a.numpy(), p2_demos.a, rtol=1e-6, atol=1e-8)
     assert d.n_samples == 60
