@@ -6,7 +6,9 @@
 One function serves every planner (expert or learned, any object with
 ``act(s) -> a`` or a torch module), both plants (``plant="linear" | "mujoco"``),
 with or without uncertainty and L1-DRAC. Everything is batched over a leading
-rollout axis; rollout i's randomness depends only on (seed, purpose, i).
+rollout axis. Rollout i's initial condition and epistemic realization depend only on
+(seed, purpose, i); the Brownian increments of a batch on (seed, purpose, N)
+(:mod:`drsil_mj.plant.noise`).
 
 A rollout whose state turns non-finite or leaves ``RolloutConfig``'s bounds at any
 physics step is flagged ``diverged`` (its recorded states are NaN from then on); it is never
@@ -268,7 +270,6 @@ def rollout(
         steps_per_planner=spp, substeps=sub, diverged=diverged, diverged_step=diverged_step,
         u_l1=tr(U_l1), predictor_error=tr(X_err), info=getattr(sim, "info", lambda: {})(),
     )
-
 
 
 def _out_of_bounds(block: np.ndarray, cfg: RolloutConfig, out: Optional[np.ndarray] = None) -> np.ndarray:

@@ -177,6 +177,7 @@ class L1DRAC:
             self.x_tilde = self.x_tilde.copy()  # it may be a view of a record
             for arr in (self.x_tilde, self.lam_hat, self.lam_m, self.u, self._phi_lam, self._b_lam_m):
                 arr[mask] = 0.0
+            self._x = np.array(self._x, copy=True)
             self._x[mask] = x0[mask]
 
     def input(self) -> np.ndarray:
@@ -204,7 +205,7 @@ class L1DRAC:
         u = self.u
         u *= self._filter_a
         u -= self._b_lam_m
-        np.copyto(self._x, x_next)
+        self._x = x_next  # the plant's state array for this step (not modified afterwards)
         self._k += 1
         if self._k % self.steps_per_adaptation == 0:
             np.multiply(xt, self._gain, out=self.lam_hat)

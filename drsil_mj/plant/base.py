@@ -1,11 +1,13 @@
 """The one step interface that the closed loop, L1-DRAC and both plants share.
 
-A plant holds N rollouts and owns their randomness (the Brownian increments of
-each rollout's stream, :mod:`drsil_mj.plant.noise`). Each call of :meth:`Plant.step` advances all of them by
-one control interval dt with the reference input U (the planner's reference d plus
-the L1-DRAC input) held, and returns the states after each of its physics substeps (time-major) (one for the linear plant,
-dt / 0.002 for MuJoCo). The last of those is the measured state that the planner
-and L1-DRAC read.
+A plant holds N rollouts and owns their randomness (the Brownian increments of the
+batch, :mod:`drsil_mj.plant.noise`). Each call of :meth:`Plant.step` advances all of
+them by one control interval dt with the reference input U (the planner's reference d
+plus the L1-DRAC input) held, and returns the states after each of its physics
+substeps, time-major (one substep for the linear plant, dt / 0.002 for MuJoCo). The
+last of those is the measured state that the planner and L1-DRAC read. A plant may
+also offer ``nominal_step(x, U)``, its own nominal one-step model, which L1-DRAC then
+uses for its predictor (otherwise the exact zero-order-hold map of (A_mu, B_c)).
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ class Plant(Protocol):
     n: int
     """Number of rollouts."""
     dt: float
-    """Control interval: U and dW are held over one step() call."""
+    """Control interval in s: U is held over one step() call."""
     substeps: int
     """Physics steps per control interval."""
     t: float

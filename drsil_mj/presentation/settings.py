@@ -27,56 +27,28 @@ from typing import Any, Iterable, Mapping
 
 from ..config import Config, ConfigError
 
-__all__ = ["SECTIONS", "load_settings", "parse_overrides", "build"]
+__all__ = ["load_settings", "parse_overrides", "build", "merge"]
 
 
 def _sections() -> dict[str, type[Config]]:
+    """Section name -> its config class (imported here, lazily, to keep the CLI's start-up light)."""
+    from ..control.l1_drac import L1Config
     from ..demos import DemoConfig
+    from ..evaluation.l1_bound import RhoConfig
+    from ..learning.train import TrainConfig
     from ..planner.expert import ExpertConfig
+    from ..plant.mujoco import MujocoConfig
     from ..plant.uav import UAVConfig
     from ..plant.uncertainty import UncertaintyConfig
+    from ..reproduce import ReproduceConfig
     from ..task import TaskConfig
     from ..timing import TimingConfig
 
-    sections: dict[str, type[Config]] = {
+    return {
         "uav": UAVConfig, "timing": TimingConfig, "task": TaskConfig, "expert": ExpertConfig,
-        "uncertainty": UncertaintyConfig, "demos": DemoConfig,
+        "uncertainty": UncertaintyConfig, "demos": DemoConfig, "l1": L1Config, "train": TrainConfig,
+        "mujoco": MujocoConfig, "rho": RhoConfig, "reproduce": ReproduceConfig,
     }
-    for name, cls in _extra_sections().items():
-        sections[name] = cls
-    return sections
-
-
-def _extra_sections() -> dict[str, type[Config]]:
-    """Sections of the later layers (L1-DRAC, learning, MuJoCo), where installed."""
-    extra: dict[str, type[Config]] = {}
-    try:
-        from ..control.l1_drac import L1Config
-
-        extra["l1"] = L1Config
-    except ImportError:  # pragma: no cover
-        pass
-    try:
-        from ..learning.train import TrainConfig
-
-        extra["train"] = TrainConfig
-    except ImportError:  # pragma: no cover
-        pass
-    try:
-        from ..plant.mujoco import MujocoConfig
-
-        extra["mujoco"] = MujocoConfig
-    except ImportError:  # pragma: no cover
-        pass
-    from ..evaluation.l1_bound import RhoConfig
-    from ..reproduce import ReproduceConfig
-
-    extra["rho"] = RhoConfig
-    extra["reproduce"] = ReproduceConfig
-    return extra
-
-
-SECTIONS = _sections
 
 
 def load_settings(path: "str | Path | None") -> dict[str, dict[str, Any]]:
