@@ -226,41 +226,44 @@ def rollout(
         from tqdm.auto import tqdm
 
         ticks = tqdm(ticks, desc=f"rollout ({sim.name})", unit="tick", leave=False)
-    try:
-        for p in ticks:
-            s = S[p]
-            s[:, :12] = x
-            s[:, 12:] = d
-            a = np.asarray(act(s), dtype=float)
-            if a.shape != (n, 4):
-                raise ValueError(f"the planner returned shape {a.shape}, expected ({n}, 4)")
-            Acts[p] = a
-            d = d + a
-            for j in range(spp):
-                c = p * spp + j
-                if augmentation is not None:
-                    u_l1 = augmentation.input()
-                    U_l1[c] = u_l1
-                    U = d + u_l1
-                else:
-                    U = d
-                states = sim.step(U, out=X[1 + c * sub: 1 + (c + 1) * sub])
-                x = states[-1]
-                if augmentation is not None:
-                    augmentation.update(x, d, out=X_err[c])
-            block = X[1 + p * spp * sub: 1 + (p + 1) * spp * sub]
-            new = _out_of_bounds(block, cfg, out=check_buf) & ~diverged
-            if new.any():
-                diverged_step[new] = 1 + p * spp * sub + _first_true(block, cfg)[new]
-                diverged |= new
-                # Put them back to their (finite) start so they cannot overflow; never recorded again.
-                x = sim.quarantine(new, x0)
-                d[new] = x0[new][:, [0, 1, 2, 8]]
-                if augmentation is not None:
-                    augmentation.reset(x, new)
-    finally:
-        if hasattr(sim, "close"):
-            sim.close()
+    # A diverging rollout may overflow before the check at the end of its planner period flags it
+    # (explicitly, below): the floating-point warnings would only repeat that.
+    with np.errstate(over="ignore", invalid="ignore"):
+        try:
+            for p in ticks:
+                s = S[p]
+                s[:, :12] = x
+                s[:, 12:] = d
+                a = np.asarray(act(s), dtype=float)
+                if a.shape != (n, 4):
+                    raise ValueError(f"the planner returned shape {a.shape}, expected ({n}, 4)")
+                Acts[p] = a
+                d = d + a
+                for j in range(spp):
+                    c = p * spp + j
+                    if augmentation is not None:
+                        u_l1 = augmentation.input()
+                        U_l1[c] = u_l1
+                        U = d + u_l1
+                    else:
+                        U = d
+                    states = sim.step(U, out=X[1 + c * sub: 1 + (c + 1) * sub])
+                    x = states[-1]
+                    if augmentation is not None:
+                        augmentation.update(x, d, out=X_err[c])
+                block = X[1 + p * spp * sub: 1 + (p + 1) * spp * sub]
+                new = _out_of_bounds(block, cfg, out=check_buf) & ~diverged
+                if new.any():
+                    diverged_step[new] = 1 + p * spp * sub + _first_true(block, cfg)[new]
+                    diverged |= new
+                    # Put them back to their (finite) start so they cannot overflow; never recorded again.
+                    x = sim.quarantine(new, x0)
+                    d[new] = x0[new][:, [0, 1, 2, 8]]
+                    if augmentation is not None:
+                        augmentation.reset(x, new)
+        finally:
+            if hasattr(sim, "close"):
+                sim.close()
     for i in np.flatnonzero(diverged):
         X[diverged_step[i]:, i] = np.nan
     tr = lambda v: None if v is None else v.transpose(1, 0, 2)  # noqa: E731

@@ -33,6 +33,12 @@ PANEL_TITLES = {
 _COLORS = {"linear": "tab:blue", "mujoco": "tab:orange"}
 
 
+def _v(metric: Mapping[str, Any]) -> float:
+    """A metric's value, NaN where it is null (no rollout had data for it)."""
+    v = metric["value"]
+    return float("nan") if v is None else float(v)
+
+
 def save(fig: plt.Figure, path: "str | os.PathLike[str]", dpi: int = 130) -> Path:
     """Write a figure atomically (format from the suffix) and close it."""
     path = Path(path)
@@ -119,7 +125,7 @@ def plant_comparison_figure(cases: Sequence[Mapping[str, Any]],
             vals, lo, hi = [], [], []
             for name in names:
                 m = next((c["metrics"] for c in cases if c["case"] == name and c["plant"] == plant), None)
-                v = m[key] if m else {"value": np.nan, "ci95": [np.nan, np.nan]}
+                v = m[key] if m and m[key]["value"] is not None else {"value": np.nan, "ci95": [np.nan, np.nan]}
                 vals.append(v["value"])
                 lo.append(v["value"] - v["ci95"][0])
                 hi.append(v["ci95"][1] - v["value"])
@@ -194,7 +200,7 @@ def sweep_figure(rows: Sequence[Mapping[str, Any]], x_key: str, metrics: Sequenc
         for g, plant in groups:
             sel = [r for r in rows if r[group_key] == g and r["plant"] == plant]
             xs = sorted({r[x_key] for r in sel})
-            vals = [[r["metrics"][key]["value"] for r in sel if r[x_key] == x] for x in xs]
+            vals = [[_v(r["metrics"][key]) for r in sel if r[x_key] == x] for x in xs]
             mean = [np.mean(v) for v in vals]
             ls = "-" if plant == "linear" else "--"
             line, = ax.plot(xs, mean, marker="o", ls=ls, label=f"{g} ({plant})")
@@ -221,7 +227,7 @@ def seeds_figure(rows: Sequence[Mapping[str, Any]], metrics: Sequence[str], titl
         for j, plant in enumerate(plants):
             x0 = np.arange(len(cases)) + (j - (len(plants) - 1) / 2) * width
             for i, case in enumerate(cases):
-                vals = [r["metrics"][key]["value"] for r in rows if r["case"] == case and r["plant"] == plant]
+                vals = [_v(r["metrics"][key]) for r in rows if r["case"] == case and r["plant"] == plant]
                 if not vals:
                     continue
                 ax.bar(x0[i], np.mean(vals), width, color=_COLORS.get(plant), alpha=0.5,
@@ -252,8 +258,8 @@ def tradeoff_figure(rows: Sequence[Mapping[str, Any]], metric_x: str, metric_y: 
         labels = sorted({r[label_key] for r in sel})
         xs, ys, xe, ye = [], [], [], []
         for lab in labels:
-            vx = [r["metrics"][metric_x]["value"] for r in sel if r[label_key] == lab]
-            vy = [r["metrics"][metric_y]["value"] for r in sel if r[label_key] == lab]
+            vx = [_v(r["metrics"][metric_x]) for r in sel if r[label_key] == lab]
+            vy = [_v(r["metrics"][metric_y]) for r in sel if r[label_key] == lab]
             xs.append(np.mean(vx))
             ys.append(np.mean(vy))
             xe.append([np.mean(vx) - min(vx), max(vx) - np.mean(vx)])
