@@ -47,7 +47,7 @@ def test_inner_maximization_increases_the_inner_objective(p2_policy, p2_data, p,
     y = x.clone().requires_grad_(True)
     (g,) = torch.autograd.grad(adversary.errors(p2_policy, p2_data, y, order).sum(), y)
     linearized = ((g * adversary.mask) ** 2).sum(-1) / (4 * 10.0)
-    assert float((end - start).mean()) == pytest.approx(float(linearized.mean()), rel=0.3)
+    assert float((end - start).mean().detach()) == pytest.approx(float(linearized.mean().detach()), rel=0.3)
     # at the worst case the imitation errors are larger than at the expert states
     assert float(adversary.errors(p2_policy, p2_data, res.y, order).sum(0).mean()) > float(start.mean())
 
