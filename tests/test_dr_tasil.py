@@ -49,7 +49,7 @@ def test_inner_maximization_increases_the_inner_objective(p2_policy, p2_data, p,
     linearized = ((g * adversary.mask) ** 2).sum(-1) / (4 * 10.0)
     assert float((end - start).mean().detach()) == pytest.approx(float(linearized.mean().detach()), rel=0.3)
     # at the worst case the imitation errors are larger than at the expert states
-    assert float(adversary.errors(p2_policy, p2_data, res.y, order).sum(0).mean()) > float(start.mean())
+    assert float(adversary.errors(p2_policy, p2_data, res.y, order).sum(0).mean().detach()) > float(start.mean().detach())
 
 
 def test_transport_grows_with_one_over_gamma(p2_policy, p2_data):
