@@ -26,7 +26,6 @@ import dataclasses
 import json
 import os
 import platform
-import shutil
 import sys
 import time
 from importlib import metadata
@@ -38,7 +37,7 @@ from .evaluation.cases import PAPER_CASES, PLANTS
 from .evaluation.l1_bound import RhoConfig
 from .evaluation.summary import markdown_table, summary_csv, validate_summary
 from .io import write_json, write_text
-from .stages import StageCache, replace_directory
+from .stages import StageCache, write_directory
 
 __all__ = ["ReproduceConfig", "reproduce"]
 
@@ -98,86 +97,40 @@ def reproduce(
     log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     """Run every stage; write the report to ``out``; return summary.json's content."""
-    from .demos import Demonstrations, generate_demonstrations
-    from .evaluation.l1_bound import estimate_rho
-    from .evaluation.monte_carlo import Evaluation, evaluate
-    from .learning.checkpoint import load_policy
-    from .learning.train import train
-    from .model import UAVModel
-    from .planner.expert import ExpertPlanner
+    from .pipeline import Experiment
 
     cfg: ReproduceConfig = settings["reproduce"]  # type: ignore[assignment]
-    uav, timing, task, expert_cfg = settings["uav"], settings["timing"], settings["task"], settings["expert"]
-    unc, l1, base_train = settings["uncertainty"], settings["l1"], settings["train"]
-    demos_cfg = settings["demos"].replace(seed=seed)
+    base_train = settings["train"]
     if "mujoco" in cfg.plants:
         from .plant.mujoco import MujocoConfig  # noqa: F401  (fail early if MuJoCo is missing)
     out = Path(out)
-    cache_root = Path(cache) if cache is not None else out.parent / ".cache" / out.name
-    stages = StageCache(cache_root, log=log)
-    model = UAVModel(uav, timing)
-    expert = ExpertPlanner(task, expert_cfg, timing.planner_period)
-    common = {"uav": uav.to_dict(), "timing": timing.to_dict(), "task": task.to_dict(), "expert": expert_cfg.to_dict()}
+    stages = StageCache(Path(cache) if cache is not None else out.parent / ".cache" / out.name, log=log)
+    exp = Experiment(settings, stages, log=log)
     t_start = time.perf_counter()
 
-    # 1. demonstrations
-    demos_in = {**common, "demos": demos_cfg.to_dict()}
-    d_demos = stages.run("demos", demos_in, lambda tmp: generate_demonstrations(
-        demos_cfg, uav=uav, timing=timing, task=task, expert=expert_cfg).save(tmp / "demos.npz"))
-    demos = Demonstrations.load(d_demos / "demos.npz")
-
-    def train_stage(name: str, tcfg: Any, inputs: dict[str, Any]) -> Path:
-        def fn(tmp: Path) -> None:
-            train(tcfg, demos, seed=seed, out=tmp / "run", model=model, task=task, expert=expert,
-                  demos_source=str(d_demos / "demos.npz"))
-        return stages.run(name, {**inputs, "train": tcfg.to_dict(), "seed": seed}, fn) / "run"
-
-    # 2. TaSIL
+    # 1. demonstrations; 2. TaSIL
+    demos = exp.demos(seed)
     tasil_cfg = base_train.replace(method="tasil")
-    d_tasil = train_stage("train-tasil", tasil_cfg, demos_in)
-    tasil = load_policy(d_tasil)
+    tasil, d_tasil = exp.train(tasil_cfg, demos, seed, name="train-tasil")
 
     # 3. rho by Monte Carlo under the TaSIL policy (L1-DRAC on the true system vs the nominal one)
-    calib_in = {**demos_in, "tasil": str(d_tasil.parent.name), "rho": cfg.rho.to_dict(),
-                "uncertainty": unc.to_dict(), "l1": l1.to_dict(), "seed": seed}
     calibration: dict[str, Any] = {"rho": base_train.rho, "source": "train.rho (calibration off)"}
     if cfg.calibrate:
-        def calibrate(tmp: Path) -> None:
-            est = estimate_rho(model, tasil, task=task, uncertainty=unc, l1=l1, config=cfg.rho, seed=seed)
-            write_json(tmp / "calibration.json", {**est.to_dict(), "source": "Monte Carlo under the TaSIL policy"})
-        d_cal = stages.run("calibrate", calib_in, calibrate)
-        calibration = json.loads((d_cal / "calibration.json").read_text())
+        calibration = exp.calibrate(tasil, d_tasil, demos, seed, rho_config=cfg.rho)
 
     # 4. distributionally robust and safe TaSIL with rho_L = rho + rho_a
     drs_cfg = base_train.replace(method="drs-tasil", rho=float(calibration["rho"]))
-    d_drs = train_stage("train-drs", drs_cfg, demos_in)
-    drs = load_policy(d_drs)
+    drs, d_drs = exp.train(drs_cfg, demos, seed, name="train-drs")
     drs_run = json.loads((d_drs / "config.json").read_text())
-    policies = {"tasil": tasil, "drs-tasil": drs}
+    policies = {"tasil": (tasil, d_tasil), "drs-tasil": (drs, d_drs)}
 
     # 5. the four cases on each plant
-    evaluations: dict[str, dict[str, Evaluation]] = {}
+    evaluations: dict[str, dict[str, Any]] = {}
     rows = []
     for plant in cfg.plants:
-        plant_options = {"config": settings["mujoco"]} if plant == "mujoco" else None
         for case in PAPER_CASES:
-            ev_in = {**common, "plant": plant, "case": dataclasses.asdict(case), "n": cfg.n, "seed": seed,
-                     "n_bootstrap": cfg.n_bootstrap, "policy": str((d_tasil if case.method == "tasil" else d_drs)
-                                                                   .parent.name),
-                     "uncertainty": unc.to_dict() if case.uncertain else None,
-                     "l1": l1.to_dict() if case.l1 else None,
-                     "mujoco": settings["mujoco"].to_dict() if plant == "mujoco" else None}
-
-            def fn(tmp: Path, case=case, plant=plant, plant_options=plant_options) -> None:
-                log(f"  evaluating {case.name} on {plant} ({cfg.n} rollouts)")
-                ev = evaluate(policies[case.method], model=model, task=task, plant=plant,
-                              uncertainty=unc if case.uncertain else None, l1=l1 if case.l1 else None, n=cfg.n,
-                              seed=seed, n_bootstrap=cfg.n_bootstrap, expert=expert, plant_options=plant_options,
-                              progress=plant == "mujoco")
-                ev.save(tmp)
-
-            d_ev = stages.run(f"evaluate-{plant}-{case.name}", ev_in, fn)
-            ev = Evaluation.load(d_ev)
+            ev = exp.evaluate(*policies[case.method], case, plant=plant, n=cfg.n, seed=seed,
+                              n_bootstrap=cfg.n_bootstrap, name=f"evaluate-{plant}-{case.name}")
             evaluations.setdefault(plant, {})[case.name] = ev
             rows.append({"plant": plant, "case": case.name, "method": case.method, "uncertain": case.uncertain,
                          "l1": case.l1, "metrics": ev.metrics})
@@ -197,20 +150,15 @@ def reproduce(
 
     # 6. the report, assembled aside and moved into place at once
     t_report = time.perf_counter()
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    try:
-        _write_report(tmp, summary, evaluations, task, calibration, cfg, command, log)
+
+    def report(tmp: Path) -> None:
+        _write_report(tmp, summary, evaluations, exp.task, cfg, command, log)
         stages.timings["report"] = time.perf_counter() - t_report
         stages.timings["total"] = time.perf_counter() - t_start
         write_json(tmp / "timings.json", {"wall_s": stages.timings,
                                          "note": "seconds on the machine of provenance.json; 0 = reused"})
-        replace_directory(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+
+    write_directory(out, report)
     log("\n" + markdown_table(summary))
     log("\nstage wall times (s): " + ", ".join(f"{k} {v:.1f}" for k, v in stages.timings.items()))
     log(f"wrote {out}")
@@ -218,8 +166,7 @@ def reproduce(
 
 
 def _write_report(tmp: Path, summary: dict[str, Any], evaluations: dict[str, dict[str, Any]], task: Any,
-                  calibration: dict[str, Any], cfg: ReproduceConfig, command: Optional[str],
-                  log: Callable[[str], None]) -> None:
+                  cfg: ReproduceConfig, command: Optional[str], log: Callable[[str], None]) -> None:
     from .presentation.figures import paper_figure, plant_comparison_figure, save, time_figure
 
     write_json(tmp / "summary.json", summary)

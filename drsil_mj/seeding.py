@@ -13,13 +13,16 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["PURPOSES", "STREAMS", "rollout_generators", "generator", "torch_generator"]
+__all__ = ["PURPOSES", "STREAMS", "BATCH_STREAMS", "rollout_generators", "batch_generator", "generator",
+           "torch_generator"]
 
 #: What a seed is used for; different purposes never share draws.
 PURPOSES = {"demos": 1, "evaluate": 2, "calibrate": 3, "train": 4, "test": 5, "bench": 6,
             "calibrate_nominal": 7, "calibrate_floor": 8}
 #: Independent streams within one rollout.
-STREAMS = {"initial": 0, "epistemic": 1, "aleatoric": 2, "aleatoric_fine": 3}
+STREAMS = {"initial": 0, "epistemic": 1}
+#: Independent streams of a whole batch (the Brownian increments, drawn in large blocks).
+BATCH_STREAMS = {"aleatoric": 2, "aleatoric_fine": 3}
 
 
 def _check(seed: int) -> int:
@@ -40,6 +43,13 @@ def rollout_generators(seed: int, n: int, stream: str, purpose: str = "evaluate"
         raise ValueError(f"stream must be one of {', '.join(STREAMS)}; got {stream!r}")
     seed, p, s = _check(seed), _purpose(purpose), STREAMS[stream]
     return [np.random.Generator(np.random.SFC64(np.random.SeedSequence(seed, spawn_key=(p, i, s)))) for i in range(n)]
+
+
+def batch_generator(seed: int, stream: str, purpose: str = "evaluate") -> np.random.Generator:
+    """The Generator of a batch-wide stream (its draws depend on the batch size N)."""
+    if stream not in BATCH_STREAMS:
+        raise ValueError(f"stream must be one of {', '.join(BATCH_STREAMS)}; got {stream!r}")
+    return generator(seed, purpose, 1_000_000 + BATCH_STREAMS[stream])
 
 
 def generator(seed: int, purpose: str, *key: int) -> np.random.Generator:

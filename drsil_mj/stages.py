@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-__all__ = ["StageCache", "code_version", "replace_directory"]
+__all__ = ["StageCache", "code_version", "replace_directory", "write_directory"]
 
 
 @functools.lru_cache(maxsize=1)
@@ -76,6 +76,25 @@ class StageCache:
         self.timings[name] = elapsed
         self.log(f"[{name}] done in {elapsed:.1f} s")
         return final
+
+
+def write_directory(out: "str | os.PathLike[str]", write: Callable[[Path], None]) -> Path:
+    """Build a results directory with ``write(tmp)`` aside, then move it onto ``out`` at once.
+
+    An interruption leaves ``out`` as it was (the partial directory is removed).
+    """
+    out = Path(out)
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    try:
+        write(tmp)
+        replace_directory(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
 
 
 def replace_directory(src: Path, dst: Path) -> None:

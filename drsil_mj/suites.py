@@ -32,18 +32,17 @@ import dataclasses
 import itertools
 import json
 import os
-import shutil
 import time
 import tomllib
 from pathlib import Path
 from typing import Any, Callable, Mapping, Optional
 
 from .config import ConfigError
-from .evaluation.cases import CASES_BY_NAME, PLANTS
+from .evaluation.cases import CASES_BY_NAME, PLANTS, Case
 from .evaluation.metrics import METRIC_KEYS
 from .evaluation.summary import markdown_table, summary_csv, validate_summary
 from .io import write_json, write_text
-from .stages import StageCache, replace_directory
+from .stages import StageCache, write_directory
 
 __all__ = ["CONDITIONS", "METHODS", "Suite", "load_suite", "run_suite", "SUITES_DIR"]
 
@@ -57,16 +56,6 @@ _FIGURE_KEYS = ("x", "metrics", "kind")
 
 
 @dataclasses.dataclass(frozen=True)
-class Run:
-    """One (method, condition) pair of a suite."""
-
-    name: str
-    method: str
-    uncertain: bool
-    l1: bool
-
-
-@dataclasses.dataclass(frozen=True)
 class Suite:
     """A validated suite."""
 
@@ -76,7 +65,7 @@ class Suite:
     n: int
     eval_seed: int
     training_seeds: tuple[int, ...]
-    runs: tuple[Run, ...]
+    runs: tuple[Case, ...]
     calibrate: bool
     sweep: dict[str, list[Any]]
     figure: dict[str, Any]
@@ -154,15 +143,14 @@ def load_suite(spec: "str | os.PathLike[str]") -> Suite:
     if not isinstance(seeds, list) or not seeds:
         raise _err(f"{where}: training_seeds", f"must be a non-empty list of seeds, got {seeds!r}")
     seeds = tuple(_seed(f"{where}: training_seeds", s) for s in seeds)
-    runs: list[Run] = []
+    runs: list[Case] = []
     if "cases" in data:
         if "policies" in data or "conditions" in data:
             raise _err(where, "give either 'cases' or 'policies' + 'conditions', not both")
         for c in data["cases"]:
             if c not in CASES_BY_NAME:
                 raise _err(f"{where}: cases", f"unknown case {c!r}; allowed: {', '.join(CASES_BY_NAME)}")
-            case = CASES_BY_NAME[c]
-            runs.append(Run(case.name, case.method, case.uncertain, case.l1))
+            runs.append(CASES_BY_NAME[c])
     else:
         policies = data.get("policies")
         if not isinstance(policies, list) or not policies:
@@ -174,7 +162,7 @@ def load_suite(spec: "str | os.PathLike[str]") -> Suite:
         for c in conditions:
             if c not in CONDITIONS:
                 raise _err(f"{where}: conditions", f"unknown condition {c!r}; allowed: {', '.join(CONDITIONS)}")
-        runs = [Run(f"{m}_{c}", m, *CONDITIONS[c]) for m in policies for c in conditions]
+        runs = [Case(f"{m}_{c}", m, *CONDITIONS[c]) for m in policies for c in conditions]
     calibrate = data.get("calibrate", True)
     if not isinstance(calibrate, bool):
         raise _err(f"{where}: calibrate", f"must be true or false, got {calibrate!r}")
@@ -225,13 +213,7 @@ def run_suite(
     log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     """Train, calibrate and evaluate every point; write summary.json/csv/md and the figures to ``out``."""
-    from .demos import Demonstrations, generate_demonstrations
-    from .evaluation.l1_bound import estimate_rho
-    from .evaluation.monte_carlo import Evaluation, evaluate
-    from .learning.checkpoint import load_policy
-    from .learning.train import train
-    from .model import UAVModel
-    from .planner.expert import ExpertPlanner
+    from .pipeline import Experiment
     from .presentation.settings import build, merge
 
     out = Path(out)
@@ -239,60 +221,21 @@ def run_suite(
     rows: list[dict[str, Any]] = []
     t0 = time.perf_counter()
     first_evals: dict[str, dict[str, Any]] = {}
+    robust = any(r.method in ("dr-tasil", "drs-tasil") for r in suite.runs)
     for point in suite.points():
-        cfg = build(merge(suite.settings_at(point), overrides or {}))
-        uav, timing, task, expert_cfg = cfg["uav"], cfg["timing"], cfg["task"], cfg["expert"]
-        model = UAVModel(uav, timing)
-        expert = ExpertPlanner(task, expert_cfg, timing.planner_period)
-        common = {"uav": uav.to_dict(), "timing": timing.to_dict(), "task": task.to_dict(),
-                  "expert": expert_cfg.to_dict()}
+        exp = Experiment(build(merge(suite.settings_at(point), overrides or {})), stages, log=log)
         for seed in suite.training_seeds:
-            demos_cfg = cfg["demos"].replace(seed=seed)
-            demos_in = {**common, "demos": demos_cfg.to_dict()}
-            d_demos = stages.run("demos", demos_in, lambda tmp: generate_demonstrations(
-                demos_cfg, uav=uav, timing=timing, task=task, expert=expert_cfg).save(tmp / "demos.npz"))
-            demos = Demonstrations.load(d_demos / "demos.npz")
-
-            def trained(method: str, **changes: Any) -> tuple[Any, Path]:
-                tcfg = cfg["train"].replace(method=method, **changes)
-
-                def fn(tmp: Path) -> None:
-                    train(tcfg, demos, seed=seed, out=tmp / "run", model=model, task=task, expert=expert,
-                          demos_source=str(d_demos / "demos.npz"))
-                d = stages.run("train", {**demos_in, "train": tcfg.to_dict(), "seed": seed}, fn) / "run"
-                return load_policy(d), d
-
+            demos = exp.demos(seed)
             rho_changes: dict[str, Any] = {}
-            if suite.calibrate and any(r.method in ("dr-tasil", "drs-tasil") for r in suite.runs) and \
-                    "train.rho" not in point:
-                tasil, d_tasil = trained("tasil")
-                cal_in = {**demos_in, "tasil": d_tasil.parent.name, "rho": cfg["rho"].to_dict(),
-                          "uncertainty": cfg["uncertainty"].to_dict(), "l1": cfg["l1"].to_dict(), "seed": seed}
-
-                def calibrate(tmp: Path) -> None:
-                    est = estimate_rho(model, tasil, task=task, uncertainty=cfg["uncertainty"], l1=cfg["l1"],
-                                       config=cfg["rho"], seed=seed)
-                    write_json(tmp / "calibration.json", est.to_dict())
-                d_cal = stages.run("calibrate", cal_in, calibrate)
-                rho_changes = {"rho": float(json.loads((d_cal / "calibration.json").read_text())["rho"])}
+            if suite.calibrate and robust and "train.rho" not in point:
+                tasil, d_tasil = exp.train(exp.cfg["train"].replace(method="tasil"), demos, seed)
+                rho_changes = {"rho": float(exp.calibrate(tasil, d_tasil, demos, seed)["rho"])}
             for run in suite.runs:
-                policy, d_run = trained(run.method, **(rho_changes if run.method in ("dr-tasil", "drs-tasil")
-                                                       else {}))
+                changes = rho_changes if run.method in ("dr-tasil", "drs-tasil") else {}
+                policy, d_run = exp.train(exp.cfg["train"].replace(method=run.method, **changes), demos, seed)
                 rho_L = json.loads((d_run / "config.json").read_text()).get("rho", {}).get("rho_L")
                 for plant in suite.plants:
-                    plant_options = {"config": cfg["mujoco"]} if plant == "mujoco" else None
-                    ev_in = {**common, "policy": d_run.parent.name, "plant": plant, "run": dataclasses.asdict(run),
-                             "n": suite.n, "eval_seed": suite.eval_seed,
-                             "uncertainty": cfg["uncertainty"].to_dict() if run.uncertain else None,
-                             "l1": cfg["l1"].to_dict() if run.l1 else None,
-                             "mujoco": cfg["mujoco"].to_dict() if plant == "mujoco" else None}
-
-                    def fn(tmp: Path, run=run, plant=plant, plant_options=plant_options, policy=policy) -> None:
-                        evaluate(policy, model=model, task=task, plant=plant,
-                                 uncertainty=cfg["uncertainty"] if run.uncertain else None,
-                                 l1=cfg["l1"] if run.l1 else None, n=suite.n, seed=suite.eval_seed, expert=expert,
-                                 plant_options=plant_options, progress=plant == "mujoco").save(tmp)
-                    ev = Evaluation.load(stages.run("evaluate", ev_in, fn))
+                    ev = exp.evaluate(policy, d_run, run, plant=plant, n=suite.n, seed=suite.eval_seed)
                     if seed == suite.training_seeds[0] and point == suite.points()[0]:
                         first_evals.setdefault(plant, {})[run.name] = ev
                     rows.append({"plant": plant, "case": run.name, "method": run.method, "seed": seed,
@@ -302,20 +245,15 @@ def run_suite(
                                          "training_seeds": list(suite.training_seeds), "sweep": suite.sweep,
                                          "settings": suite.settings}}
     validate_summary(summary)
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    try:
+
+    def report(tmp: Path) -> None:
         write_json(tmp / "summary.json", summary)
         write_text(tmp / "summary.csv", summary_csv(summary))
         write_text(tmp / "summary.md", markdown_table(summary) + "\n")
         _suite_figures(tmp, suite, rows, first_evals, build(suite.settings_at(suite.points()[0]))["task"])
         write_json(tmp / "timings.json", {"wall_s": {**stages.timings, "total": time.perf_counter() - t0}})
-        replace_directory(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+
+    write_directory(out, report)
     log("\n" + markdown_table(summary))
     log(f"wrote {out}")
     return summary

@@ -70,6 +70,10 @@ def test_summary_schema_and_report_files(paper):
     rho_L = summary["config"]["rho_L"]
     assert cal["rho"] > 0 and math.isclose(rho_L["rho_L"], rho_L["rho"] + rho_L["rho_a"])
     assert math.isclose(rho_L["rho"], cal["rho"])
+    # the calibration ran at reproduce.rho's sizes (not the rho section's larger defaults)
+    from drsil_mj.reproduce import ReproduceConfig
+    (stage,) = (out.parent / ".cache" / out.name).glob("calibrate-*/stage.json")
+    assert json.loads(stage.read_text())["inputs"]["rho"] == ReproduceConfig().rho.to_dict()
     prov = json.loads((out / "provenance.json").read_text())
     assert prov["command"].startswith("drsil-mj reproduce") and "torch" in prov["versions"]
     assert not list(out.parent.glob(".paper.tmp-*"))

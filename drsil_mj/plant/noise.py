@@ -17,11 +17,9 @@ import math
 
 import numpy as np
 
-from ..seeding import generator
+from ..seeding import batch_generator
 
 __all__ = ["BrownianIncrements"]
-
-_STREAM_KEYS = {"aleatoric": 2, "aleatoric_fine": 3}
 
 
 class BrownianIncrements:
@@ -29,9 +27,7 @@ class BrownianIncrements:
 
     def __init__(self, seed: int, n: int, n_w: int, dt: float, purpose: str = "evaluate",
                  stream: str = "aleatoric", chunk: int = 100) -> None:
-        if stream not in _STREAM_KEYS:
-            raise ValueError(f"stream must be one of {', '.join(_STREAM_KEYS)}; got {stream!r}")
-        self._gen = generator(seed, purpose, 1_000_000 + _STREAM_KEYS[stream])
+        self._gen = batch_generator(seed, stream, purpose)
         self.n, self.n_w, self.dt = int(n), int(n_w), float(dt)
         self._scale = math.sqrt(dt)
         self._chunk = int(chunk)
