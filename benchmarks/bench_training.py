@@ -9,10 +9,12 @@ On the default demonstrations (10 x 150 = 1500 samples, full batch), in one run:
   robust methods), the same library calls without the training loop's bookkeeping.
 
 Ratios are to bc. Best of ``--repeat`` interleaved measurements. rho_a is fixed
-(``--rho-a``) so that no Monte Carlo runs inside the timed region. Targets
-(issue 3): tasil <= 3x bc, dr-tasil <= (ascent steps + 3)x bc.
+(``--rho-a``) so that no Monte Carlo runs inside the timed region. The table is printed
+for each torch thread count of ``--threads`` (default: 1, then torch's own choice, which
+is what ``drsil-mj train`` uses unless given ``--threads``). Targets (issue 3):
+tasil <= 3x bc, dr-tasil <= (ascent steps + 3)x bc.
 
-    python benchmarks/bench_training.py [--iterations 100] [--repeat 3] [--threads 1] [--dtype float32]
+    python benchmarks/bench_training.py [--iterations 100] [--repeat 3] [--threads 1,0] [--dtype float32]
 """
 
 from __future__ import annotations
@@ -72,13 +74,25 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--iterations", type=int, default=100, help="iterations per timed run (default 100)")
     ap.add_argument("--repeat", type=int, default=3, help="interleaved repeats, best taken (default 3)")
-    ap.add_argument("--threads", type=int, default=1,
-                    help="torch intra-op threads (default 1: stable timings on a shared machine; 0: torch's choice)")
+    ap.add_argument("--threads", default="1,0",
+                    help="comma-separated torch intra-op thread counts, 0 = torch's choice (default 1,0)")
     ap.add_argument("--dtype", default="float32", choices=("float32", "float64"))
     ap.add_argument("--rho-a", type=float, default=0.03, help="fixed rho_a (default 0.03)")
     args = ap.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    try:
+        thread_counts = [int(t) for t in args.threads.split(",")]
+    except ValueError:
+        ap.error(f"--threads must be comma-separated integers >= 0, got {args.threads!r}")
+    if not thread_counts or min(thread_counts) < 0:
+        ap.error(f"--threads must be comma-separated integers >= 0, got {args.threads!r}")
+    default_threads = torch.get_num_threads()
+    for threads in thread_counts:
+        torch.set_num_threads(threads or default_threads)
+        measure(args)
+
+
+def measure(args: argparse.Namespace) -> None:
+    """Time every case at the current torch thread count and print the table."""
     demos = generate_demonstrations()
     model, task = UAVModel(), TaskConfig()
     configs = {name: TrainConfig.from_dict({**kw, "rho_a": args.rho_a, "policy": {"dtype": args.dtype}})
@@ -116,7 +130,7 @@ def main() -> None:
         print(f"| {name:24s} | {best_train[name] * 1e3:13.2f} | {best_train[name] / best_train['bc']:11.2f} | "
               f"{best_core[name] * 1e3:10.2f} | {best_core[name] / best_core['bc']:11.2f} |")
     k = configs["dr-tasil"].ascent_steps
-    print(f"targets: tasil <= 3x bc; dr-tasil <= (ascent steps + 3)x = {k + 3}x bc")
+    print(f"targets: tasil <= 3x bc; dr-tasil <= (ascent steps + 3)x = {k + 3}x bc\n")
 
 
 if __name__ == "__main__":

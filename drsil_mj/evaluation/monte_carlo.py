@@ -45,7 +45,9 @@ class Evaluation:
         trajectories.npz: ``t`` (K+1,) physics times and ``positions`` (N, K+1, 3) at every physics
         step; ``x`` (N, C+1, 12) full states and ``expert_x`` (N, C+1, 12) at the control steps; ``s``,
         ``a`` planner inputs and outputs; ``u_l1`` (N, C, 4) if L1-DRAC ran; ``diverged``,
-        ``diverged_step``; and the per-rollout statistics ``stat_<name>``.
+        ``diverged_step``; and the per-rollout statistics ``stat_<name>``. Stored uncompressed:
+        zlib shrank these floating-point arrays by about 6% and took about 1 s per evaluation
+        (most of a linear evaluation's wall time).
         """
         out = Path(directory)
         out.mkdir(parents=True, exist_ok=True)
@@ -61,7 +63,7 @@ class Evaluation:
             arrays[f"stat_{f.name}"] = getattr(self.stats, f.name)
         with atomic_path(out / "trajectories.npz", suffix=".npz") as tmp:
             with open(tmp, "wb") as fh:
-                np.savez_compressed(fh, **arrays)
+                np.savez(fh, **arrays)
         write_json(out / "metrics.json", self.metrics)
         return out
 
