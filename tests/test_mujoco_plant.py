@@ -1,6 +1,7 @@
 """The rigid-body plant (issue 5): model patching, linearization, hover, steps, expert, pairing, batching, errors."""
 
 import math
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -16,7 +17,7 @@ from drsil_mj.plant.linear import LinearPlant
 from drsil_mj.plant.mujoco import (DisturbanceStream, MujocoConfig, MujocoPlant, euler_to_quat, quat_to_euler,
                                    qpos_qvel_from_state, refine_increments, state_from_qpos_qvel)
 from drsil_mj.plant.noise import BrownianIncrements
-from drsil_mj.plant.quadrotor_model import DEFAULT_MODEL_PATH, QuadrotorModelError, build_quadrotor
+from drsil_mj.plant.quadrotor_model import DEFAULT_MODEL_PATH, QuadrotorModelError, build_quadrotor, default_model_path
 from drsil_mj.plant.uav import UAVConfig
 from drsil_mj.plant.uncertainty import SumOfSinusoids, Uncertainty, UncertaintyConfig
 from drsil_mj.rollout import rollout
@@ -93,6 +94,21 @@ def test_model_is_patched_from_the_configs_and_the_file_documents_the_defaults()
     np.testing.assert_array_equal(raw.opt.gravity, [0, 0, -u.g])
     assert raw.opt.timestep == c.timestep
     np.testing.assert_allclose(raw.actuator_ctrlrange, build_quadrotor(u).ctrl_range, rtol=1e-12)
+
+
+def test_the_model_file_is_found_with_or_without_the_source_tree(tmp_path):
+    import tomllib
+
+    # A regular install gets the file through pyproject's data-files; the entry names the repository's file.
+    root = Path(__file__).resolve().parents[1]
+    data_files = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["data-files"]
+    assert (root / data_files["share/drsil-mj"][0]).resolve() == DEFAULT_MODEL_PATH.resolve()
+    source, installed = tmp_path / "src.xml", tmp_path / "share.xml"
+    assert default_model_path(source, installed) == source  # neither exists: the error names the source path
+    installed.write_text("<mujoco/>")
+    assert default_model_path(source, installed) == installed
+    source.write_text("<mujoco/>")
+    assert default_model_path(source, installed) == source
 
 
 def _variant(tmp_path, old, new):

@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import sysconfig
 from pathlib import Path
 from typing import Optional
 
@@ -37,12 +38,22 @@ from ..task import TaskConfig
 from .uav import UAVConfig
 
 __all__ = [
-    "DEFAULT_MODEL_PATH", "BODY", "JOINT", "SITE", "ACTUATORS", "CAMERAS", "INTEGRATORS",
+    "DEFAULT_MODEL_PATH", "default_model_path", "BODY", "JOINT", "SITE", "ACTUATORS", "CAMERAS", "INTEGRATORS",
     "QuadrotorModelError", "QuadrotorModel", "build_quadrotor",
 ]
 
-#: The repository's model (DESIGN.md: top-level ``assets/``).
-DEFAULT_MODEL_PATH = Path(__file__).resolve().parents[2] / "assets" / "quadrotor.xml"
+
+
+def default_model_path(source: Optional[Path] = None, installed: Optional[Path] = None) -> Path:
+    """The model file: ``assets/quadrotor.xml`` of the source tree (a checkout, ``pip install -e .``), else
+    the copy that a regular install puts under ``<prefix>/share/drsil-mj/`` (pyproject's data-files)."""
+    source = source or Path(__file__).resolve().parents[2] / "assets" / "quadrotor.xml"
+    installed = installed or Path(sysconfig.get_path("data")) / "share" / "drsil-mj" / "quadrotor.xml"
+    return source if source.is_file() or not installed.is_file() else installed
+
+
+#: The model file (DESIGN.md: the repository's top-level ``assets/``).
+DEFAULT_MODEL_PATH = default_model_path()
 BODY = "quadrotor"
 """The rigid body."""
 JOINT = "root"
@@ -97,8 +108,8 @@ class QuadrotorModel:
 
 def _parse(path: Path) -> mujoco.MjSpec:
     if not path.is_file():
-        hint = ("; the repository's assets/ folder ships with a source checkout (pip install -e .), otherwise "
-                "set MujocoConfig.model_path") if path == DEFAULT_MODEL_PATH else ""
+        hint = ("; it ships in the source tree's assets/ and is installed under <prefix>/share/drsil-mj/; "
+                "reinstall the package or set MujocoConfig.model_path") if path == DEFAULT_MODEL_PATH else ""
         raise QuadrotorModelError(f"quadrotor model file {path} does not exist{hint}")
     try:
         return mujoco.MjSpec.from_file(str(path))
