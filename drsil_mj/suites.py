@@ -245,16 +245,18 @@ def run_suite(
                                          "training_seeds": list(suite.training_seeds), "sweep": suite.sweep,
                                          "settings": suite.settings}}
     validate_summary(summary)
+    columns = ("seed", *suite.sweep)  # which training seed and sweep point each row is
+    table = markdown_table(summary, columns=columns)
 
     def report(tmp: Path) -> None:
         write_json(tmp / "summary.json", summary)
         write_text(tmp / "summary.csv", summary_csv(summary))
-        write_text(tmp / "summary.md", markdown_table(summary) + "\n")
+        write_text(tmp / "summary.md", table + "\n")
         _suite_figures(tmp, suite, rows, first_evals, build(suite.settings_at(suite.points()[0]))["task"])
         write_json(tmp / "timings.json", {"wall_s": {**stages.timings, "total": time.perf_counter() - t0}})
 
     write_directory(out, report)
-    log("\n" + markdown_table(summary))
+    log("\n" + table)
     log(f"wrote {out}")
     return summary
 

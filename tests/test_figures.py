@@ -35,3 +35,13 @@ def test_figures_accept_null_metrics(tmp_path, draw):
 def test_unknown_metric_is_an_error():
     with pytest.raises(ValueError, match="unknown metric"):
         sweep_figure(_rows(), "train.rho", ["speed"])
+
+
+def test_a_sweep_into_divergence_shows_the_divergence():
+    rows = _rows()
+    calm = [{**r, "metrics": {**r["metrics"], "diverged_rate": {"value": 0.0, "ci95": [0.0, 0.0]}}} for r in rows]
+    assert len(sweep_figure(calm, "train.rho", ["violation_rate"]).axes) == 1
+    rows[0]["metrics"]["diverged_rate"] = {"value": 0.5, "ci95": [0.2, 0.8]}
+    calm[0] = rows[0]
+    fig = sweep_figure(calm, "train.rho", ["violation_rate"])
+    assert [ax.get_title() for ax in fig.axes] == ["violation_rate", "diverged_rate"]

@@ -85,6 +85,11 @@ demos = { n_rollouts = 2, steps = 20 }
     assert len(rows) == 2 * 2 * 2 * 2  # points x seeds x (method, condition) pairs x plants(1)
     assert {r["uncertainty.amplitude_scale"] for r in rows} == {0.5, 2.0} and {r["seed"] for r in rows} == {0, 1}
     assert (out / "tiny.png").is_file() and (out / "summary.csv").is_file()
+    # Each table row says which training seed and sweep point it is; the CSV's columns are unique.
+    head = (out / "summary.md").read_text().splitlines()[0]
+    assert head.startswith("| plant | case | seed | uncertainty.amplitude_scale | ")
+    cols = (out / "summary.csv").read_text().splitlines()[0].split(",")
+    assert len(cols) == len(set(cols)) and "eval_seed" in cols and "seed" in cols
     # Training is shared by the evaluation-only sweep: one run per method and seed.
     stages = [d.name for d in (tmp_path / ".cache" / "out").iterdir()]
     assert sum(n.startswith("train-") for n in stages) == 2 * 2

@@ -97,7 +97,7 @@ def summary_csv(d: Mapping[str, Any]) -> str:
     cols = ["plant", "case", *extra]
     for k in METRIC_KEYS:
         cols += [k, f"{k}_ci_low", f"{k}_ci_high"]
-    cols += ["n_rollouts", "n_diverged", "seed"]
+    cols += ["n_rollouts", "n_diverged", "eval_seed"]  # the metrics' (evaluation) seed; a suite's "seed" trains
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(cols)
     for c in d["cases"]:
@@ -113,13 +113,18 @@ def summary_csv(d: Mapping[str, Any]) -> str:
 def markdown_table(d: Mapping[str, Any],
                    keys: tuple[str, ...] = ("imitation_gap_mean", "violation_rate", "violation_time_fraction",
                                             "max_violation", "tracking_rmse", "tracking_rmse_far",
-                                            "diverged_rate")) -> str:
-    """A Markdown table: one row per (plant, case), value [95 % CI] per metric."""
-    head = "| plant | case | " + " | ".join(keys) + " |"
-    rows = [head, "|" + "---|" * (2 + len(keys))]
+                                            "diverged_rate"),
+                   columns: tuple[str, ...] = ()) -> str:
+    """A Markdown table: one row per case entry, value [95 % CI] per metric.
+
+    ``columns``: per-entry keys shown after plant and case (a suite's training seed and swept settings).
+    """
+    head = "| plant | case | " + "".join(f"{k} | " for k in columns) + " | ".join(keys) + " |"
+    rows = [head, "|" + "---|" * (2 + len(columns) + len(keys))]
     for c in d["cases"]:
         m = c["metrics"]
-        cells = [f"{m[k]['value']:.3g} [{m[k]['ci95'][0]:.3g}, {m[k]['ci95'][1]:.3g}]" if m[k]["value"] is not None
-                 else "n/a" for k in keys]
+        cells = [f"{c.get(k, '')}" for k in columns]
+        cells += [f"{m[k]['value']:.3g} [{m[k]['ci95'][0]:.3g}, {m[k]['ci95'][1]:.3g}]" if m[k]["value"] is not None
+                  else "n/a" for k in keys]
         rows.append(f"| {c['plant']} | {c['case']} | " + " | ".join(cells) + " |")
     return "\n".join(rows)

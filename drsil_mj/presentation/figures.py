@@ -189,11 +189,16 @@ def sweep_figure(rows: Sequence[Mapping[str, Any]], x_key: str, metrics: Sequenc
     """Metric vs a swept parameter, one line per (method, plant), spread over training seeds.
 
     ``rows``: one per run, with keys x_key, group_key, "plant", "seed" and "metrics". The line is the
-    mean over seeds; the band spans the seeds' minimum and maximum.
+    mean over seeds; the band spans the seeds' minimum and maximum. Where any rollout diverged, a
+    ``diverged_rate`` panel is added (unless asked for already): the safety metrics count a diverged
+    rollout only over its finite record and the gap and tracking metrics leave it out, so without
+    that panel a sweep into divergence would look benign.
     """
     unknown = [m for m in metrics if m not in METRIC_KEYS]
     if unknown:
         raise ValueError(f"unknown metric(s) {unknown}; allowed: {', '.join(METRIC_KEYS)}")
+    if "diverged_rate" not in metrics and any(_v(r["metrics"]["diverged_rate"]) > 0 for r in rows):
+        metrics = [*metrics, "diverged_rate"]
     fig, axes = plt.subplots(1, len(metrics), figsize=(5 * len(metrics), 4))
     groups = sorted({(r[group_key], r["plant"]) for r in rows})
     for ax, key in zip(np.atleast_1d(axes), metrics):
