@@ -60,7 +60,7 @@ def test_bench_cli_errors_before_work(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
-def test_a_tiny_sweep_runs_end_to_end(tmp_path):
+def test_a_tiny_sweep_runs_end_to_end(tmp_path, monkeypatch):
     p = _write(tmp_path, """
 name = "tiny"
 plants = ["linear"]
@@ -79,7 +79,13 @@ timing = { horizon = 2.0 }
 demos = { n_rollouts = 2, steps = 20 }
 """)
     out = tmp_path / "out"
+    from drsil_mj.presentation import figures
+
+    drawn = []
+    real = figures.sweep_figure
+    monkeypatch.setattr(figures, "sweep_figure", lambda rows, x, m, **kw: drawn.append(kw) or real(rows, x, m, **kw))
     assert main(["bench", str(p), "--out", str(out)]) == 0
+    assert drawn[0]["group_key"] == "case"  # two conditions: a line per (method, condition), not one per method
     summary = json.loads((out / "summary.json").read_text())
     rows = summary["cases"]
     assert len(rows) == 2 * 2 * 2 * 2  # points x seeds x (method, condition) pairs x plants(1)
