@@ -201,6 +201,8 @@ def sweep_figure(rows: Sequence[Mapping[str, Any]], x_key: str, metrics: Sequenc
         metrics = [*metrics, "diverged_rate"]
     fig, axes = plt.subplots(1, len(metrics), figsize=(5 * len(metrics), 4))
     groups = sorted({(r[group_key], r["plant"]) for r in rows})
+    # One colour per group, one line style per plant (solid: linear, dashed: the rigid body).
+    colours = {g: f"C{i % 10}" for i, g in enumerate(sorted({g for g, _ in groups}))}
     for ax, key in zip(np.atleast_1d(axes), metrics):
         for g, plant in groups:
             sel = [r for r in rows if r[group_key] == g and r["plant"] == plant]
@@ -208,8 +210,8 @@ def sweep_figure(rows: Sequence[Mapping[str, Any]], x_key: str, metrics: Sequenc
             vals = [[_v(r["metrics"][key]) for r in sel if r[x_key] == x] for x in xs]
             mean = [np.mean(v) for v in vals]
             ls = "-" if plant == "linear" else "--"
-            line, = ax.plot(xs, mean, marker="o", ls=ls, label=f"{g} ({plant})")
-            ax.fill_between(xs, [min(v) for v in vals], [max(v) for v in vals], alpha=0.15, color=line.get_color())
+            ax.plot(xs, mean, marker="o", ls=ls, color=colours[g], label=f"{g} ({plant})")
+            ax.fill_between(xs, [min(v) for v in vals], [max(v) for v in vals], alpha=0.12, color=colours[g])
         ax.set_xlabel(x_label or x_key)
         ax.set_title(key)
         if logx:
