@@ -70,7 +70,7 @@ def test_penalty_is_zero_deeper_inside_than_the_margin_and_positive_outside(mode
     assert 0 < int(deep.sum()) < deep.numel()  # the circle touches the boundary: both kinds occur
     inside = ExpertData(s=data.s[deep][None], a=data.a[deep][None], jacobian=data.jacobian[deep][None])
     terms = safety_penalty(expert, inside.s, cons)
-    assert float(terms.penalty) == 0.0 and terms.worst_margin < 0.0 and terms.violation_fraction == 0.0
+    assert float(terms.penalty.detach()) == 0.0 and terms.worst_margin < 0.0 and terms.violation_fraction == 0.0
     # a learned policy (here one whose output layer starts at zero, Delta d = 0, so z = A_p s): on the
     # states whose prediction is deeper inside than the margin, penalty and gradient vanish exactly (ReLU)
     policy = MLPPolicy.from_demonstrations(PolicyConfig(dtype="float64"), data.s.numpy(), torch_generator(0))
@@ -79,17 +79,17 @@ def test_penalty_is_zero_deeper_inside_than_the_margin_and_positive_outside(mode
     assert int(own.sum()) > 0
     t = safety_penalty(policy, data.s[own][None], cons)
     t.penalty.backward()
-    assert float(t.penalty) == 0.0
+    assert float(t.penalty.detach()) == 0.0
     assert all(p.grad is None or float(p.grad.abs().max()) == 0.0 for p in policy.parameters())
     policy.zero_grad()
     t = safety_penalty(policy, data.s[~own][None], cons)
     t.penalty.backward()
-    assert float(t.penalty) > 0.0 and float(policy.net[-1].bias.grad.abs().max()) > 0.0
+    assert float(t.penalty.detach()) > 0.0 and float(policy.net[-1].bias.grad.abs().max()) > 0.0
     # outside: the penalty is the sum of ReLU(Z) over time and constraints, averaged over trajectories
     full = safety_penalty(expert, data.s, cons)
     expected = torch.relu(cons.values(z)).sum(dim=(1, 2)).mean()
     torch.testing.assert_close(full.penalty, expected, rtol=1e-14, atol=0)
-    assert float(full.penalty) > 0 and full.violation_fraction == pytest.approx(float((~deep).double().mean()))
+    assert float(full.penalty.detach()) > 0 and full.violation_fraction == pytest.approx(float((~deep).double().mean()))
 
 
 def test_lambda_zero_gives_the_robust_loss(model, data):
@@ -99,7 +99,7 @@ def test_lambda_zero_gives_the_robust_loss(model, data):
     dr = dr_tasil_loss(policy, data, adversary, "smooth-max", 3e-3)
     cons = SafetyConstraints.build(model, TaskConfig(), 0.03, 0.1, dtype=torch.float64)
     safety = safety_penalty(policy, data.s, cons)
-    assert float(safety.penalty) > 0
+    assert float(safety.penalty.detach()) > 0
     assert safe_loss(dr.total, safety, 0.0) is dr.total
     torch.testing.assert_close(safe_loss(dr.total, safety, 2.5), dr.total + 2.5 * safety.penalty, rtol=0, atol=0)
 
