@@ -19,9 +19,10 @@ from .metrics import METRIC_KEYS
 
 __all__ = ["SUMMARY_SCHEMA", "validate_summary", "summary_csv", "markdown_table"]
 
-_METRIC = {"type": "object", "required": ["value", "ci95"],
-           "properties": {"value": {"type": "number"}, "ci95": {"type": "array", "items": {"type": "number"},
-                                                                  "minItems": 2, "maxItems": 2}}}
+_METRIC = {"type": "object", "required": ["value", "ci95"],  # all three null where no rollout has data
+           "properties": {"value": {"type": ["number", "null"]},
+                          "ci95": {"type": "array", "items": {"type": ["number", "null"]}, "minItems": 2,
+                                   "maxItems": 2}}}
 SUMMARY_SCHEMA: dict[str, Any] = {
     "type": "object",
     "required": ["cases", "config"],

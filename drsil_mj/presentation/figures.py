@@ -109,6 +109,19 @@ def paper_figure(evaluations: Mapping[str, Any], task: TaskConfig, title: str = 
     return fig
 
 
+def _bar_positions(n_cases: int, j: int, n_series: int, width: float) -> np.ndarray:
+    """x of series j's bars when n_series bars of ``width`` stand side by side at each case 0..n_cases-1."""
+    return np.arange(n_cases) + (j - (n_series - 1) / 2) * width
+
+
+def _label_case_axis(ax: plt.Axes, cases: Sequence[str], title: str) -> None:
+    """One tick per case (its name broken at underscores), the metric as title, a light y grid."""
+    ax.set_xticks(np.arange(len(cases)))
+    ax.set_xticklabels([c.replace("_", "\n") for c in cases], fontsize=8)
+    ax.set_title(title)
+    ax.grid(axis="y", alpha=0.3)
+
+
 def plant_comparison_figure(cases: Sequence[Mapping[str, Any]],
                             metrics: Sequence[str] = ("imitation_gap_mean", "violation_rate", "max_violation",
                                                       "tracking_rmse")) -> plt.Figure:
@@ -129,12 +142,9 @@ def plant_comparison_figure(cases: Sequence[Mapping[str, Any]],
                 vals.append(v["value"])
                 lo.append(v["value"] - v["ci95"][0])
                 hi.append(v["ci95"][1] - v["value"])
-            x = np.arange(len(names)) + (j - (len(plants) - 1) / 2) * width
+            x = _bar_positions(len(names), j, len(plants), width)
             ax.bar(x, vals, width, yerr=[lo, hi], capsize=3, label=plant, color=_COLORS.get(plant))
-        ax.set_xticks(np.arange(len(names)))
-        ax.set_xticklabels([n.replace("_", "\n") for n in names], fontsize=8)
-        ax.set_title(key)
-        ax.grid(axis="y", alpha=0.3)
+        _label_case_axis(ax, names, key)
     np.atleast_1d(axes)[0].legend()
     fig.suptitle("Linear model vs rigid body (95 % bootstrap intervals)")
     fig.tight_layout()
@@ -232,7 +242,7 @@ def seeds_figure(rows: Sequence[Mapping[str, Any]], metrics: Sequence[str], titl
     width = 0.8 / max(len(plants), 1)
     for ax, key in zip(np.atleast_1d(axes), metrics):
         for j, plant in enumerate(plants):
-            x0 = np.arange(len(cases)) + (j - (len(plants) - 1) / 2) * width
+            x0 = _bar_positions(len(cases), j, len(plants), width)
             for i, case in enumerate(cases):
                 vals = [_v(r["metrics"][key]) for r in rows if r["case"] == case and r["plant"] == plant]
                 if not vals:
@@ -240,10 +250,7 @@ def seeds_figure(rows: Sequence[Mapping[str, Any]], metrics: Sequence[str], titl
                 ax.bar(x0[i], np.mean(vals), width, color=_COLORS.get(plant), alpha=0.5,
                        label=plant if i == 0 else None)
                 ax.plot(np.full(len(vals), x0[i]), vals, "k.", ms=5)
-        ax.set_xticks(np.arange(len(cases)))
-        ax.set_xticklabels([c.replace("_", "\n") for c in cases], fontsize=8)
-        ax.set_title(key)
-        ax.grid(axis="y", alpha=0.3)
+        _label_case_axis(ax, cases, key)
     np.atleast_1d(axes)[0].legend()
     fig.suptitle(f"{title + ': ' if title else ''}mean over training seeds (bars), each seed (dots)")
     fig.tight_layout()
