@@ -20,6 +20,7 @@ from typing import Any, Iterable, Mapping
 __all__ = [
     "Config",
     "ConfigError",
+    "check_bool",
     "check_choice",
     "check_divides",
     "check_finite",
@@ -37,6 +38,13 @@ class ConfigError(ValueError):
 
 def _where(owner: str, field: str) -> str:
     return f"{owner}.{field}" if owner else field
+
+
+def check_bool(owner: str, field: str, value: Any) -> bool:
+    """``value`` itself, which must be true or false (not 0 / 1 or a string)."""
+    if not isinstance(value, bool):
+        raise ConfigError(f"{_where(owner, field)} must be true or false, got {value!r}")
+    return value
 
 
 def check_finite(owner: str, field: str, value: Any) -> float:

@@ -32,7 +32,7 @@ from typing import Any, Optional
 import numpy as np
 import torch
 
-from .config import Config, ConfigError, check_int
+from .config import Config, ConfigError, check_bool, check_int
 from .initial_conditions import DEMO_LAW, InitialConditionConfig, sample_initial_conditions
 from .io import atomic_path
 from .model import UAVModel
@@ -70,8 +70,7 @@ class DemoConfig(Config):
         check_int(o, "seed", self.seed, minimum=0)
         if not isinstance(self.initial, InitialConditionConfig):
             raise ConfigError(f"{o}.initial must be an InitialConditionConfig")
-        if not isinstance(self.hessian, bool):
-            raise ConfigError(f"{o}.hessian must be true or false, got {self.hessian!r}")
+        check_bool(o, "hessian", self.hessian)
 
 
 @dataclasses.dataclass(frozen=True)

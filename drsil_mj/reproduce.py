@@ -32,7 +32,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, Callable, Optional
 
-from .config import Config, ConfigError, check_choice, check_int
+from .config import Config, ConfigError, check_bool, check_choice, check_int
 from .evaluation.cases import PAPER_CASES, PLANTS
 from .evaluation.l1_bound import RhoConfig
 from .evaluation.summary import markdown_table, summary_csv, validate_summary
@@ -67,13 +67,11 @@ class ReproduceConfig(Config):
         for i, p in enumerate(self.plants):
             check_choice(o, f"plants[{i}]", p, PLANTS)
         object.__setattr__(self, "plants", tuple(self.plants))
-        if not isinstance(self.calibrate, bool):
-            raise ConfigError(f"{o}.calibrate must be true or false, got {self.calibrate!r}")
+        check_bool(o, "calibrate", self.calibrate)
         if not isinstance(self.rho, RhoConfig):
             raise ConfigError(f"{o}.rho must be a RhoConfig")
         check_int(o, "n_bootstrap", self.n_bootstrap, minimum=0)
-        if not isinstance(self.video, bool):
-            raise ConfigError(f"{o}.video must be true or false, got {self.video!r}")
+        check_bool(o, "video", self.video)
 
 
 def _versions() -> dict[str, str]:

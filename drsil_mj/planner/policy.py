@@ -34,7 +34,7 @@ from typing import Optional
 import numpy as np
 import torch
 
-from ..config import Config, ConfigError, check_choice, check_int, check_nonnegative
+from ..config import Config, ConfigError, check_bool, check_choice, check_int, check_nonnegative
 
 __all__ = ["ACTIVATIONS", "DTYPES", "PolicyConfig", "MLPPolicy", "input_statistics"]
 
@@ -71,12 +71,10 @@ class PolicyConfig(Config):
         for i, w in enumerate(self.hidden):
             check_int(o, f"hidden[{i}]", w)
         check_choice(o, "activation", self.activation, ACTIVATIONS)
-        if not isinstance(self.normalize, bool):
-            raise ConfigError(f"{o}.normalize must be true or false, got {self.normalize!r}")
+        check_bool(o, "normalize", self.normalize)
         check_nonnegative(o, "std_floor", self.std_floor)
         check_choice(o, "dtype", self.dtype, DTYPES)
-        if not isinstance(self.zero_output, bool):
-            raise ConfigError(f"{o}.zero_output must be true or false, got {self.zero_output!r}")
+        check_bool(o, "zero_output", self.zero_output)
 
     @property
     def torch_dtype(self) -> torch.dtype:

@@ -55,7 +55,7 @@ from typing import Any, Optional, Sequence
 import mujoco
 import numpy as np
 
-from ..config import Config, ConfigError, check_choice, check_finite, check_int, check_nonnegative, check_range, \
+from ..config import Config, ConfigError, check_bool, check_choice, check_finite, check_int, check_nonnegative, check_range, \
     periods_ratio
 from ..model import UAVModel
 from ..task import TaskConfig
@@ -134,11 +134,9 @@ class MujocoConfig(Config):
             if not isinstance(v, (tuple, list)) or len(v) != 3:
                 raise ConfigError(f"{o}.{name} must be three numbers (x, y, z), got {v!r}")
             object.__setattr__(self, name, tuple(check_finite(o, f"{name}[{i}]", c) for i, c in enumerate(v)))
-        if not isinstance(self.simulate_visuals, bool):
-            raise ConfigError(f"{o}.simulate_visuals must be true or false, got {self.simulate_visuals!r}")
+        check_bool(o, "simulate_visuals", self.simulate_visuals)
         check_int(o, "block", self.block)
-        if not isinstance(self.background, bool):
-            raise ConfigError(f"{o}.background must be true or false, got {self.background!r}")
+        check_bool(o, "background", self.background)
 
     def build(self, uav, *, task: Optional[TaskConfig] = None, visuals: Optional[bool] = None) -> QuadrotorModel:
         """The patched, validated model for ``uav`` (visual geoms per ``simulate_visuals`` unless given)."""

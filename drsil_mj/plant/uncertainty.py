@@ -23,7 +23,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from ..config import Config, ConfigError, check_int, check_nonnegative
+from ..config import Config, ConfigError, check_bool, check_int, check_nonnegative
 from ..seeding import rollout_generators
 
 __all__ = ["UncertaintyConfig", "Uncertainty", "SumOfSinusoids", "SinusoidGrid", "EpistemicFn", "DiffusionFn"]
@@ -62,8 +62,7 @@ class UncertaintyConfig(Config):
     def __post_init__(self) -> None:
         o = type(self).__name__
         for name in ("epistemic", "aleatoric"):
-            if not isinstance(getattr(self, name), bool):
-                raise ConfigError(f"{o}.{name} must be true or false, got {getattr(self, name)!r}")
+            check_bool(o, name, getattr(self, name))
         check_int(o, "n_sinusoids", self.n_sinusoids)
         object.__setattr__(self, "frequency_range", _check_interval(o, "frequency_range", self.frequency_range))
         if len(self.amplitude_ranges) != 4:

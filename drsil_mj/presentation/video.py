@@ -54,7 +54,7 @@ from typing import Any, Callable, Iterable, Iterator, Mapping, Optional, Sequenc
 
 import numpy as np
 
-from ..config import Config, ConfigError, check_choice, check_int, check_nonnegative, check_positive
+from ..config import Config, ConfigError, check_bool, check_choice, check_int, check_nonnegative, check_positive
 from ..evaluation.cases import PAPER_CASES
 from ..io import atomic_path
 from ..task import TaskConfig
@@ -258,8 +258,7 @@ class VideoConfig(Config):
                                   f"it must be at least 1 / fps = {1.0 / self.fps:.4g} s")
         object.__setattr__(self, "trail", check_nonnegative("", _flag("trail"), self.trail))
         for name in ("overlay", "shadows"):
-            if not isinstance(getattr(self, name), bool):
-                raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
+            check_bool("", name, getattr(self, name))
         check_choice("", _flag("antialias"), self.antialias, ANTIALIAS_SAMPLES)
         object.__setattr__(self, "view_span", check_positive("", _flag("view_span"), self.view_span))
 
