@@ -47,7 +47,7 @@ from .plant.mujoco import MujocoConfig, MujocoPlant
 from .plant.uav import UAVConfig
 from .plant.uncertainty import SumOfSinusoids, Uncertainty, UncertaintyConfig
 from .rollout import RolloutConfig
-from .seeding import PURPOSES, generator
+from .seeding import check_purpose, check_seed, generator
 from .task import TaskConfig
 from .timing import TimingConfig
 
@@ -151,10 +151,8 @@ class CircleTracking(control.Task):
                  law: InitialConditionConfig = EVAL_LAW) -> None:
         if uncertainty is not None and not isinstance(uncertainty, UncertaintyConfig):
             raise ConfigError(f"uncertainty must be an UncertaintyConfig or None, got {type(uncertainty).__name__}")
-        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
-        if purpose not in PURPOSES:
-            raise ConfigError(f"purpose must be one of {', '.join(PURPOSES)}; got {purpose!r}")
+        check_seed(seed)
+        check_purpose(purpose)
         self.model, self.task, self.uncertainty, self.l1 = model, task, uncertainty, l1
         self.seed, self.purpose, self.law = int(seed), purpose, law
         self.episode = -1

@@ -13,8 +13,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["PURPOSES", "STREAMS", "BATCH_STREAMS", "rollout_generators", "batch_generator", "generator",
-           "torch_generator"]
+from .config import ConfigError
+
+__all__ = ["PURPOSES", "STREAMS", "BATCH_STREAMS", "check_seed", "check_purpose", "rollout_generators",
+           "batch_generator", "generator", "torch_generator"]
 
 #: What a seed is used for; different purposes never share draws.
 PURPOSES = {"demos": 1, "evaluate": 2, "calibrate": 3, "train": 4, "test": 5, "bench": 6,
@@ -25,15 +27,17 @@ STREAMS = {"initial": 0, "epistemic": 1}
 BATCH_STREAMS = {"aleatoric": 2, "aleatoric_fine": 3}
 
 
-def _check(seed: int) -> int:
+def check_seed(seed: object) -> int:
+    """A run's seed as an int: a non-negative integer (ConfigError, a ValueError, otherwise)."""
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+        raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
     return int(seed)
 
 
-def _purpose(purpose: str) -> int:
+def check_purpose(purpose: str) -> int:
+    """The key of ``purpose``, one of PURPOSES (ConfigError otherwise)."""
     if purpose not in PURPOSES:
-        raise ValueError(f"purpose must be one of {', '.join(PURPOSES)}; got {purpose!r}")
+        raise ConfigError(f"purpose must be one of {', '.join(PURPOSES)}; got {purpose!r}")
     return PURPOSES[purpose]
 
 
@@ -41,7 +45,7 @@ def rollout_generators(seed: int, n: int, stream: str, purpose: str = "evaluate"
     """One Generator per rollout 0..n-1 for ``stream``; rollout i's is independent of n."""
     if stream not in STREAMS:
         raise ValueError(f"stream must be one of {', '.join(STREAMS)}; got {stream!r}")
-    seed, p, s = _check(seed), _purpose(purpose), STREAMS[stream]
+    seed, p, s = check_seed(seed), check_purpose(purpose), STREAMS[stream]
     return [np.random.Generator(np.random.SFC64(np.random.SeedSequence(seed, spawn_key=(p, i, s)))) for i in range(n)]
 
 
@@ -54,7 +58,7 @@ def batch_generator(seed: int, stream: str, purpose: str = "evaluate") -> np.ran
 
 def generator(seed: int, purpose: str, *key: int) -> np.random.Generator:
     """A single Generator for draws that are not per rollout."""
-    return np.random.Generator(np.random.SFC64(np.random.SeedSequence(_check(seed), spawn_key=(_purpose(purpose), *key))))
+    return np.random.Generator(np.random.SFC64(np.random.SeedSequence(check_seed(seed), spawn_key=(check_purpose(purpose), *key))))
 
 
 def torch_generator(seed: int, purpose: str = "train", *key: int, device: str = "cpu") -> torch.Generator:

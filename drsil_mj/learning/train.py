@@ -54,7 +54,7 @@ from ..io import atomic_path, write_json, write_text
 from ..model import UAVModel
 from ..planner.expert import ExpertPlanner
 from ..planner.policy import MLPPolicy, PolicyConfig
-from ..seeding import torch_generator
+from ..seeding import check_seed, torch_generator
 from ..task import TaskConfig
 from .dr_tasil import ASCENT_OBJECTIVES, GAMMA_MODES, PERTURB, WassersteinAdversary, dr_tasil_loss
 from .expert_data import ExpertData
@@ -269,8 +269,7 @@ def train(
     # --- 0. everything is checked before any work -----------------------------------------
     if not isinstance(config, TrainConfig):
         raise TypeError(f"config must be a TrainConfig, got {type(config).__name__}")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
+    check_seed(seed)
     dev = resolve_device(device)
     model = model if model is not None else UAVModel()
     task = task if task is not None else TaskConfig()
