@@ -23,7 +23,6 @@ gives an identical summary.json (nothing time-dependent goes into it).
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import platform
 import sys
@@ -95,6 +94,7 @@ def reproduce(
     log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     """Run every stage; write the report to ``out``; return summary.json's content."""
+    from .learning.checkpoint import load_run_config
     from .pipeline import Experiment
 
     cfg: ReproduceConfig = settings["reproduce"]  # type: ignore[assignment]
@@ -119,7 +119,7 @@ def reproduce(
     # 4. distributionally robust and safe TaSIL with rho_L = rho + rho_a
     drs_cfg = base_train.replace(method="drs-tasil", rho=float(calibration["rho"]))
     drs, d_drs = exp.train(drs_cfg, demos, seed, name="train-drs")
-    drs_run = json.loads((d_drs / "config.json").read_text())
+    drs_run = load_run_config(d_drs)
     policies = {"tasil": (tasil, d_tasil), "drs-tasil": (drs, d_drs)}
 
     # 5. the four cases on each plant

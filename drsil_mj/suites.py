@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import json
 import os
 import time
 import tomllib
@@ -213,6 +212,7 @@ def run_suite(
     log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     """Train, calibrate and evaluate every point; write summary.json/csv/md and the figures to ``out``."""
+    from .learning.checkpoint import load_run_config
     from .pipeline import Experiment
     from .presentation.settings import build, merge
 
@@ -233,7 +233,7 @@ def run_suite(
             for run in suite.runs:
                 changes = rho_changes if run.method in ("dr-tasil", "drs-tasil") else {}
                 policy, d_run = exp.train(exp.cfg["train"].replace(method=run.method, **changes), demos, seed)
-                rho_L = json.loads((d_run / "config.json").read_text()).get("rho", {}).get("rho_L")
+                rho_L = load_run_config(d_run).get("rho", {}).get("rho_L")
                 for plant in suite.plants:
                     ev = exp.evaluate(policy, d_run, run, plant=plant, n=suite.n, seed=suite.eval_seed)
                     if seed == suite.training_seeds[0] and point == suite.points()[0]:
