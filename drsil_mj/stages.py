@@ -10,6 +10,7 @@ half-written stage behind; ``stage.json`` records the inputs and the wall time.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import json
@@ -17,7 +18,7 @@ import os
 import shutil
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 __all__ = ["StageCache", "code_version", "replace_directory", "write_directory"]
 
@@ -55,13 +56,8 @@ class StageCache:
             self.log(f"[{name}] reusing {final}")
             self.timings[name] = 0.0
             return final
-        self.root.mkdir(parents=True, exist_ok=True)
-        tmp = self.root / f".{name}-{key}.tmp-{os.getpid()}"
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        tmp.mkdir()
         t0 = time.perf_counter()
-        try:
+        with _scratch(self.root / f".{name}-{key}.tmp-{os.getpid()}") as tmp:
             fn(tmp)
             elapsed = time.perf_counter() - t0
             (tmp / "stage.json").write_text(json.dumps({"name": name, "key": key, "inputs": inputs,
@@ -70,9 +66,6 @@ class StageCache:
                 shutil.rmtree(tmp)
             else:
                 os.replace(tmp, final)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
         self.timings[name] = elapsed
         self.log(f"[{name}] done in {elapsed:.1f} s")
         return final
@@ -84,17 +77,23 @@ def write_directory(out: "str | os.PathLike[str]", write: Callable[[Path], None]
     An interruption leaves ``out`` as it was (the partial directory is removed).
     """
     out = Path(out)
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    with _scratch(out.with_name(f".{out.name}.tmp-{os.getpid()}")) as tmp:
+        write(tmp)
+        replace_directory(tmp, out)
+    return out
+
+
+@contextlib.contextmanager
+def _scratch(tmp: Path) -> Iterator[Path]:
+    """A fresh, empty directory ``tmp`` (parents made), removed if the block raises (Ctrl-C included)."""
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     try:
-        write(tmp)
-        replace_directory(tmp, out)
+        yield tmp
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return out
 
 
 def replace_directory(src: Path, dst: Path) -> None:
