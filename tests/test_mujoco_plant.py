@@ -233,6 +233,26 @@ def test_yaw_is_unwrapped_through_pi():
     assert psi[-1] == pytest.approx(3.35, abs=1e-4) and np.abs(np.diff(psi)).max() < 0.05
 
 
+def test_the_loops_measured_state_is_the_state_mapping_of_the_simulation(model):
+    # MujocoPlant._measure is a component-major fast path of state_from_qpos_qvel: the two agree.
+    n = 16
+    unc = UncertaintyConfig().sample(0, n, "test")
+    plant = MujocoPlant(model, n, unc, seed=0, purpose="test")
+    rng = np.random.default_rng(0)
+    x0 = np.zeros((n, 12))
+    x0[:, 0:3] = rng.uniform(-0.5, 0.5, (n, 3)) + [0, 0, 1]
+    x0[:, 6:9] = rng.uniform(-0.3, 0.3, (n, 3)) + [0, 0, 3.0]
+    x0[:, 9:12] = rng.uniform(-0.5, 0.5, (n, 3))
+    plant.reset(x0)
+    U = x0[:, [0, 1, 2, 8]] + 0.1
+    for _ in range(20):
+        prev = plant.x.copy()
+        states = plant.step(U)
+        expected = state_from_qpos_qvel(plant._sim.qpos, plant._sim.qvel, psi_ref=states[-2, :, 8])
+        np.testing.assert_allclose(states[-1], expected, rtol=0, atol=1e-12)
+        assert np.abs(states[0, :, 8] - prev[:, 8]).max() < 0.1  # continuous yaw across the control step
+
+
 # --- linearization -------------------------------------------------------------------------------
 @pytest.mark.parametrize("uav", [UAVConfig(), ODD_UAV], ids=["paper", "odd"])
 def test_transition_jacobians_at_hover_match_A_q_B_q_up_to_the_integrators_dt2_terms(uav):
