@@ -82,19 +82,18 @@ def main() -> None:
     try:
         thread_counts = [int(t) for t in args.threads.split(",")]
     except ValueError:
-        ap.error(f"--threads must be comma-separated integers >= 0, got {args.threads!r}")
+        thread_counts = []
     if not thread_counts or min(thread_counts) < 0:
         ap.error(f"--threads must be comma-separated integers >= 0, got {args.threads!r}")
+    demos, model, task = generate_demonstrations(), UAVModel(), TaskConfig()
     default_threads = torch.get_num_threads()
     for threads in thread_counts:
         torch.set_num_threads(threads or default_threads)
-        measure(args)
+        measure(args, demos, model, task)
 
 
-def measure(args: argparse.Namespace) -> None:
+def measure(args: argparse.Namespace, demos, model: UAVModel, task: TaskConfig) -> None:
     """Time every case at the current torch thread count and print the table."""
-    demos = generate_demonstrations()
-    model, task = UAVModel(), TaskConfig()
     configs = {name: TrainConfig.from_dict({**kw, "rho_a": args.rho_a, "policy": {"dtype": args.dtype}})
                for name, kw in CASES.items()}
     rho_L = next(iter(configs.values())).rho + args.rho_a
