@@ -206,6 +206,9 @@ def rollout(
         from .control.l1_drac import L1DRAC
 
         augmentation = L1DRAC(model, l1, n, plant=sim)
+    # A plant that can run a whole planner period in one call (the linear plant) does, unless
+    # L1-DRAC has to see every control step.
+    advance = getattr(sim, "advance", None) if augmentation is None else None
 
     # Recorded time-major (contiguous writes); exposed as (N, time, ...) views.
     X = np.empty((K + 1, n, 12))
@@ -239,7 +242,10 @@ def rollout(
                     raise ValueError(f"the planner returned shape {a.shape}, expected ({n}, 4)")
                 Acts[p] = a
                 d = d + a
-                for j in range(spp):
+                c0 = p * spp
+                if advance is not None:
+                    x = advance(d, spp, out=X[1 + c0 * sub: 1 + (c0 + spp) * sub])[-1]
+                for j in range(spp if advance is None else 0):
                     c = p * spp + j
                     if augmentation is not None:
                         u_l1 = augmentation.input()

@@ -3,6 +3,7 @@
 import numpy as np
 import torch
 
+from drsil_mj.planner.base import as_planner
 from drsil_mj.planner.derivatives import batched_hessian, batched_jacobian
 from drsil_mj.rollout import rollout
 
@@ -68,3 +69,12 @@ def test_expert_is_an_integrator_of_the_errors(expert, task):
     expected = task.radius * np.array([np.cos(ang + w) - np.cos(ang), np.sin(ang + w) - np.sin(ang)])
     np.testing.assert_allclose(a[:2], expected, atol=1e-12)
     np.testing.assert_allclose(a[2:], 0.0, atol=1e-15)
+
+
+def test_numpy_act_is_the_torch_map(expert, rng):
+    """The closed loop's numpy path and the differentiable torch module are one formula."""
+    s = rng.normal(size=(64, 16))
+    s[:, 12:14] += 0.8
+    a = expert.act(s)
+    np.testing.assert_allclose(a, expert(torch.as_tensor(s)).numpy(), rtol=1e-14, atol=1e-15)
+    assert as_planner(expert) is expert  # used as is, with no torch round trip

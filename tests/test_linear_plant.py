@@ -124,3 +124,20 @@ def test_brownian_increments_blocks_equal_steps():
     steps = np.stack([b.next() for _ in range(20)])
     np.testing.assert_array_equal(blocks, steps)
     assert np.std(blocks) == pytest.approx(0.1, rel=0.3)
+
+
+def test_advance_equals_stepping_bit_for_bit(model, rng):
+    """A planner period in one advance() call is the same numbers as that many step() calls, on every path."""
+    n, U = 5, rng.normal(scale=0.1, size=(5, 4))
+    x0 = rng.normal(scale=0.1, size=(n, 12))
+    real = UncertaintyConfig().sample(seed=7, n=n)
+    for unc in (None, real, Uncertainty(H_mu=lambda x, t: real.H_mu(x, t), aleatoric=True)):
+        a, b = LinearPlant(model, n, unc, seed=1, block=7), LinearPlant(model, n, unc, seed=1, block=7)
+        a.reset(x0)
+        b.reset(x0)
+        whole = np.concatenate([a.advance(U, 10), a.advance(U, 13)])  # crossing blocks of 7 steps
+        steps = np.concatenate([b.step(U) for _ in range(23)])
+        a.close()
+        b.close()
+        np.testing.assert_array_equal(whole, steps)
+        assert a.t == b.t == pytest.approx(23 * model.dt)

@@ -89,12 +89,23 @@ def test_transient_excursion_is_flagged_whatever_the_other_rollouts_do(model):
     """A tilt beyond the bound that recovers within a planner period is still caught, by itself."""
     from drsil_mj.plant.linear import LinearPlant
 
-    class Kick(LinearPlant):
+    class Kick:
+        """The linear plant stepped one control step at a time, with a one-step excursion of rollout 0."""
+
+        name, substeps = "linear", 1
+
+        def __init__(self, inner):
+            self.inner, self.n, self.dt = inner, inner.n, inner.dt
+
+        t = property(lambda self: self.inner.t)
+        reset = property(lambda self: self.inner.reset)
+        quarantine = property(lambda self: self.inner.quarantine)
+
         def step(self, U, out=None):
-            res = super().step(U, out)
-            if self._k == 13:  # mid-way through the second planner period
+            res = self.inner.step(U, out)
+            if self.inner._k == 13:  # mid-way through the second planner period
                 res[-1][0, 6] = 2.0  # rollout 0 tilts past 1.2 rad for one step...
-            elif self._k == 14:
+            elif self.inner._k == 14:
                 res[-1][0, 6] = 0.0  # ...and comes back
             return res
 
@@ -103,7 +114,7 @@ def test_transient_excursion_is_flagged_whatever_the_other_rollouts_do(model):
             return np.zeros((s.shape[0], 4))
 
     x0 = np.zeros((3, 12))
-    tr = rollout(model, Hold(), x0, plant=Kick(model, 3))
+    tr = rollout(model, Hold(), x0, plant=Kick(LinearPlant(model, 3)))
     assert tr.diverged.tolist() == [True, False, False] and tr.diverged_step[0] == 13
 
 

@@ -144,6 +144,8 @@ class L1DRAC:
         self._filter_a = math.exp(-om * h)
         self._filter_b = 1.0 - self._filter_a
         self._gain = cfg.gain()
+        self._c1 = self._decay + self._phi * self._gain  # X_tilde's factor when adapting every step
+        self._b_gain_PT = np.ascontiguousarray(self._filter_b * self._gain * self._PT)
         nominal = getattr(plant, "nominal_step", None)
         if nominal is not None:
             # The plant's own nominal step; its uncertainty-to-state map is h I (Euler).
@@ -163,8 +165,8 @@ class L1DRAC:
         if mask is None:
             n = self.n
             self.x_tilde = np.zeros((n, 12))
-            self.lam_hat = np.zeros((n, 12))
-            self.lam_m = np.zeros((n, 4))
+            self._lam_hat = np.zeros((n, 12))
+            self._lam_m = np.zeros((n, 4))
             self.u = np.zeros((n, 4))
             self._x = np.array(x0, dtype=float)
             self._k = 0
@@ -173,9 +175,10 @@ class L1DRAC:
             self._r = np.empty((n, 12))
             self._phi_lam = np.zeros((n, 12))  # phi * Lambda_hat, held between adaptations
             self._b_lam_m = np.zeros((n, 4))  # (1 - e^{-omega h}) * Lambda_hat_m, likewise
+            self._s = np.empty((n, 4))
         else:
             self.x_tilde = self.x_tilde.copy()  # it may be a view of a record
-            for arr in (self.x_tilde, self.lam_hat, self.lam_m, self.u, self._phi_lam, self._b_lam_m):
+            for arr in (self.x_tilde, self._lam_hat, self._lam_m, self.u, self._phi_lam, self._b_lam_m):
                 arr[mask] = 0.0
             self._x = np.array(self._x, copy=True)
             self._x[mask] = x0[mask]
@@ -196,20 +199,32 @@ class L1DRAC:
             r *= self._w_scale
         else:
             r = r @ self._WT
+        dest = np.empty((self.n, 12)) if out is None else out
+        u = self.u
+        self._x = x_next  # the plant's state array for this step (not modified afterwards)
+        self._k += 1
+        if self.steps_per_adaptation == 1:
+            # Adapting every step, Lambda_hat = gain X_tilde throughout: the same update in fewer
+            # operations, X_tilde+ = (e^{-lambda h} + phi gain) X_tilde - phi sigma_h and
+            # U_L1+ = e^{-omega h} U_L1 - (1 - e^{-omega h}) gain P X_tilde.
+            s = np.matmul(self.x_tilde, self._b_gain_PT, out=self._s)
+            xt = np.multiply(self.x_tilde, self._c1, out=dest)
+            xt -= r
+            self.x_tilde = xt
+            u *= self._filter_a
+            u -= s
+            return xt
         # X_tilde+ = e^{-lambda h} X_tilde + phi Lambda_hat - phi sigma_h, written straight into `out`.
-        xt = np.multiply(self.x_tilde, self._decay, out=np.empty((self.n, 12)) if out is None else out)
+        xt = np.multiply(self.x_tilde, self._decay, out=dest)
         xt += self._phi_lam
         xt -= r
         self.x_tilde = xt
         # Filter over the same step (Lambda_hat_m held): exact exponential update.
-        u = self.u
         u *= self._filter_a
         u -= self._b_lam_m
-        self._x = x_next  # the plant's state array for this step (not modified afterwards)
-        self._k += 1
         if self._k % self.steps_per_adaptation == 0:
-            np.multiply(xt, self._gain, out=self.lam_hat)
-            np.matmul(self.lam_hat, self._PT, out=self.lam_m)
-            np.multiply(self.lam_hat, self._phi, out=self._phi_lam)
-            np.multiply(self.lam_m, self._filter_b, out=self._b_lam_m)
+            np.multiply(xt, self._gain, out=self._lam_hat)
+            np.matmul(self._lam_hat, self._PT, out=self._lam_m)
+            np.multiply(self._lam_hat, self._phi, out=self._phi_lam)
+            np.multiply(self._lam_m, self._filter_b, out=self._b_lam_m)
         return xt

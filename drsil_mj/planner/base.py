@@ -44,9 +44,9 @@ class TorchPlanner:
 
 
 def as_planner(planner: "Planner | torch.nn.Module") -> Planner:
-    """Accept either a numpy planner or a torch module."""
-    if isinstance(planner, torch.nn.Module):
-        return TorchPlanner(planner)
+    """Accept either a numpy planner or a torch module (a module with its own numpy ``act`` is used as is)."""
     if isinstance(planner, Planner):
         return planner
+    if isinstance(planner, torch.nn.Module):
+        return TorchPlanner(planner)
     raise TypeError(f"a planner needs act(s) -> a or must be a torch.nn.Module, got {type(planner).__name__}")

@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import numpy as np
 import torch
 
 from ..config import Config, check_positive, check_range
@@ -67,17 +68,33 @@ class ExpertPlanner(torch.nn.Module):
             "rotation", torch.tensor([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]],
                                      dtype=torch.float64)
         )
+        self._numpy: tuple[np.ndarray, np.ndarray] | None = None
 
     def forward(self, s: torch.Tensor) -> torch.Tensor:
+        return self._delta(s, self.center, self.rotation.T, torch.cat)
+
+    def act(self, s: np.ndarray) -> np.ndarray:
+        """The same map on a numpy batch (the closed loop's planner interface, no torch round trip)."""
+        if self._numpy is None:
+            self._numpy = (self.center.detach().cpu().numpy(), np.ascontiguousarray(self.rotation.detach().cpu().numpy().T))
+        center, rotation_T = self._numpy
+        return self._delta(np.asarray(s, dtype=np.float64), center, rotation_T, np.concatenate)
+
+    def _apply(self, fn, *args, **kwargs):  # a move or cast of the buffers invalidates their numpy copies
+        self._numpy = None
+        return super()._apply(fn, *args, **kwargs)
+
+    def _delta(self, s, center, rotation_T, cat):
+        """Delta d = d+ - d of the module docstring, for a torch tensor or a numpy array s (..., 16)."""
         cfg, task = self.config, self.task
         eps2 = cfg.softening**2
-        p_xy = s[..., 0:2] - self.center
-        d_xy = s[..., 12:14] - self.center
-        r_p = torch.sqrt((p_xy * p_xy).sum(-1) + eps2)
-        r_d = torch.sqrt((d_xy * d_xy).sum(-1) + eps2)
+        p_xy = s[..., 0:2] - center
+        d_xy = s[..., 12:14] - center
+        r_p = ((p_xy * p_xy).sum(-1) + eps2) ** 0.5
+        r_d = ((d_xy * d_xy).sum(-1) + eps2) ** 0.5
         scale = 1.0 + cfg.radial_gain * (task.radius - r_p) / r_d
-        new_xy = scale[..., None] * (d_xy @ self.rotation.T)
+        new_xy = scale[..., None] * (d_xy @ rotation_T)
         delta_xy = new_xy - d_xy
         delta_z = cfg.altitude_gain * (task.altitude - s[..., 2])
         delta_psi = cfg.yaw_gain * (task.yaw - s[..., 8])
-        return torch.cat([delta_xy, delta_z[..., None], delta_psi[..., None]], dim=-1)
+        return cat([delta_xy, delta_z[..., None], delta_psi[..., None]], -1)

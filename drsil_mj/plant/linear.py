@@ -10,13 +10,16 @@ path the MuJoCo plant refines). The three are one class: the nominal systems are
 the true one with parts of the :class:`Uncertainty` switched off.
 
 Fast path. When H_mu depends on time only (the case study's sum of sinusoids)
-and H_sigma is zero, a step is one matrix product on a persistent (N, 22) buffer,
+and H_sigma is zero, a step is one matrix product on a persistent row buffer,
 
     x+ = [x, u + H_mu(t_k), dw_k] @ [A^T; B^T; A_sigma^T],
 
-and the blocks of H_mu(t_k) and dw_k for the next ``block`` steps are computed on
-a background thread (always in the same order, so deterministically) while the
-loop runs the current block. Any other H_mu / H_sigma takes the general path.
+written straight into the caller's record; H_mu(t_k) and dw_k for the next
+``block`` steps are computed on a background thread (always in the same order, so
+deterministically) while the loop runs the current block. :meth:`advance` runs the
+steps of a planner period in one call.
+
+Any other H_mu / H_sigma / drift takes the general, step-by-step path.
 """
 
 from __future__ import annotations
@@ -55,19 +58,19 @@ class LinearPlant:
         self._fast = (unc.H_sigma is None and unc.drift is None
                       and (unc.H_mu is None or isinstance(unc.H_mu, SumOfSinusoids)))
         self._noisy = unc.aleatoric or unc.H_sigma is not None
-        # [x, u] @ [A^T; B^T] (+ [dw] @ [A_sigma^T] in the same product when the plant is noisy).
+        self._has_H = self._fast and unc.H_mu is not None
+        # [x, u] @ [A^T; B^T]: the nominal one-step model (and the whole step without uncertainty).
         self._M16 = np.ascontiguousarray(np.vstack([model.A.T, model.B.T]))
-        if self._fast:
-            self._M = (np.ascontiguousarray(np.vstack([self._M16, model.A_sigma.T])) if self._noisy else self._M16)
-            self._xuw = np.zeros((self.n, self._M.shape[0]))
         self._nominal_buf = np.zeros((self.n, 16))
         self._nominal_out = np.empty((self.n, 12))
-        self._grid: Optional[SinusoidGrid] = (
-            unc.H_mu.on_grid(self.dt, self._block) if self._fast and unc.H_mu is not None else None)
+        self._grid: Optional[SinusoidGrid] = unc.H_mu.on_grid(self.dt, self._block) if self._has_H else None
+        if self._fast:
+            self._layout()
         self._blocks: Optional[list[tuple[np.ndarray, np.ndarray]]] = None  # (H, dW) work buffers, two of each
-        self.x = np.zeros((self.n, 12))
+        self._b = -1
         self.t = 0.0
         self._k = 0
+        self._x = np.zeros((self.n, 12))
         self._noise: Optional[BrownianIncrements] = None
         self._pool: Optional[ThreadPoolExecutor] = None
         self._next: Optional[Future] = None
@@ -82,25 +85,42 @@ class LinearPlant:
         """Eq. (9)."""
         return cls(model, n, Uncertainty(aleatoric=True), **kw)
 
+    # --- the fast path -------------------------------------------------------------------------
+    def _layout(self) -> None:
+        """The row [x | u + H_mu | dw] and the matrix M of the fast path's step x+ = row @ M."""
+        blocks = [self._AT, self._BT] + ([self._GT] if self._noisy else [])
+        self._M = np.ascontiguousarray(np.vstack(blocks))
+        self._u_cols = slice(12, 16)
+        self._h_cols = self._u_cols if self._has_H else None
+        width = self._M.shape[0]
+        self._w_cols = slice(width - self.model.n_w, width) if self._noisy else None
+        self._row = np.zeros((self.n, width))
+
     @property
     def _streams(self) -> bool:
         """Whether the fast path reads precomputed blocks (H_mu and/or dW)."""
         return self._fast and (self._grid is not None or self._noisy)
+
+    @property
+    def x(self) -> np.ndarray:
+        """The current state (N, 12)."""
+        return self._row[:, :12] if self._fast else self._x
 
     def reset(self, x0: np.ndarray) -> np.ndarray:
         x0 = np.asarray(x0, dtype=float)
         if x0.shape != (self.n, 12):
             raise ValueError(f"x0 must have shape ({self.n}, 12), got {x0.shape}")
         self.close()
-        self.x = x0.copy()
         self.t = 0.0
         self._k = 0
-        self._U_last: Optional[np.ndarray] = None
         self._noise = BrownianIncrements(self.seed, self.n, self.model.n_w, self.dt, self.purpose,
                                          chunk=self._block) if self._noisy else None
-        if self._fast:
-            self._xuw[...] = 0.0
-            self._xuw[:, :12] = x0
+        if not self._fast:
+            self._x = x0.copy()
+            return self._x
+        self._b = -1  # the block of H_mu and dw in use (-1: none yet)
+        self._row[...] = 0.0
+        self._row[:, :12] = x0
         if self._streams:
             if self._blocks is None:  # allocated once per plant, reused by every reset
                 B, n = self._block, self.n
@@ -108,7 +128,7 @@ class LinearPlant:
             if self._background:
                 self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="linear-plant")
                 self._next = self._pool.submit(self._fill, 0)
-        return self.x
+        return self.x.copy()
 
     def _fill(self, b: int) -> tuple[np.ndarray, np.ndarray]:
         """H_mu(t_k) and dw_k for the steps of block b, into work buffers b % 2."""
@@ -119,53 +139,67 @@ class LinearPlant:
             self._noise.block(out=W)
         return H, W
 
-    def _block_at(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        b, j = divmod(k, self._block)
-        if j == 0:
+    def _inputs(self, b: int) -> tuple[np.ndarray, np.ndarray]:
+        """H_mu and dw of block b (b = 0, 1, 2, ... in order)."""
+        if b != self._b:
             if self._next is not None:
                 self._cur = self._next.result()
                 self._next = self._pool.submit(self._fill, b + 1)
             else:
                 self._cur = self._fill(b)
+            self._b = b
         return self._cur
+
+    def advance(self, U: np.ndarray, steps: int, out: Optional[np.ndarray] = None) -> np.ndarray:
+        """Advance ``steps`` control steps with the input U (N, 4) held; return the (steps, N, 12) states.
+
+        Written into ``out`` (steps, N, 12) when given: the closed loop passes its record, so
+        each step's product lands there directly.
+        """
+        out = np.empty((steps, self.n, 12)) if out is None else out
+        if not self._fast:
+            for i in range(steps):
+                self._step_general(U, out[i])
+            return out
+        row, M, Bk = self._row, self._M, self._block
+        uc, hc, wc = self._u_cols, self._h_cols, self._w_cols
+        if hc is None:  # u alone in its columns: set once for the whole call
+            row[:, uc] = U
+        for i in range(steps):
+            if self._streams:
+                H, W = self._inputs(self._k // Bk)
+                j = self._k % Bk
+                if hc is not None:
+                    np.add(U, H[j], out=row[:, hc])
+                if wc is not None:
+                    row[:, wc] = W[j]
+            row[:, :12] = np.matmul(row, M, out=out[i])
+            self._k += 1
+        self.t = self._k * self.dt  # no accumulated rounding in the clock
+        return out
 
     def step(self, U: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:
         """Advance by dt; return (1, N, 12) (written into ``out`` if given)."""
-        k = self._k
-        if self._fast:
-            xuw = self._xuw
-            if self._streams:
-                H, W = self._block_at(k)
-                j = k % self._block
-                if self._grid is not None:
-                    np.add(U, H[j], out=xuw[:, 12:16])
-                elif U is not self._U_last:
-                    xuw[:, 12:16] = U
-                if self._noise is not None:
-                    xuw[:, 16:] = W[j]
-            elif U is not self._U_last:  # the reference is held for many steps
-                xuw[:, 12:16] = U
-            self._U_last = U
-            x_next = np.matmul(xuw, self._M, out=None if out is None else out[0])
-            xuw[:, :12] = x_next
-        else:
-            x, unc = self.x, self.uncertainty
-            if unc.H_mu is not None:
-                U = U + unc.H_mu(x, self.t)
-            x_next = np.matmul(x, self._AT, out=None if out is None else out[0])
-            x_next += U @ self._BT
-            if unc.drift is not None:
-                x_next += self.dt * unc.drift(x, self.t)
-            if self._noise is not None:
-                dW = self._noise.next()
-                if unc.aleatoric:
-                    x_next += dW @ self._GT
-                if unc.H_sigma is not None:
-                    x_next += np.einsum("nmw,nw->nm", unc.H_sigma(x), dW) @ self._BcT
-        self.x = x_next
-        self._k = k + 1
-        self.t = self._k * self.dt  # no accumulated rounding in the clock
-        return x_next[None] if out is None else out
+        return self.advance(U, 1, out)
+
+    def _step_general(self, U: np.ndarray, out: np.ndarray) -> None:
+        """One step of eq. (8) with any H_mu, H_sigma and drift, evaluated at (x, t)."""
+        x, unc = self._x, self.uncertainty
+        if unc.H_mu is not None:
+            U = U + unc.H_mu(x, self.t)
+        x_next = np.matmul(x, self._AT, out=out)
+        x_next += U @ self._BT
+        if unc.drift is not None:
+            x_next += self.dt * unc.drift(x, self.t)
+        if self._noise is not None:
+            dW = self._noise.next()
+            if unc.aleatoric:
+                x_next += dW @ self._GT
+            if unc.H_sigma is not None:
+                x_next += np.einsum("nmw,nw->nm", unc.H_sigma(x), dW) @ self._BcT
+        self._x = x_next
+        self._k += 1
+        self.t = self._k * self.dt
 
     def nominal_step(self, x: np.ndarray, U: np.ndarray) -> np.ndarray:
         """The plant's nominal one-step model F(x, U) = A x + B U (eq. 2), computed exactly as step() does.
@@ -185,11 +219,13 @@ class LinearPlant:
         return out
 
     def quarantine(self, mask: np.ndarray, x0: np.ndarray) -> np.ndarray:
-        self.x = self.x.copy()
-        self.x[mask] = x0[mask]
-        if self._fast:
-            self._xuw[:, :12] = self.x
-        return self.x
+        """Put the masked rollouts back to x0."""
+        if not self._fast:
+            self._x = self._x.copy()
+            self._x[mask] = x0[mask]
+            return self._x
+        self._row[mask, :12] = x0[mask]
+        return self.x.copy()
 
     def close(self) -> None:
         """Stop the background thread (also done by the next reset)."""
