@@ -620,8 +620,9 @@ class MujocoPlant:
                 np.multiply(RT3[:, 2], w[:, 0], out=force_T)  # thrust along body z, in world
                 if self._has_force:
                     self._xf_force += blk.force[j]
-                np.multiply(RT3, w[:, 1:4].T, out=self._rot)  # body moments rotated to world: R tau
-                np.sum(self._rot, axis=1, out=torque_T)
+                rot = np.multiply(RT3, w[:, 1:4].T, out=self._rot)  # body moments rotated to world: R tau
+                np.add(rot[:, 0], rot[:, 1], out=torque_T)
+                torque_T += rot[:, 2]
                 if self._has_ext_torque:
                     self._xf_torque += self._ext_torque
             else:
@@ -630,10 +631,9 @@ class MujocoPlant:
                 if self._has_ext_torque:
                     np.copyto(self._xf_torque, self._ext_torque)
             failed, msg = self._sim.step(self._active)
-            # Measured state: the loop's own (two buffers: the previous one gives the yaw branch).
-            xi = self._xbuf[(k * sub + i) % 2]
+            # Measured state, straight into the record (the previous one gives the yaw branch).
+            xi = out[i]
             self._measure(xi, x_prev[:, 8])
-            np.copyto(out[i], xi)
             if failed is not None:
                 self._flag(failed, msg)
             warn = self._sim.warnings
@@ -641,7 +641,10 @@ class MujocoPlant:
             if total != self._warn_total:
                 self._on_warnings(warn, total)
             if self._any_bad:  # reported, never hidden: NaN from the failing step on, until quarantined
-                out[i][self._bad] = np.nan
+                keep = self._xbuf[(k * sub + i) % 2]  # the loop goes on from the measured values
+                np.copyto(keep, xi)
+                xi[self._bad] = np.nan
+                xi = keep
             x_prev = xi
         self.x = x_prev
         self._k = k + 1
@@ -701,7 +704,7 @@ class MujocoPlant:
         self._active = np.flatnonzero(~self._retired).astype(np.int32)
         self._sim.reset(ids.astype(np.int32))
         self._write_state(np.asarray(x0, dtype=float), ids)
-        x = self.x
+        x = self.x = self.x.copy()  # it may be a row of the caller's record
         fresh = np.empty((self.n, 12))
         self._measure(fresh, np.where(mask, x0[:, 8], x[:, 8]))
         x[mask] = fresh[mask]
