@@ -218,7 +218,7 @@ def rollout(
     X_err = np.empty((C, n, 12)) if augmentation is not None else None
     diverged = np.zeros(n, dtype=bool)
     diverged_step = np.full(n, -1, dtype=np.int64)
-    check_buf = np.empty((spp * sub, n, 12))
+    check_buf, bounds = np.empty((spp * sub * n, 5)), _bounds_matrix(cfg)
 
     x = sim.reset(x0)
     X[0] = x
@@ -258,7 +258,7 @@ def rollout(
                     if augmentation is not None:
                         augmentation.update(x, d, out=X_err[c])
                 block = X[1 + p * spp * sub: 1 + (p + 1) * spp * sub]
-                new = _out_of_bounds(block, cfg, out=check_buf) & ~diverged
+                new = _out_of_bounds(block, cfg, bounds, out=check_buf) & ~diverged
                 if new.any():
                     diverged_step[new] = 1 + p * spp * sub + _first_true(block, cfg)[new]
                     diverged |= new
@@ -281,20 +281,27 @@ def rollout(
     )
 
 
-def _out_of_bounds(block: np.ndarray, cfg: RolloutConfig, out: Optional[np.ndarray] = None) -> np.ndarray:
+def _bounds_matrix(cfg: RolloutConfig) -> np.ndarray:
+    """(12, 5): the checked columns of a state (position, roll, pitch), each over its bound."""
+    W = np.zeros((12, 5))
+    W[[0, 1, 2], [0, 1, 2]] = 1.0 / cfg.position_bound
+    W[[6, 7], [3, 4]] = 1.0 / cfg.tilt_bound
+    return W
+
+
+def _out_of_bounds(block: np.ndarray, cfg: RolloutConfig, W: Optional[np.ndarray] = None,
+                   out: Optional[np.ndarray] = None) -> np.ndarray:
     """(N,) rollouts with a non-finite or out-of-bounds state anywhere in a (T, N, 12) block.
 
-    One product with the per-column scale w (1/bound on the checked columns, 0 elsewhere) and
-    two whole-block reductions decide whether any state of any rollout is out of bounds: NaN
-    and inf survive the product (NaN * 0 is NaN) and propagate through max/min. Only then are
+    One product with W (12 x 5: each checked column over its bound, zeros elsewhere) and two
+    whole-block reductions decide whether any state of any rollout is out of bounds: NaN and
+    inf survive the product (NaN * 0 and inf * 0 are NaN) and propagate through max/min. Only then are
     the rollouts examined one by one. Every physics step is checked, and the result for a
     rollout never depends on the others.
     """
-    w = np.zeros(12)
-    w[0:3] = 1.0 / cfg.position_bound
-    w[6:8] = 1.0 / cfg.tilt_bound
+    W = _bounds_matrix(cfg) if W is None else W
     with np.errstate(invalid="ignore"):  # inf * 0 = NaN: still caught below
-        scaled = np.multiply(block, w, out=out)
+        scaled = np.matmul(block.reshape(-1, 12), W, out=out)
         inside = scaled.max() <= 1.0 and scaled.min() >= -1.0
     if inside:
         return np.zeros(block.shape[1], dtype=bool)
