@@ -2,9 +2,10 @@
 
 Simulation is numpy, learning is torch. A planner, to the closed loop, is any
 object with ``act(s) -> a`` on numpy arrays: s = (x, d) in R^16 per rollout,
-a = Delta d in R^4. :class:`TorchPlanner` wraps a torch module (the expert or a
-learned policy) as such a planner; it is the only place where simulation data
-crosses into torch and back.
+a = Delta d in R^4. :class:`TorchPlanner` wraps a torch module (a learned policy)
+as such a planner; it is the only place where simulation data crosses into torch
+and back. A module with its own numpy ``act`` (the expert, whose one formula runs on
+tensors for its derivatives and on arrays in the loop) is used as it is.
 """
 
 from __future__ import annotations

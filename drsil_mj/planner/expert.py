@@ -16,6 +16,10 @@ reference, which is part of s), so the closed loop settles on the circle with
 zero steady-state radial error whatever the LQR loop's gain at w; altitude and
 yaw are held the same way. On the nominal plant it reaches the circle within
 1 cm in under 1 s from any start within 0.15 m (tests/test_expert.py).
+
+The formula is written once (``_delta``) with operations that tensors and arrays share:
+``forward`` runs it on torch tensors (for the Jacobians and Hessians of the
+demonstrations), ``act`` on numpy arrays (the closed loop, with no torch round trip).
 """
 
 from __future__ import annotations

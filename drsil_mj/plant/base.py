@@ -7,7 +7,9 @@ plus the L1-DRAC input) held, and returns the states after each of its physics
 substeps, time-major (one substep for the linear plant, dt / 0.002 for MuJoCo). The
 last of those is the measured state that the planner and L1-DRAC read. A plant may
 also offer ``nominal_step(x, U)``, its own nominal one-step model, which L1-DRAC then
-uses for its predictor (otherwise the exact zero-order-hold map of (A_mu, B_c)).
+uses for its predictor (otherwise the exact zero-order-hold map of (A_mu, B_c)), and
+``advance(U, steps, out)``, several control steps with U held in one call (the linear
+plant), which the closed loop uses for a whole planner period when L1-DRAC is off.
 """
 
 from __future__ import annotations
