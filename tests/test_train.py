@@ -8,6 +8,7 @@ thread so that a busy machine does not stall the intra-op thread pool.
 import copy
 import csv
 import json
+import warnings
 
 import numpy as np
 import pytest
@@ -18,7 +19,7 @@ from drsil_mj.demos import DemoConfig, Demonstrations, generate_demonstrations
 from drsil_mj.evaluation.monte_carlo import evaluate
 from drsil_mj.learning.checkpoint import load_policy
 from drsil_mj.learning.safety import SafetyConstraints
-from drsil_mj.learning.train import TrainConfig, train
+from drsil_mj.learning.train import TightenedSetWarning, TrainConfig, train
 from drsil_mj.presentation.cli import main
 
 SEEDS = (0, 1, 2)
@@ -252,3 +253,14 @@ def test_drs_tasil_keeps_its_predictions_inside_the_tightened_set_more_often(tra
           f"tasil {m_tasil['imitation_gap_mean']['value']:.4f}")
     assert f_drs > f_tasil
     assert m_drs["diverged_rate"]["value"] == 0.0
+
+
+def test_a_tightened_set_that_excludes_every_demonstration_is_warned_about(small_demos):
+    """rho_L = 1 m tightens x <= 0.8 and y <= 0.8 by 4.47 m: no expert prediction can meet that."""
+    with pytest.warns(TightenedSetWarning, match=r"rho_L = 1 tightens each safety constraint by 4\.47"):
+        res = train(TrainConfig(method="drs-tasil", iterations=2, rho=1.0, rho_a=0.0), small_demos, progress=False)
+    assert res.rho["expert_inside_tightened_set"] == 0.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", TightenedSetWarning)  # the defaults leave the demonstrations room
+        res = train(TrainConfig(method="drs-tasil", iterations=2, rho=0.01, rho_a=0.0), small_demos, progress=False)
+    assert 0.0 < res.rho["expert_inside_tightened_set"] <= 1.0

@@ -91,6 +91,13 @@ class SafetyConstraints:
             out.append(z)
         return torch.stack(out)
 
+    def expert_inside_fraction(self, s: torch.Tensor, a: torch.Tensor) -> float:
+        """The fraction of states s (..., 16) whose one-step prediction under actions a (..., 4) meets every
+        tightened constraint (Z <= 0); 0 means the tightened set leaves the demonstrations no room at all."""
+        with torch.no_grad():
+            Z = self.values(s @ self.A_p.T + a @ self.B_p.T)
+        return float((Z <= 0).all(-1).to(torch.float64).mean())
+
     def values(self, z: torch.Tensor) -> torch.Tensor:
         """Z^j = c_j^T z - d_j + margin_j for predictions z (..., 16): (..., n_c); > 0 violates eq. (14)."""
         return z @ self.C.T - self.d + self.margin

@@ -41,6 +41,7 @@ import dataclasses
 import math
 import os
 import platform
+import warnings
 from pathlib import Path
 from typing import Any, Iterator, Optional
 
@@ -62,7 +63,8 @@ from .rho import COMPONENTS, estimate_rho_a
 from .safety import PENALTIES, SafetyConstraints, safe_loss, safety_penalty
 from .tasil import AGGREGATIONS, tasil_loss
 
-__all__ = ["METHODS", "RUN_FORMAT", "TrainConfig", "TrainResult", "resolve_device", "resolve_rho", "train"]
+__all__ = ["METHODS", "RUN_FORMAT", "TightenedSetWarning", "TrainConfig", "TrainResult", "resolve_device", "resolve_rho",
+           "train"]
 
 METHODS = ("bc", "tasil", "dr-tasil", "drs-tasil")
 RUN_FORMAT = "drsil-mj/train-run/v1"
@@ -195,6 +197,10 @@ class TrainConfig(Config):
         return self.method == "drs-tasil"
 
 
+class TightenedSetWarning(UserWarning):
+    """DRS-TaSIL's tightened safe set (eq. 14) excludes every expert one-step prediction."""
+
+
 @dataclasses.dataclass
 class TrainResult:
     """What a training run produced."""
@@ -205,7 +211,8 @@ class TrainResult:
     log: list[dict[str, float]]
     """One row per iteration (the CSV's columns)."""
     rho: dict[str, Any]
-    """rho, rho_a, rho_L and where rho_a came from."""
+    """rho, rho_a, rho_L and where rho_a came from; ``expert_inside_tightened_set``: the fraction of expert
+    states whose own one-step prediction meets the tightened constraints (0 warns, TightenedSetWarning)."""
     run_dir: Optional[Path] = None
 
 
@@ -299,6 +306,13 @@ def train(
                                          dual_rate=config.dual_rate, gamma_mode=config.gamma_mode,
                                          perturb=config.perturb, objective=config.ascent_objective)
     constraints = SafetyConstraints.build(model, task, rho_L, config.delta_s, dtype=dtype, device=dev)
+    rho["expert_inside_tightened_set"] = inside = constraints.expert_inside_fraction(data.s, data.a)
+    if config.safe and inside == 0.0:
+        warnings.warn(TightenedSetWarning(
+            f"rho_L = {rho_L:.4g} tightens each safety constraint by {float(constraints.margin.max()):.3g} "
+            f"(||c|| rho_L / sqrt(delta_s / n_c), delta_s = {config.delta_s:g}): none of the expert's own one-step "
+            f"predictions lies inside the tightened set, so the safety term pushes the policy away from every "
+            f"demonstration; lower rho_L or raise delta_s"), stacklevel=2)
 
     # --- 3. full-batch iterations ---------------------------------------------------------------
     safety_kw = dict(penalty=config.penalty, sharpness=config.penalty_sharpness, horizon=config.safety_horizon)
