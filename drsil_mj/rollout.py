@@ -245,18 +245,18 @@ def rollout(
                 c0 = p * spp
                 if advance is not None:
                     x = advance(d, spp, out=X[1 + c0 * sub: 1 + (c0 + spp) * sub])[-1]
-                for j in range(spp if advance is None else 0):
-                    c = p * spp + j
-                    if augmentation is not None:
-                        u_l1 = augmentation.input()
-                        U_l1[c] = u_l1
-                        U = d + u_l1
-                    else:
-                        U = d
-                    states = sim.step(U, out=X[1 + c * sub: 1 + (c + 1) * sub])
-                    x = states[-1]
-                    if augmentation is not None:
-                        augmentation.update(x, d, out=X_err[c])
+                else:
+                    for c in range(c0, c0 + spp):
+                        if augmentation is not None:
+                            u_l1 = augmentation.input()
+                            U_l1[c] = u_l1
+                            U = d + u_l1
+                        else:
+                            U = d
+                        states = sim.step(U, out=X[1 + c * sub: 1 + (c + 1) * sub])
+                        x = states[-1]
+                        if augmentation is not None:
+                            augmentation.update(x, d, out=X_err[c])
                 block = X[1 + p * spp * sub: 1 + (p + 1) * spp * sub]
                 new = _out_of_bounds(block, cfg, bounds, out=check_buf) & ~diverged
                 if new.any():

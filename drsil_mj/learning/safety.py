@@ -87,15 +87,19 @@ class SafetyConstraints:
         check_int("safety", "horizon", horizon)
         out, z = [], s
         for _ in range(horizon):
-            z = z @ self.A_p.T + policy(z) @ self.B_p.T
+            z = self.step(z, policy(z))
             out.append(z)
         return torch.stack(out)
+
+    def step(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """The planner-rate model's one step z = A_p s + B_p a, for states (..., 16) and actions (..., 4)."""
+        return s @ self.A_p.T + a @ self.B_p.T
 
     def expert_inside_fraction(self, s: torch.Tensor, a: torch.Tensor) -> float:
         """The fraction of states s (..., 16) whose one-step prediction under actions a (..., 4) meets every
         tightened constraint (Z <= 0); 0 means the tightened set leaves the demonstrations no room at all."""
         with torch.no_grad():
-            Z = self.values(s @ self.A_p.T + a @ self.B_p.T)
+            Z = self.values(self.step(s, a))
         return float((Z <= 0).all(-1).to(torch.float64).mean())
 
     def values(self, z: torch.Tensor) -> torch.Tensor:

@@ -80,7 +80,8 @@ class ExpertPlanner(torch.nn.Module):
     def act(self, s: np.ndarray) -> np.ndarray:
         """The same map on a numpy batch (the closed loop's planner interface, no torch round trip)."""
         if self._numpy is None:
-            self._numpy = (self.center.detach().cpu().numpy(), np.ascontiguousarray(self.rotation.detach().cpu().numpy().T))
+            rotation_T = np.ascontiguousarray(self.rotation.detach().cpu().numpy().T)
+            self._numpy = (self.center.detach().cpu().numpy(), rotation_T)
         center, rotation_T = self._numpy
         return self._delta(np.asarray(s, dtype=np.float64), center, rotation_T, np.concatenate)
 

@@ -64,8 +64,9 @@ class LinearPlant:
         self._nominal_buf = np.zeros((self.n, 16))
         self._nominal_out = np.empty((self.n, 12))
         self._grid: Optional[SinusoidGrid] = unc.H_mu.on_grid(self.dt, self._block) if self._has_H else None
-        if self._fast:
-            self._layout()
+        if self._fast:  # the row [x | u + H_mu | dw] and the step's matrix: x+ = row @ M
+            self._M = np.ascontiguousarray(np.vstack([self._AT, self._BT] + ([self._GT] if self._noisy else [])))
+            self._row = np.zeros((self.n, self._M.shape[0]))
         self._blocks: Optional[list[tuple[np.ndarray, np.ndarray]]] = None  # (H, dW) work buffers, two of each
         self._b = -1
         self.t = 0.0
@@ -84,17 +85,6 @@ class LinearPlant:
     def nominal_stochastic(cls, model: UAVModel, n: int, **kw) -> "LinearPlant":
         """Eq. (9)."""
         return cls(model, n, Uncertainty(aleatoric=True), **kw)
-
-    # --- the fast path -------------------------------------------------------------------------
-    def _layout(self) -> None:
-        """The row [x | u + H_mu | dw] and the matrix M of the fast path's step x+ = row @ M."""
-        blocks = [self._AT, self._BT] + ([self._GT] if self._noisy else [])
-        self._M = np.ascontiguousarray(np.vstack(blocks))
-        self._u_cols = slice(12, 16)
-        self._h_cols = self._u_cols if self._has_H else None
-        width = self._M.shape[0]
-        self._w_cols = slice(width - self.model.n_w, width) if self._noisy else None
-        self._row = np.zeros((self.n, width))
 
     @property
     def _streams(self) -> bool:
@@ -162,17 +152,16 @@ class LinearPlant:
                 self._step_general(U, out[i])
             return out
         row, M, Bk = self._row, self._M, self._block
-        uc, hc, wc = self._u_cols, self._h_cols, self._w_cols
-        if hc is None:  # u alone in its columns: set once for the whole call
-            row[:, uc] = U
+        if not self._has_H:  # u alone in its columns: set once for the whole call
+            row[:, 12:16] = U
         for i in range(steps):
             if self._streams:
                 H, W = self._inputs(self._k // Bk)
                 j = self._k % Bk
-                if hc is not None:
-                    np.add(U, H[j], out=row[:, hc])
-                if wc is not None:
-                    row[:, wc] = W[j]
+                if self._has_H:
+                    np.add(U, H[j], out=row[:, 12:16])
+                if self._noisy:
+                    row[:, 16:] = W[j]
             row[:, :12] = np.matmul(row, M, out=out[i])
             self._k += 1
         self.t = self._k * self.dt  # no accumulated rounding in the clock
