@@ -58,7 +58,8 @@ def batch_generator(seed: int, stream: str, purpose: str = "evaluate") -> np.ran
 
 def generator(seed: int, purpose: str, *key: int) -> np.random.Generator:
     """A single Generator for draws that are not per rollout."""
-    return np.random.Generator(np.random.SFC64(np.random.SeedSequence(check_seed(seed), spawn_key=(check_purpose(purpose), *key))))
+    seq = np.random.SeedSequence(check_seed(seed), spawn_key=(check_purpose(purpose), *key))
+    return np.random.Generator(np.random.SFC64(seq))
 
 
 def torch_generator(seed: int, purpose: str = "train", *key: int, device: str = "cpu") -> torch.Generator:

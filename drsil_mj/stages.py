@@ -3,9 +3,10 @@
 A stage is a named computation with JSON-able inputs. Its output directory is
 ``CACHE/<name>-<key>`` where the key hashes the inputs and the code (the package version
 and a hash of its source files): a finished stage is reused whenever the same inputs come
-again with the same code, so an interrupted run resumes where it stopped. A stage writes into a temporary sibling directory that is
-renamed into place only once the stage has finished, so an interruption never leaves a
-half-written stage behind; ``stage.json`` records the inputs and the wall time.
+again with the same code, so an interrupted run resumes where it stopped. A stage writes
+into a temporary sibling directory that is renamed into place only once the stage has
+finished, so an interruption never leaves a half-written stage behind; ``stage.json``
+records the inputs and the wall time.
 """
 
 from __future__ import annotations

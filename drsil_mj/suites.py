@@ -41,13 +41,13 @@ from .evaluation.cases import CASES_BY_NAME, PLANTS, Case
 from .evaluation.metrics import METRIC_KEYS
 from .evaluation.summary import markdown_table, summary_csv, validate_summary
 from .io import write_json, write_text
+from .learning.methods import METHODS, ROBUST_METHODS
 from .stages import StageCache, write_directory
 
 __all__ = ["CONDITIONS", "METHODS", "Suite", "load_suite", "run_suite", "SUITES_DIR"]
 
 #: Operating conditions: (uncertain, l1).
 CONDITIONS = {"nominal": (False, False), "uncertain": (True, False), "uncertain_l1": (True, True)}
-METHODS = ("bc", "tasil", "dr-tasil", "drs-tasil")
 SUITES_DIR = Path(__file__).resolve().parent.parent / "benchmarks"
 _TOP_KEYS = ("name", "description", "plants", "n", "eval_seed", "training_seeds", "policies", "conditions", "cases",
              "calibrate", "sweep", "figure", "settings")
@@ -221,8 +221,10 @@ def run_suite(
     rows: list[dict[str, Any]] = []
     t0 = time.perf_counter()
     first_evals: dict[str, dict[str, Any]] = {}
-    robust = any(r.method in ("dr-tasil", "drs-tasil") for r in suite.runs)
-    for point in suite.points():
+    robust = any(r.method in ROBUST_METHODS for r in suite.runs)
+    points = suite.points()
+    first_point = points[0]
+    for point in points:
         exp = Experiment(build(merge(suite.settings_at(point), overrides or {})), stages, log=log)
         for seed in suite.training_seeds:
             demos = exp.demos(seed)
@@ -231,12 +233,12 @@ def run_suite(
                 tasil, d_tasil = exp.train(exp.cfg["train"].replace(method="tasil"), demos, seed)
                 rho_changes = {"rho": float(exp.calibrate(tasil, d_tasil, demos, seed)["rho"])}
             for run in suite.runs:
-                changes = rho_changes if run.method in ("dr-tasil", "drs-tasil") else {}
+                changes = rho_changes if run.method in ROBUST_METHODS else {}
                 policy, d_run = exp.train(exp.cfg["train"].replace(method=run.method, **changes), demos, seed)
                 rho_L = load_run_config(d_run).get("rho", {}).get("rho_L")
                 for plant in suite.plants:
                     ev = exp.evaluate(policy, d_run, run, plant=plant, n=suite.n, seed=suite.eval_seed)
-                    if seed == suite.training_seeds[0] and point == suite.points()[0]:
+                    if seed == suite.training_seeds[0] and point == first_point:
                         first_evals.setdefault(plant, {})[run.name] = ev
                     rows.append({"plant": plant, "case": run.name, "method": run.method, "seed": seed,
                                  "rho_L": rho_L, **point, "metrics": ev.metrics})
@@ -252,7 +254,7 @@ def run_suite(
         write_json(tmp / "summary.json", summary)
         write_text(tmp / "summary.csv", summary_csv(summary))
         write_text(tmp / "summary.md", table + "\n")
-        _suite_figures(tmp, suite, rows, first_evals, build(suite.settings_at(suite.points()[0]))["task"])
+        _suite_figures(tmp, suite, rows, first_evals, build(suite.settings_at(first_point))["task"])
         write_json(tmp / "timings.json", {"wall_s": {**stages.timings, "total": time.perf_counter() - t0}})
 
     write_directory(out, report)

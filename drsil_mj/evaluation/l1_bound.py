@@ -185,6 +185,7 @@ def estimate_rho(
         q_lo, q_hi = np.percentile(boot, [2.5, 97.5])
         ci = (float(max(2 * rho - q_hi, 0.0)), float(2 * rho - q_lo))
         corrected = float(max(2 * rho - boot.mean(), 0.0))
-    return RhoEstimate(rho=rho, ci95=ci, rho_bias_corrected=corrected, t=t, curves=curves_a, rho_without_l1=float(plain_a.max()),
+    return RhoEstimate(rho=rho, ci95=ci, rho_bias_corrected=corrected, t=t, curves=curves_a,
+                       rho_without_l1=float(plain_a.max()),
                        curves_without_l1=plain_a, floor=float(max(floors)), diverged=diverged,
                        coordinates=cfg.coordinates)

@@ -59,14 +59,14 @@ from ..seeding import check_seed, torch_generator
 from ..task import TaskConfig
 from .dr_tasil import ASCENT_OBJECTIVES, GAMMA_MODES, PERTURB, WassersteinAdversary, dr_tasil_loss
 from .expert_data import ExpertData
+from .methods import METHODS, ROBUST_METHODS
 from .rho import COMPONENTS, estimate_rho_a
 from .safety import PENALTIES, SafetyConstraints, safe_loss, safety_penalty
 from .tasil import AGGREGATIONS, tasil_loss
 
-__all__ = ["METHODS", "RUN_FORMAT", "TightenedSetWarning", "TrainConfig", "TrainResult", "resolve_device", "resolve_rho",
-           "train"]
+__all__ = ["METHODS", "RUN_FORMAT", "TightenedSetWarning", "TrainConfig", "TrainResult", "resolve_device",
+           "resolve_rho", "train"]
 
-METHODS = ("bc", "tasil", "dr-tasil", "drs-tasil")
 RUN_FORMAT = "drsil-mj/train-run/v1"
 SCHEDULES = ("cosine", "constant")
 
@@ -189,7 +189,7 @@ class TrainConfig(Config):
     @property
     def robust(self) -> bool:
         """Whether the loss is the distributionally robust one (eq. 10)."""
-        return self.method in ("dr-tasil", "drs-tasil")
+        return self.method in ROBUST_METHODS
 
     @property
     def safe(self) -> bool:

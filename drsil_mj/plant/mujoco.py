@@ -55,8 +55,8 @@ from typing import Any, Optional, Sequence
 import mujoco
 import numpy as np
 
-from ..config import Config, ConfigError, check_bool, check_choice, check_finite, check_int, check_nonnegative, check_range, \
-    periods_ratio
+from ..config import (Config, ConfigError, check_bool, check_choice, check_finite, check_int, check_nonnegative,
+                      check_range, periods_ratio)
 from ..model import UAVModel
 from ..task import TaskConfig
 from .noise import BrownianIncrements

@@ -19,6 +19,7 @@ import argparse
 from typing import Any
 
 from ..config import ConfigError
+from ..learning.methods import METHODS
 from .settings import build, load_settings, merge, parse_overrides
 
 __all__ = ["add_arguments", "run"]
@@ -61,7 +62,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", metavar="RUN_DIR", default="results/train",
                    help="run directory for policy.pt, config.json, log.csv (default: results/train)")
     p.add_argument("--seed", type=int, default=0, help="the run's seed (default: 0)")
-    p.add_argument("--method", choices=("bc", "tasil", "dr-tasil", "drs-tasil"), default=None,
+    p.add_argument("--method", choices=METHODS, default=None,
                    help="training method (default: tasil)")
     p.add_argument("--demos", metavar="PATH", help="demonstrations .npz (default: generate the default ones in-process)")
     p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
