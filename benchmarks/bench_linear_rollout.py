@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import time
 
-
 from drsil_mj.control.l1_drac import L1Config
 from drsil_mj.initial_conditions import DEMO_LAW, sample_initial_conditions
 from drsil_mj.model import UAVModel

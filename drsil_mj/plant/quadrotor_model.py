@@ -43,7 +43,6 @@ __all__ = [
 ]
 
 
-
 def default_model_path(source: Optional[Path] = None, installed: Optional[Path] = None) -> Path:
     """The model file: ``assets/quadrotor.xml`` of the source tree (a checkout, ``pip install -e .``), else
     the copy that a regular install puts under ``<prefix>/share/drsil-mj/`` (pyproject's data-files)."""
