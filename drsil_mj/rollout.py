@@ -10,6 +10,11 @@ rollout axis. Rollout i's initial condition and epistemic realization depend onl
 (seed, purpose, i); the Brownian increments of a batch on (seed, purpose, N)
 (:mod:`drsil_mj.plant.noise`).
 
+A plant made of lanes (the MuJoCo plant's row groups, :class:`~drsil_mj.plant.mujoco.MujocoLanes`)
+runs one closed loop per lane, each on its own thread, when the planner declares
+``rowwise`` (its action for a row depends on that row alone); the loops are the same code.
+A failure or Ctrl-C in one loop stops the others and is raised by ``rollout``.
+
 A rollout whose state turns non-finite or leaves ``RolloutConfig``'s bounds at any
 physics step is flagged ``diverged`` (its recorded states are NaN from then on); it is never
 dropped, and every metric reports the diverged rate.
@@ -18,6 +23,7 @@ dropped, and every metric reports the diverged rate.
 from __future__ import annotations
 
 import dataclasses
+import threading
 from typing import Any, Callable, Optional
 
 import numpy as np
@@ -180,7 +186,8 @@ def rollout(
         raise ValueError(f"d0 must have shape ({n}, 4), got {d.shape}")
     if not (np.isfinite(x0).all() and np.isfinite(d).all()):
         raise ValueError("x0 and d0 must be finite")
-    act = as_planner(planner).act
+    planner_obj = as_planner(planner)
+    act = planner_obj.act
 
     if uncertainty is None:
         realization = Uncertainty(aleatoric=False)
@@ -201,84 +208,170 @@ def rollout(
     C = P * spp
     K = C * sub
 
-    augmentation = None
+    # Recorded time-major (contiguous writes); exposed as (N, time, ...) views.
+    rec = _Record(X=np.empty((K + 1, n, 12)), S=np.empty((P, n, 16)), A=np.empty((P, n, 4)),
+                  U_l1=np.empty((C, n, 4)) if l1 is not None else None,
+                  X_err=np.empty((C, n, 12)) if l1 is not None else None,
+                  diverged=np.zeros(n, dtype=bool), diverged_step=np.full(n, -1, dtype=np.int64))
+    # A plant of several lanes (row groups with their own simulations, MujocoLanes) runs one
+    # closed loop per lane on its own thread when the planner acts on each row alone; otherwise
+    # the whole batch is one loop (the plant then steps its lanes in turn).
+    lanes = getattr(sim, "lanes", None)
+    if not (lanes and len(lanes) > 1 and getattr(planner_obj, "rowwise", False)):
+        lanes = [(slice(0, n), sim)]
+    augmentations = [None] * len(lanes)
     if l1 is not None:
         from .control.l1_drac import L1DRAC
 
-        augmentation = L1DRAC(model, l1, n, plant=sim)
-    # A plant that can run a whole planner period in one call (the linear plant) does, unless
-    # L1-DRAC has to see every control step.
-    advance = getattr(sim, "advance", None) if augmentation is None else None
+        augmentations = [L1DRAC(model, l1, lane.n, plant=lane) for _, lane in lanes]
+    try:
+        x = sim.reset(x0)
+        rec.X[0] = x
+        ticks = range(P)
+        if progress:
+            from tqdm.auto import tqdm
 
-    # Recorded time-major (contiguous writes); exposed as (N, time, ...) views.
-    X = np.empty((K + 1, n, 12))
-    S = np.empty((P, n, 16))
-    Acts = np.empty((P, n, 4))
-    U_l1 = np.empty((C, n, 4)) if augmentation is not None else None
-    X_err = np.empty((C, n, 12)) if augmentation is not None else None
-    diverged = np.zeros(n, dtype=bool)
-    diverged_step = np.full(n, -1, dtype=np.int64)
-    check_buf, bounds = np.empty((spp * sub * n, 5)), _bounds_matrix(cfg)
-
-    x = sim.reset(x0)
-    X[0] = x
-    if augmentation is not None:
-        augmentation.reset(x)
-    ticks = range(P)
-    if progress:
-        from tqdm.auto import tqdm
-
-        ticks = tqdm(ticks, desc=f"rollout ({sim.name})", unit="tick", leave=False)
-    # A diverging rollout may overflow before the check at the end of its planner period flags it
-    # (explicitly, below): the floating-point warnings would only repeat that.
-    with np.errstate(over="ignore", invalid="ignore"):
-        try:
-            for p in ticks:
-                s = S[p]
-                s[:, :12] = x
-                s[:, 12:] = d
-                a = np.asarray(act(s), dtype=float)
-                if a.shape != (n, 4):
-                    raise ValueError(f"the planner returned shape {a.shape}, expected ({n}, 4)")
-                Acts[p] = a
-                d = d + a
-                c0 = p * spp
-                if advance is not None:
-                    x = advance(d, spp, out=X[1 + c0 * sub: 1 + (c0 + spp) * sub])[-1]
-                else:
-                    for c in range(c0, c0 + spp):
-                        if augmentation is not None:
-                            u_l1 = augmentation.input()
-                            U_l1[c] = u_l1
-                            U = d + u_l1
-                        else:
-                            U = d
-                        states = sim.step(U, out=X[1 + c * sub: 1 + (c + 1) * sub])
-                        x = states[-1]
-                        if augmentation is not None:
-                            augmentation.update(x, d, out=X_err[c])
-                block = X[1 + p * spp * sub: 1 + (p + 1) * spp * sub]
-                new = _out_of_bounds(block, cfg, bounds, out=check_buf) & ~diverged
-                if new.any():
-                    diverged_step[new] = 1 + p * spp * sub + _first_true(block, cfg)[new]
-                    diverged |= new
-                    # Put them back to their (finite) start so they cannot overflow; never recorded again.
-                    x = sim.quarantine(new, x0)
-                    d[new] = x0[new][:, [0, 1, 2, 8]]
-                    if augmentation is not None:
-                        augmentation.reset(x, new)
-        finally:
-            if hasattr(sim, "close"):
-                sim.close()
+            ticks = tqdm(ticks, desc=f"rollout ({sim.name})", unit="tick", leave=False)
+        loops = [_Loop(lane, act, augmentations[i], x[r], d[r], x0[r], rec.rows(r), cfg, timing)
+                 for i, (r, lane) in enumerate(lanes)]
+        _run_loops(loops, ticks, stop=getattr(sim, "stop", None))
+    finally:
+        if hasattr(sim, "close"):
+            sim.close()
+    X, diverged, diverged_step = rec.X, rec.diverged, rec.diverged_step
     for i in np.flatnonzero(diverged):
         X[diverged_step[i]:, i] = np.nan
     tr = lambda v: None if v is None else v.transpose(1, 0, 2)  # noqa: E731
     return Trajectory(
         plant=sim.name, t=np.arange(K + 1) * (model.dt / sub), x=tr(X),
-        t_planner=np.arange(P) * timing.planner_period, s=tr(S), a=tr(Acts),
+        t_planner=np.arange(P) * timing.planner_period, s=tr(rec.S), a=tr(rec.A),
         steps_per_planner=spp, substeps=sub, diverged=diverged, diverged_step=diverged_step,
-        u_l1=tr(U_l1), predictor_error=tr(X_err), info=getattr(sim, "info", lambda: {})(),
+        u_l1=tr(rec.U_l1), predictor_error=tr(rec.X_err), info=getattr(sim, "info", lambda: {})(),
     )
+
+
+@dataclasses.dataclass
+class _Record:
+    """The closed loop's time-major records (all rollouts, or one lane's rows of them)."""
+
+    X: np.ndarray
+    S: np.ndarray
+    A: np.ndarray
+    U_l1: Optional[np.ndarray]
+    X_err: Optional[np.ndarray]
+    diverged: np.ndarray
+    diverged_step: np.ndarray
+
+    def rows(self, r: slice) -> "_Record":
+        """Views of rollouts ``r``: what a lane writes."""
+        pick = lambda v: None if v is None else v[:, r]  # noqa: E731
+        return _Record(X=self.X[:, r], S=self.S[:, r], A=self.A[:, r], U_l1=pick(self.U_l1),
+                       X_err=pick(self.X_err), diverged=self.diverged[r], diverged_step=self.diverged_step[r])
+
+
+class _Loop:
+    """The closed loop of one plant (or one lane of it) over its rows, one planner period per call."""
+
+    def __init__(self, sim: Plant, act: Callable[[np.ndarray], Any], augmentation: Any, x: np.ndarray,
+                 d: np.ndarray, x0: np.ndarray, rec: _Record, cfg: RolloutConfig, timing: Any) -> None:
+        self.sim, self.act, self.aug, self.rec, self.cfg = sim, act, augmentation, rec, cfg
+        self.x, self.d, self.x0 = x, d.copy(), x0
+        self.n = x.shape[0]
+        self.spp, self.sub = timing.steps_per_planner, sim.substeps
+        # A plant that can run a whole planner period in one call (the linear plant) does, unless
+        # L1-DRAC has to see every control step.
+        self.advance = getattr(sim, "advance", None) if augmentation is None else None
+        self.check_buf, self.bounds = np.empty((self.spp * self.sub * self.n, 5)), _bounds_matrix(cfg)
+        if augmentation is not None:
+            augmentation.reset(x)
+
+    def tick(self, p: int) -> None:
+        """Planner tick p and the planner period that follows it."""
+        rec, n, spp, sub, aug = self.rec, self.n, self.spp, self.sub, self.aug
+        s = rec.S[p]
+        s[:, :12] = self.x
+        s[:, 12:] = self.d
+        a = np.asarray(self.act(s), dtype=float)
+        if a.shape != (n, 4):
+            raise ValueError(f"the planner returned shape {a.shape}, expected ({n}, 4)")
+        rec.A[p] = a
+        d = self.d = self.d + a
+        c0 = p * spp
+        if self.advance is not None:
+            x = self.advance(d, spp, out=rec.X[1 + c0 * sub: 1 + (c0 + spp) * sub])[-1]
+        else:
+            for c in range(c0, c0 + spp):
+                if aug is not None:
+                    u_l1 = aug.input()
+                    rec.U_l1[c] = u_l1
+                    U = d + u_l1
+                else:
+                    U = d
+                x = self.sim.step(U, out=rec.X[1 + c * sub: 1 + (c + 1) * sub])[-1]
+                if aug is not None:
+                    aug.update(x, d, out=rec.X_err[c])
+        block = rec.X[1 + p * spp * sub: 1 + (p + 1) * spp * sub]
+        new = _out_of_bounds(block, self.cfg, self.bounds, out=self.check_buf) & ~rec.diverged
+        if new.any():
+            rec.diverged_step[new] = 1 + p * spp * sub + _first_true(block, self.cfg)[new]
+            rec.diverged |= new
+            # Put them back to their (finite) start so they cannot overflow; never recorded again.
+            x = self.sim.quarantine(new, self.x0)
+            d[new] = self.x0[new][:, [0, 1, 2, 8]]
+            if aug is not None:
+                aug.reset(x, new)
+        self.x = x
+
+    def run(self, ticks: Any, stopped: Optional[threading.Event] = None) -> None:
+        # A diverging rollout may overflow before the check at the end of its planner period flags it
+        # (explicitly, above): the floating-point warnings would only repeat that.
+        with np.errstate(over="ignore", invalid="ignore"):
+            for p in ticks:
+                if stopped is not None and stopped.is_set():
+                    return
+                self.tick(p)
+
+
+def _run_loops(loops: list[_Loop], ticks: Any, stop: Optional[Callable[[], None]] = None) -> None:
+    """Run the loops: the first on this thread (with ``ticks``, e.g. a progress bar), the others each on its own.
+
+    A failure (or Ctrl-C) in any loop stops the others at their next planner tick (``stop`` releases
+    a lane waiting on the others) and is raised here once all have returned.
+    """
+    if len(loops) == 1:
+        loops[0].run(ticks)
+        return
+    stopped, errors = threading.Event(), []
+
+    def halt() -> None:
+        stopped.set()
+        if stop is not None:
+            stop()
+
+    def work(loop: _Loop) -> None:
+        try:
+            loop.run(range(len(ticks)), stopped)
+        except BaseException as e:  # raised on the calling thread below
+            if not stopped.is_set():
+                errors.append(e)
+            halt()
+
+    threads = [threading.Thread(target=work, args=(loop,), name=f"rollout-lane-{i + 1}", daemon=True)
+               for i, loop in enumerate(loops[1:])]
+    for t in threads:
+        t.start()
+    try:
+        loops[0].run(ticks, stopped)
+    except BaseException as e:
+        if stopped.is_set() and errors:  # released because another lane failed: report that one
+            raise errors[0] from e
+        halt()
+        raise
+    finally:
+        for t in threads:
+            t.join()
+    if errors:
+        raise errors[0]
 
 
 def _bounds_matrix(cfg: RolloutConfig) -> np.ndarray:

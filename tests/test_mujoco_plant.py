@@ -1,6 +1,7 @@
 """The rigid-body plant (issue 5): model patching, linearization, hover, steps, expert, pairing, batching, errors."""
 
 import math
+import threading
 from pathlib import Path
 
 import mujoco
@@ -9,13 +10,15 @@ import pytest
 import scipy.linalg
 
 from drsil_mj.config import ConfigError
+from drsil_mj.control.l1_drac import L1Config
 from drsil_mj.evaluation.metrics import per_rollout
 from drsil_mj.evaluation.monte_carlo import evaluate, expert_reference
 from drsil_mj.initial_conditions import EVAL_LAW, sample_initial_conditions
 from drsil_mj.model import UAVModel
 from drsil_mj.plant.linear import LinearPlant
-from drsil_mj.plant.mujoco import (DisturbanceStream, MujocoConfig, MujocoPlant, euler_to_quat, quat_to_euler,
-                                   qpos_qvel_from_state, refine_increments, state_from_qpos_qvel)
+from drsil_mj.plant.mujoco import (DisturbanceStream, MujocoConfig, MujocoLanes, MujocoPlant, euler_to_quat,
+                                   lane_count, quat_to_euler, qpos_qvel_from_state, refine_increments,
+                                   state_from_qpos_qvel)
 from drsil_mj.plant.noise import BrownianIncrements
 from drsil_mj.plant.quadrotor_model import DEFAULT_MODEL_PATH, QuadrotorModelError, build_quadrotor, default_model_path
 from drsil_mj.plant.uav import UAVConfig
@@ -162,6 +165,7 @@ def test_config_is_validated_naming_the_field_and_range(model):
         (dict(external_torque=(0.0, math.nan, 0.0)), r"MujocoConfig.external_torque\[1\] must be finite"),
         (dict(block=0), "MujocoConfig.block must be an integer >= 1"),
         (dict(background=1), "MujocoConfig.background must be true or false"),
+        (dict(lanes=0), "MujocoConfig.lanes must be an integer >= 1"),
     ]
     for kw, msg in cases:
         with pytest.raises(ConfigError, match=msg):
@@ -519,7 +523,7 @@ def test_batched_path_equals_the_single_simulation_path_bit_for_bit(task, expert
     """mujoco.batch on 1 and 2 threads and one MjData per rollout (mj_step in a loop) give identical bits.
 
     Also identical: disturbances generated on a worker thread or inline, and the model with or without
-    its massless, collision-free visual geoms.
+    its massless, collision-free visual geoms. (Each run has the default 2 lanes of 3 rollouts.)
     """
     model = UAVModel(timing=TimingConfig(horizon=1.0))
     x0, d0 = sample_initial_conditions(EVAL_LAW, task, 6, 3, "evaluate")
@@ -537,6 +541,90 @@ def test_batched_path_equals_the_single_simulation_path_bit_for_bit(task, expert
         np.testing.assert_array_equal(tr.info["clip_counts_per_rollout"], base.info["clip_counts_per_rollout"])
     again = rollout(model, expert, x0, d0, plant="mujoco", uncertainty=UncertaintyConfig(), seed=4)
     assert not np.array_equal(again.x, base.x)
+
+
+def test_lanes_run_concurrently_and_agree_with_one_batch_to_rounding(task, expert):
+    """Lanes (row groups with their own simulations and closed loops) give the one-batch numbers.
+
+    The disturbances are the same (one stream of all N rollouts, shared); only the batched products of
+    other row counts round differently, so the runs agree to ~1e-15 relative, not bit for bit. A planner
+    that does not declare itself row-wise sees the whole batch while the lanes are stepped in turn.
+    """
+    model = UAVModel(timing=TimingConfig(horizon=1.0))
+    x0, d0 = sample_initial_conditions(EVAL_LAW, task, 7, 5, "evaluate")
+    unc = UncertaintyConfig()
+    assert lane_count(MujocoConfig(lanes=3), 7, unc.sample(5, 7, "evaluate")) == 3
+    assert lane_count(MujocoConfig(lanes=3), 5, None) == 2 and lane_count(MujocoConfig(), 1, None) == 1
+    assert lane_count(MujocoConfig(), 7, Uncertainty(H_mu=lambda x, t: np.zeros((x.shape[0], 4)))) == 1
+    seen = set()
+
+    class Counting:  # the expert, recording which threads act
+        rowwise = True
+
+        def act(self, s):
+            seen.add(threading.current_thread().name)
+            return expert.act(s)
+
+    class Whole:  # the expert, not declared row-wise
+        def act(self, s):
+            assert s.shape[0] == 7
+            return expert.act(s)
+
+    runs = {}
+    for name, planner, cfg in [("one", Counting(), MujocoConfig(lanes=1)), ("two", Counting(), MujocoConfig()),
+                               ("three", Counting(), MujocoConfig(lanes=3, nthread=2, background=True)),
+                               ("turns", Whole(), MujocoConfig(lanes=3))]:
+        runs[name] = rollout(model, planner, x0, d0, plant="mujoco", uncertainty=unc, l1=L1Config(), seed=5,
+                             plant_options={"config": cfg})
+    assert {"rollout-lane-1", "rollout-lane-2"} <= seen  # the lanes' loops ran on their own threads
+    base = runs["one"]
+    assert np.abs(base.x[:, -1] - base.x[:, 0]).max() > 1e-2 and np.abs(base.u_l1).max() > 1e-3
+    for name, tr in runs.items():
+        np.testing.assert_allclose(tr.x, base.x, rtol=1e-12, atol=1e-12, err_msg=name)
+        np.testing.assert_allclose(tr.u_l1, base.u_l1, rtol=1e-9, atol=1e-12, err_msg=name)
+        np.testing.assert_array_equal(tr.diverged, base.diverged)
+        assert tr.info["clip_counts_per_rollout"].shape == (7, 4)
+        assert tr.info["clip_counts"] == base.info["clip_counts"]
+    # The lanes' plant steps its lanes in turn under the Plant protocol, like one plant.
+    lanes = MujocoLanes(model, 7, unc.sample(5, 7, "evaluate"), seed=5, lanes=3)
+    assert [r.stop - r.start for r, _ in lanes.lanes] == [2, 3, 2]
+    lanes.reset(x0)
+    states = lanes.step(d0)
+    assert states.shape == (5, 7, 12) and np.isfinite(states).all()
+    lanes.close()
+
+
+def test_a_failing_lane_stops_the_others_and_its_error_is_raised(task, expert):
+    model = UAVModel(timing=TimingConfig(horizon=2.0))
+    x0, d0 = sample_initial_conditions(EVAL_LAW, task, 6, 5, "evaluate")
+
+    class Breaks:
+        rowwise = True
+
+        def __init__(self):
+            self.calls = 0
+
+        def act(self, s):
+            if threading.current_thread().name == "rollout-lane-1":
+                self.calls += 1
+                if self.calls == 3:
+                    raise ArithmeticError("lane 1 failed at its third tick")
+            return expert.act(s)
+
+    for cfg in (MujocoConfig(), MujocoConfig(background=True)):
+        with pytest.raises(ArithmeticError, match="third tick"):
+            rollout(model, Breaks(), x0, d0, plant="mujoco", uncertainty=UncertaintyConfig(), seed=5,
+                    plant_options={"config": cfg})
+
+    class BreaksMain(Breaks):
+        def act(self, s):
+            if threading.current_thread() is threading.main_thread():
+                raise KeyboardInterrupt
+            return expert.act(s)
+
+    with pytest.raises(KeyboardInterrupt):
+        rollout(model, BreaksMain(), x0, d0, plant="mujoco", uncertainty=UncertaintyConfig(), seed=5)
+    assert threading.active_count() == 1 or not any(t.name.startswith("rollout-lane") for t in threading.enumerate())
 
 
 # --- divergence ----------------------------------------------------------------------------------

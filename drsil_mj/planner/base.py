@@ -6,6 +6,11 @@ a = Delta d in R^4. :class:`TorchPlanner` wraps a torch module (a learned policy
 as such a planner; it is the only place where simulation data crosses into torch
 and back. A module with its own numpy ``act`` (the expert, whose one formula runs on
 tensors for its derivatives and on arrays in the loop) is used as it is.
+
+A planner may declare ``rowwise = True``: each row of its action depends on that row of s
+alone, and it keeps no state between calls. The closed loop may then run groups of rows
+concurrently (the MuJoCo plant's lanes, ``MujocoConfig.lanes``); any other planner sees the
+whole batch at once.
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ class TorchPlanner:
 
     def __init__(self, module: torch.nn.Module) -> None:
         self.module = module
+        self.rowwise = bool(getattr(module, "rowwise", False))
         try:
             p = next(iter(module.parameters()))
             self.dtype, self.device = p.dtype, p.device

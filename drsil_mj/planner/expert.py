@@ -59,6 +59,9 @@ class ExpertConfig(Config):
 class ExpertPlanner(torch.nn.Module):
     """pi*(s): (..., 16) -> (..., 4), float64, differentiable to any order."""
 
+    rowwise = True
+    """Each row's action depends on that row alone (the closed loop may run groups of rows concurrently)."""
+
     def __init__(self, task: TaskConfig | None = None, config: ExpertConfig | None = None,
                  planner_period: float = 0.1) -> None:
         super().__init__()

@@ -96,6 +96,9 @@ def input_statistics(s: np.ndarray, std_floor: float = 1e-6) -> tuple[np.ndarray
 class MLPPolicy(torch.nn.Module):
     """pi(s): (..., 16) -> (..., 4), with the input normalization as buffers."""
 
+    rowwise = True
+    """Each row's action depends on that row alone (the closed loop may run groups of rows concurrently)."""
+
     def __init__(self, config: PolicyConfig | None = None, *, input_mean: Optional[np.ndarray] = None,
                  input_std: Optional[np.ndarray] = None, generator: Optional[torch.Generator] = None) -> None:
         super().__init__()

@@ -29,6 +29,16 @@ dt / timestep physics steps (5 at the defaults), and at every physics step:
    bit-identical at any thread count and to the single-simulation loop of
    ``backend="serial"`` (one MjData per rollout, ``mujoco.mj_step``).
 
+**Lanes.** Steps 1-3 are numpy work on the main thread, about as long as a physics step
+of the whole batch, and the batch's threads idle meanwhile. So by default the N rollouts
+run as 2 lanes (:class:`MujocoLanes`, ``MujocoConfig.lanes``): contiguous groups of rows,
+each a MujocoPlant with its own simulations on its share of the threads, and in
+``rollout`` each its own closed loop on its own Python thread; numpy and MuJoCo release
+the GIL, so one lane's control runs while the other's physics does. The lanes share one
+:class:`DisturbanceStream` of all N rollouts, so every rollout sees the same disturbances
+as in one batch; results differ from a one-lane run only by the rounding of batched
+products of other sizes (tested), and never depend on the thread count.
+
 The Brownian path is the linear plant's: the same increments dW at dt (same seed,
 purpose and N, stream "aleatoric"), each refined into its physics steps by a
 Brownian bridge from the stream "aleatoric_fine": with Z_i ~ N(0, h I) iid,
@@ -48,8 +58,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import threading
 from pathlib import Path
-from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, Optional, Sequence
 
 import mujoco
@@ -63,7 +73,7 @@ from .noise import BrownianIncrements
 from .quadrotor_model import INTEGRATORS, QuadrotorModel, build_quadrotor
 from .uncertainty import SinusoidGrid, SumOfSinusoids, Uncertainty
 
-__all__ = ["MujocoConfig", "MujocoPlant", "DisturbanceStream", "euler_to_quat", "quat_to_euler",
+__all__ = ["MujocoConfig", "MujocoPlant", "MujocoLanes", "DisturbanceStream", "lane_count", "euler_to_quat", "quat_to_euler",
            "state_from_qpos_qvel", "qpos_qvel_from_state", "refine_increments", "WARNING_NAMES"]
 
 BACKENDS = ("batch", "serial")
@@ -112,6 +122,14 @@ class MujocoConfig(Config):
     """Generate the next block of disturbances on a worker thread while the physics runs (the numbers are the same
     either way). Off by default: no measurable gain on a 2-core machine where the batch uses both cores; it can
     help where nthread leaves a core free."""
+    lanes: int = 2
+    """Split the N rollouts into this many lanes (>= 1; at most N // 2, and 1 under a callable H_mu or an
+    H_sigma, which see all rows at once): contiguous groups of rows, each with its own simulations on its share
+    of the nthread threads and, in ``rollout`` with a planner that declares ``rowwise``, its own closed loop on
+    its own Python thread, so that one lane's numpy work (measurement, LQR, planner, L1-DRAC) runs while
+    another's physics does. The disturbances are those of all N rollouts either way; the numbers depend on
+    lanes only by the rounding of batched products of other sizes (about 1e-15 relative, tested), and never
+    on nthread or the backend. 1: one batch of N, as before lanes existed."""
 
     def __post_init__(self) -> None:
         o = type(self).__name__
@@ -137,6 +155,7 @@ class MujocoConfig(Config):
         check_bool(o, "simulate_visuals", self.simulate_visuals)
         check_int(o, "block", self.block)
         check_bool(o, "background", self.background)
+        check_int(o, "lanes", self.lanes)
 
     def build(self, uav, *, task: Optional[TaskConfig] = None, visuals: Optional[bool] = None) -> QuadrotorModel:
         """The patched, validated model for ``uav`` (visual geoms per ``simulate_visuals`` unless given)."""
@@ -254,13 +273,20 @@ class DisturbanceStream:
     w = L H_mu(t_j) + (0, J sigma_eta dW_w,j / h), ``force[j]`` (N, 3) the world force
     m sigma_v dW_v,j / h + F_ext, and ``increments[j]`` (N, n_w) the bridged dW_j (for the
     state-dependent H_sigma, which the plant adds per step like a callable H_mu). Blocks are
-    generated strictly in order, so the numbers do not depend on ``background``: with it the
-    next block is generated on a worker thread while the simulation runs the current one
-    (the physics releases the GIL), in two alternating sets of buffers.
+    generated strictly in order, so the numbers depend neither on ``background`` (the next
+    block generated on a worker thread while the simulation runs the current one; the
+    physics releases the GIL) nor on ``lanes``.
+
+    ``lanes`` consumers (the row groups of :class:`MujocoLanes`, possibly on their own
+    threads) share one stream of all N rollouts: each asks for blocks in order with its
+    lane index and reads its rows. A block's buffer is reused only once every lane has
+    moved past it (a ring of buffers: 1 for a single inline consumer, one more for several
+    lanes and one more for the worker thread).
     """
 
     def __init__(self, model: UAVModel, n: int, uncertainty: Uncertainty, *, seed: int, purpose: str,
-                 substeps: int, h: float, block: int, external_force: np.ndarray, background: bool = False) -> None:
+                 substeps: int, h: float, block: int, external_force: np.ndarray, background: bool = False,
+                 lanes: int = 1) -> None:
         self.model, self.n, self.sub, self.h, self.block = model, int(n), int(substeps), float(h), int(block)
         self.seed, self.purpose = seed, purpose
         unc = uncertainty
@@ -277,12 +303,14 @@ class DisturbanceStream:
         self._force_scale = u.mass * u.sigma_v / self.h
         self._torque_scale = u.inertia * u.sigma_eta / self.h
         self._LT = np.ascontiguousarray(model.L.T)
+        self.lanes = check_int("DisturbanceStream", "lanes", lanes)
+        self._background = bool(background) and self.active
         J, n_w = self.block * self.sub, model.n_w
-        self._bufs = [self._new_block(J, n_w) for _ in range(2 if background else 1)]
+        nbuf = 1 + (self.lanes > 1) + self._background
+        self._bufs = [self._new_block(J, n_w) for _ in range(nbuf)]
         self._H = np.empty((J, self.n, 4)) if self.grid is not None else None
-        self._background = background and self.active
-        self._pool: Optional[ThreadPoolExecutor] = None
-        self._next: Optional[Future] = None
+        self._cond = threading.Condition()
+        self._worker: Optional[threading.Thread] = None
         self.reset()
 
     def _new_block(self, J: int, n_w: int) -> _Block:
@@ -291,7 +319,11 @@ class DisturbanceStream:
     def reset(self) -> None:
         """Start again from block 0 with fresh generators (the same numbers as the first time)."""
         self.close()
-        self._b = -1
+        self._wanted = [-1] * self.lanes  # the last block each lane asked for
+        self._done = -1  # the last block generated
+        self._filling = False
+        self._stopped = False
+        self._failure: Optional[BaseException] = None
         if self.noisy:
             n_w = self.model.n_w
             self._coarse = BrownianIncrements(self.seed, self.n, n_w, self.model.dt, self.purpose,
@@ -299,19 +331,64 @@ class DisturbanceStream:
             self._fine = BrownianIncrements(self.seed, self.n, n_w, self.h, self.purpose,
                                             stream="aleatoric_fine", chunk=self.block * self.sub)
         if self._background:
-            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mujoco-disturbance")
-            self._next = self._pool.submit(self._fill, 0)
+            self._worker = threading.Thread(target=self._work, name="mujoco-disturbance", daemon=True)
+            self._worker.start()
 
-    def get(self, b: int) -> _Block:
-        """The disturbances of block b (control steps [b B, (b + 1) B)); b = 0, 1, 2, ... in order."""
-        if b != self._b + 1:
-            raise RuntimeError(f"disturbance blocks must be generated in order: {b} after {self._b}")
-        self._b = b
-        if self._next is None:
-            return self._fill(b)
-        blk = self._next.result()
-        self._next = self._pool.submit(self._fill, b + 1)
-        return blk
+    def _free(self, b: int) -> bool:
+        """Whether block b may be written: every lane has asked for the block after the one its buffer held."""
+        return min(self._wanted) >= b - len(self._bufs) + 1
+
+    def _raise_if_stopped(self) -> None:
+        if self._failure is not None:
+            raise RuntimeError("the disturbance worker failed") from self._failure
+        if self._stopped:
+            raise RuntimeError("the disturbance stream was stopped (another lane of the run failed)")
+
+    def get(self, b: int, lane: int = 0) -> _Block:
+        """The disturbances of block b (control steps [b B, (b + 1) B)), for ``lane``; b = 0, 1, 2, ... in order.
+
+        Thread-safe across lanes. The returned block holds all N rollouts; it stays valid until
+        this lane asks for block b + 1.
+        """
+        with self._cond:
+            if b != self._wanted[lane] + 1:
+                raise RuntimeError(f"disturbance blocks must be generated in order: {b} after {self._wanted[lane]}")
+            self._wanted[lane] = b
+            self._cond.notify_all()
+            while self._done < b:
+                self._raise_if_stopped()
+                if self._worker is not None or self._filling or not self._free(b):
+                    self._cond.wait()
+                    continue
+                self._filling = True  # this lane generates block b
+                self._cond.release()
+                try:
+                    self._fill(b)
+                finally:
+                    self._cond.acquire()
+                    self._filling = False
+                self._done = b
+                self._cond.notify_all()
+            return self._bufs[b % len(self._bufs)]
+
+    def _work(self) -> None:
+        """The worker thread: generate blocks 0, 1, 2, ... as soon as their buffers are free."""
+        b = 0
+        try:
+            while True:
+                with self._cond:
+                    self._cond.wait_for(lambda: self._stopped or self._free(b))
+                    if self._stopped:
+                        return
+                self._fill(b)
+                with self._cond:
+                    self._done = b
+                    self._cond.notify_all()
+                b += 1
+        except BaseException as e:  # reported to the lanes waiting for a block
+            with self._cond:
+                self._failure = e
+                self._cond.notify_all()
 
     def _fill(self, b: int) -> _Block:
         blk = self._bufs[b % len(self._bufs)]
@@ -333,12 +410,18 @@ class DisturbanceStream:
                 blk.wrench[..., 1:4] += blk.tmp3
         return blk
 
+    def stop(self) -> None:
+        """Release every lane waiting for a block (they raise): a lane of the run has failed."""
+        with self._cond:
+            self._stopped = True
+            self._cond.notify_all()
+
     def close(self) -> None:
         """Stop the worker thread, if any (also done by reset)."""
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
-            self._next = None
+        if self._worker is not None:
+            self.stop()
+            self._worker.join()
+            self._worker = None
 
 
 # --- stepping backends ---------------------------------------------------------------------------
@@ -439,7 +522,8 @@ class MujocoPlant:
     def __init__(self, model: UAVModel, n: int, uncertainty: Optional[Uncertainty] = None, *, seed: int = 0,
                  purpose: str = "evaluate", config: "MujocoConfig | dict[str, Any] | None" = None,
                  task: Optional[TaskConfig] = None, quadrotor: Optional[QuadrotorModel] = None,
-                 datas: Optional[Sequence[mujoco.MjData]] = None) -> None:
+                 datas: Optional[Sequence[mujoco.MjData]] = None, stream: Optional[DisturbanceStream] = None,
+                 lane: int = 0, rows: Optional[slice] = None, nthread: Optional[int] = None) -> None:
         """Build the model and the N simulations; every check happens here, before any step.
 
         Args:
@@ -451,6 +535,10 @@ class MujocoPlant:
           task: regenerate the task markers for this task (only matters with visual geoms).
           quadrotor: an already built model (e.g. the rendering model of the dm_control environment).
           datas: step these MjData (one per rollout) with the serial backend instead of owning simulations.
+          stream, lane, rows: run as lane ``lane`` of :class:`MujocoLanes`: the disturbances are rows ``rows``
+            (n of them) of ``stream``, shared with the other lanes; ``uncertainty`` is then the realization
+            of all the stream's rollouts (None: each plant draws its own stream of n rollouts).
+          nthread: the simulation threads of this plant (None: ``config.nthread``).
         """
         if isinstance(config, dict):
             config = MujocoConfig.from_dict(config)
@@ -461,8 +549,17 @@ class MujocoPlant:
         self.n = check_int("MujocoPlant", "n", n)
         self.dt = model.dt
         self.uncertainty = unc = uncertainty if uncertainty is not None else Uncertainty(aleatoric=False)
-        if unc.H_mu is not None and isinstance(unc.H_mu, SumOfSinusoids) and unc.H_mu.n != self.n:
-            raise ValueError(f"the epistemic realization holds {unc.H_mu.n} rollouts, the plant {self.n}")
+        n_all = self.n if stream is None else stream.n
+        if unc.H_mu is not None and isinstance(unc.H_mu, SumOfSinusoids) and unc.H_mu.n != n_all:
+            raise ValueError(f"the epistemic realization holds {unc.H_mu.n} rollouts, the plant {n_all}")
+        rows = slice(0, self.n) if rows is None else rows
+        if rows.step not in (None, 1) or len(range(*rows.indices(n_all))) != self.n:
+            raise ValueError(f"rows {rows} must be a contiguous range of {self.n} of the stream's {n_all} rollouts")
+        if stream is not None and (unc.H_sigma is not None
+                                   or (unc.H_mu is not None and not isinstance(unc.H_mu, SumOfSinusoids))):
+            raise ConfigError("lanes of a shared disturbance stream need a time-only H_mu (SumOfSinusoids) and no "
+                              "H_sigma: a callable sees one lane's rows only")
+        self._rows, self._lane = rows, lane
         self.seed, self.purpose = seed, purpose
         self.qm = qm = quadrotor if quadrotor is not None else cfg.build(model.uav, task=task)
         self.substeps = periods_ratio("MujocoConfig.timestep (the physics step)", qm.timestep,
@@ -476,7 +573,7 @@ class MujocoPlant:
         elif cfg.backend == "serial":
             self._sim = _SerialBackend(qm, self.n)
         else:
-            self._sim = _BatchBackend(qm, self.n, cfg.nthread)
+            self._sim = _BatchBackend(qm, self.n, cfg.nthread if nthread is None else nthread)
         sim, a, b = self._sim, qm.qpos_adr, qm.qvel_adr
         self._pos, self._quat = sim.qpos[:, a:a + 3], sim.qpos[:, a + 3:a + 7]
         self._lin, self._ang = sim.qvel[:, b:b + 3], sim.qvel[:, b + 3:b + 6]
@@ -493,10 +590,14 @@ class MujocoPlant:
         self._ext_torque = np.asarray(cfg.external_torque, dtype=float)
         self._has_ext_torque = bool(np.any(self._ext_torque))
         self._general_mu = unc.H_mu is not None and not isinstance(unc.H_mu, SumOfSinusoids)
-        self._dist = DisturbanceStream(model, self.n, unc, seed=seed, purpose=purpose, substeps=self.substeps,
-                                       h=self.h, block=cfg.block, external_force=np.asarray(cfg.external_force),
-                                       background=cfg.background)
-        self._blk: Optional[_Block] = None
+        self._owns_stream = stream is None
+        self._dist = stream if stream is not None else DisturbanceStream(
+            model, self.n, unc, seed=seed, purpose=purpose, substeps=self.substeps, h=self.h, block=cfg.block,
+            external_force=np.asarray(cfg.external_force), background=cfg.background)
+        if self._dist.sub != self.substeps or abs(self._dist.h - self.h) > 0.0:
+            raise ValueError("the shared disturbance stream has another physics grid than this plant")
+        # This plant's rows of the current block: wrench, force, increments (J, n, ...) or None.
+        self._blk: tuple[Optional[np.ndarray], ...] = (None, None, None)
         self._has_wrench = self._dist.has_wrench or self._general_mu or unc.H_sigma is not None
         self._has_force = self._dist.has_force
         # Work buffers.
@@ -565,7 +666,8 @@ class MujocoPlant:
         self._write_state(x0, None)
         self.x = self._xbuf[1]
         self._measure(self.x, x0[:, 8])
-        self._dist.reset()
+        if self._owns_stream:  # a shared stream is reset once by its MujocoLanes
+            self._dist.reset()
         self.t = 0.0
         self._k = 0
         self._U_last = None
@@ -594,8 +696,9 @@ class MujocoPlant:
         dist = self._dist
         B = dist.block
         if k % B == 0 and dist.active:
-            self._blk = dist.get(k // B)
-        blk = self._blk
+            blk, r = dist.get(k // B, self._lane), self._rows
+            self._blk = tuple(None if a is None else a[:, r] for a in (blk.wrench, blk.force, blk.increments))
+        wrench_rows, force_rows, _ = self._blk
         if U is not self._U_last:  # the reference is held for many control steps
             np.matmul(U, self._LT, out=self._c)
             self._c += self._hover
@@ -619,7 +722,7 @@ class MujocoPlant:
                 w = self._wrench(j, x_prev, (k * sub + i) * self.h)
                 np.multiply(RT3[:, 2], w[:, 0], out=force_T)  # thrust along body z, in world
                 if self._has_force:
-                    self._xf_force += blk.force[j]
+                    self._xf_force += force_rows[j]
                 rot = np.multiply(RT3, w[:, 1:4].T, out=self._rot)  # body moments rotated to world: R tau
                 np.add(rot[:, 0], rot[:, 1], out=torque_T)
                 torque_T += rot[:, 2]
@@ -627,7 +730,7 @@ class MujocoPlant:
                     self._xf_torque += self._ext_torque
             else:
                 if self._has_force:
-                    np.copyto(self._xf_force, blk.force[j])
+                    np.copyto(self._xf_force, force_rows[j])
                 if self._has_ext_torque:
                     np.copyto(self._xf_torque, self._ext_torque)
             failed, msg = self._sim.step(self._active)
@@ -653,18 +756,18 @@ class MujocoPlant:
 
     def _wrench(self, j: int, x: np.ndarray, t: float) -> np.ndarray:
         """Body-frame input-channel wrench (N, 4) at physics step j of the current block."""
-        blk, unc = self._blk, self.uncertainty
+        (wrench_rows, _, increments_rows), unc = self._blk, self.uncertainty
         if not (self._general_mu or unc.H_sigma is not None):
-            return blk.wrench[j]
+            return wrench_rows[j]
         w = self._w
-        if blk is not None and blk.wrench is not None:
-            np.copyto(w, blk.wrench[j])
+        if wrench_rows is not None:
+            np.copyto(w, wrench_rows[j])
         else:
             w[...] = 0.0
         if self._general_mu:
             w += np.asarray(unc.H_mu(x, t), dtype=float) @ self._LT
         if unc.H_sigma is not None:
-            dWf = blk.increments[j]
+            dWf = increments_rows[j]
             w += np.einsum("nmw,nw->nm", unc.H_sigma(x), dWf / self.h) @ self._LT
         return w
 
@@ -744,8 +847,122 @@ class MujocoPlant:
 
     def close(self) -> None:
         """Stop the disturbance worker thread (a later reset starts it again)."""
-        self._dist.close()
+        if self._owns_stream:
+            self._dist.close()
         self._sim.close()
+
+
+def lane_count(config: MujocoConfig, n: int, uncertainty: Optional[Uncertainty]) -> int:
+    """How many lanes ``config`` gives n rollouts under ``uncertainty`` (``MujocoConfig.lanes``; not thread-dependent)."""
+    unc = uncertainty if uncertainty is not None else Uncertainty(aleatoric=False)
+    if unc.H_sigma is not None or not (unc.H_mu is None or isinstance(unc.H_mu, SumOfSinusoids)):
+        return 1
+    return max(1, min(config.lanes, n // 2))
+
+
+class MujocoLanes:
+    """N rigid-body rollouts as G lanes: MujocoPlants on contiguous rows that share one disturbance stream.
+
+    The Plant protocol over all N rollouts (``step`` steps the lanes in turn), and ``lanes``, the
+    (rows, plant) pairs that :func:`~drsil_mj.rollout.rollout` runs as concurrent closed loops. The
+    stream is the one of all N rollouts and every computation is row by row, so the numbers are
+    those of a single MujocoPlant.
+    """
+
+    name = "mujoco"
+
+    def __init__(self, model: UAVModel, n: int, uncertainty: Optional[Uncertainty] = None, *, seed: int = 0,
+                 purpose: str = "evaluate", config: "MujocoConfig | dict[str, Any] | None" = None,
+                 task: Optional[TaskConfig] = None, quadrotor: Optional[QuadrotorModel] = None,
+                 lanes: Optional[int] = None) -> None:
+        if isinstance(config, dict):
+            config = MujocoConfig.from_dict(config)
+        cfg = config if config is not None else MujocoConfig()
+        if not isinstance(cfg, MujocoConfig):
+            raise ConfigError(f"config must be a MujocoConfig, got {type(cfg).__name__}")
+        n = check_int("MujocoLanes", "n", n)
+        unc = uncertainty if uncertainty is not None else Uncertainty(aleatoric=False)
+        G = lane_count(cfg, n, unc) if lanes is None else check_int("MujocoLanes", "lanes", lanes)
+        if G > n:
+            raise ConfigError(f"MujocoLanes.lanes = {G} must be at most the number of rollouts {n}")
+        qm = quadrotor if quadrotor is not None else cfg.build(model.uav, task=task)
+        sub = periods_ratio("MujocoConfig.timestep (the physics step)", qm.timestep,
+                            "TimingConfig.dt (the control interval)", model.dt)
+        self.stream = DisturbanceStream(model, n, unc, seed=seed, purpose=purpose, substeps=sub, h=qm.timestep,
+                                        block=cfg.block, external_force=np.asarray(cfg.external_force),
+                                        background=cfg.background, lanes=G)
+        threads = cfg.nthread or os.cpu_count() or 1
+        edges = [round(i * n / G) for i in range(G + 1)]
+        self.lanes: list[tuple[slice, MujocoPlant]] = []
+        for g in range(G):
+            rows = slice(edges[g], edges[g + 1])
+            plant = MujocoPlant(model, rows.stop - rows.start, unc, seed=seed, purpose=purpose, config=cfg,
+                                quadrotor=qm, stream=self.stream, lane=g, rows=rows,
+                                nthread=max(1, threads // G + (g < threads % G)))
+            self.lanes.append((rows, plant))
+        first = self.lanes[0][1]
+        self.config, self.model, self.qm, self.uncertainty = cfg, model, qm, unc
+        self.n, self.dt, self.substeps, self.h = n, first.dt, first.substeps, first.h
+        self.seed, self.purpose = seed, purpose
+
+    @property
+    def x(self) -> np.ndarray:
+        return np.concatenate([plant.x for _, plant in self.lanes])
+
+    @property
+    def t(self) -> float:
+        return self.lanes[0][1].t
+
+    def reset(self, x0: np.ndarray) -> np.ndarray:
+        x0 = np.asarray(x0, dtype=float)
+        if x0.shape != (self.n, 12):
+            raise ValueError(f"x0 must have shape ({self.n}, 12), got {x0.shape}")
+        self.stream.reset()
+        return np.concatenate([plant.reset(x0[r]) for r, plant in self.lanes])
+
+    def step(self, U: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:
+        """Advance every lane by dt with U (N, 4) held, in turn; returns the (substeps, N, 12) states."""
+        U = np.asarray(U, dtype=float)
+        if out is None:
+            out = np.empty((self.substeps, self.n, 12))
+        for r, plant in self.lanes:
+            plant.step(U[r], out=out[:, r])
+        return out
+
+    def quarantine(self, mask: np.ndarray, x0: np.ndarray) -> np.ndarray:
+        mask, x0 = np.asarray(mask, dtype=bool), np.asarray(x0, dtype=float)
+        return np.concatenate([plant.quarantine(mask[r], x0[r]) for r, plant in self.lanes])
+
+    def info(self) -> dict[str, Any]:
+        """MujocoPlant.info over all lanes."""
+        parts = [plant.info() for _, plant in self.lanes]
+        if not all(parts):
+            return {}
+        first, names = parts[0], tuple(parts[0]["clip_counts"])
+        per = np.concatenate([q["clip_counts_per_rollout"] for q in parts])
+        steps = max(self.lanes[0][1]._k * self.substeps * self.n, 1)  # the lanes step together
+        warnings: dict[str, int] = {}
+        for q in parts:
+            for name, count in q["warnings"].items():
+                warnings[name] = warnings.get(name, 0) + count
+        return {
+            **{k: first[k] for k in ("physics_timestep", "substeps", "ctrl_range")},
+            "clip_counts": {nm: int(per[:, i].sum()) for i, nm in enumerate(names)},
+            "clip_fraction": {nm: float(per[:, i].sum() / steps) for i, nm in enumerate(names)},
+            "clip_counts_per_rollout": per,
+            "warnings": {nm: warnings[nm] for nm in WARNING_NAMES if nm in warnings},
+            "flagged_by_mujoco": sum(q["flagged_by_mujoco"] for q in parts),
+            "errors": [e for q in parts for e in q["errors"]][:10],
+        }
+
+    def stop(self) -> None:
+        """Release lanes waiting on the shared stream (a lane of the run failed)."""
+        self.stream.stop()
+
+    def close(self) -> None:
+        for _, plant in self.lanes:
+            plant.close()
+        self.stream.close()
 
 
 def _factory(model: UAVModel, n: int, uncertainty: Uncertainty, *, seed: int, purpose: str,
@@ -755,6 +972,11 @@ def _factory(model: UAVModel, n: int, uncertainty: Uncertainty, *, seed: int, pu
     if unknown:
         raise ConfigError(f"mujoco plant: unknown plant option(s) {', '.join(map(repr, unknown))}; "
                           f"allowed: {', '.join(allowed)} (MujocoConfig fields go inside 'config')")
+    config = options.get("config")
+    if isinstance(config, dict):
+        config = options["config"] = MujocoConfig.from_dict(config)
+    if lane_count(config if config is not None else MujocoConfig(), n, uncertainty) > 1:
+        return MujocoLanes(model, n, uncertainty, seed=seed, purpose=purpose, **options)
     return MujocoPlant(model, n, uncertainty, seed=seed, purpose=purpose, **options)
 
 
