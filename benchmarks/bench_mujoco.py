@@ -10,7 +10,11 @@ alternately in the same process, best of --repeat after a short warm-up, and so 
 the linear plant's closed loop (same N, horizon, uncertainty, planner, L1) for the
 per-simulated-second comparison of issue 6.
 
-    python benchmarks/bench_mujoco.py [--n 256] [--horizon 15] [--repeat 3] [--nthread 0] [--no-l1] [--out F.json]
+The closed loop runs in MujocoConfig's default 2 lanes (row groups with their own simulations and
+closed loops on their own threads); ``--lanes 1`` measures one batch of all N.
+
+    python benchmarks/bench_mujoco.py [--n 256] [--horizon 15] [--repeat 3] [--nthread 0] [--lanes 2] [--no-l1]
+                                      [--out F.json]
 
 Target: closed loop >= 0.5x the open loop's physics steps per second.
 """
@@ -30,7 +34,7 @@ from drsil_mj.initial_conditions import EVAL_LAW, sample_initial_conditions
 from drsil_mj.io import write_json
 from drsil_mj.model import UAVModel
 from drsil_mj.planner.expert import ExpertPlanner
-from drsil_mj.plant.mujoco import MujocoConfig, qpos_qvel_from_state
+from drsil_mj.plant.mujoco import MujocoConfig, lane_count, qpos_qvel_from_state
 from drsil_mj.plant.uncertainty import UncertaintyConfig
 from drsil_mj.rollout import rollout
 from drsil_mj.task import TaskConfig
@@ -67,6 +71,8 @@ def main() -> None:
     ap.add_argument("--horizon", type=float, default=15.0)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--nthread", type=int, default=0, help="threads (0: all CPUs), the same for both")
+    ap.add_argument("--lanes", type=int, default=MujocoConfig.lanes,
+                    help=f"MujocoConfig.lanes of the closed loop (default {MujocoConfig.lanes})")
     ap.add_argument("--no-l1", action="store_true", help="leave L1-DRAC out of the closed loop")
     ap.add_argument("--out", help="also write the figures as JSON (atomically)")
     args = ap.parse_args()
@@ -74,7 +80,7 @@ def main() -> None:
     model = UAVModel(timing=TimingConfig(horizon=args.horizon))
     task = TaskConfig()
     expert = ExpertPlanner(task)
-    cfg = MujocoConfig(nthread=nthread)
+    cfg = MujocoConfig(nthread=nthread, lanes=args.lanes)
     qm = cfg.build(model.uav)
     x0, d0 = sample_initial_conditions(EVAL_LAW, task, args.n, 0, "bench")
     unc = UncertaintyConfig()
@@ -119,6 +125,7 @@ def main() -> None:
     sim_seconds = args.n * args.horizon
     res = {
         "n_rollouts": args.n, "horizon_s": args.horizon, "physics_timestep_s": cfg.timestep, "nthread": nthread,
+        "lanes": lane_count(cfg, args.n, unc.sample(0, args.n, "bench")),
         "l1_in_loop": l1 is not None, "physics_steps": physics_steps,
         "closed_loop_s": tc, "open_loop_s": to, "linear_closed_loop_s": tl,
         "closed_loop_steps_per_s": physics_steps / tc, "open_loop_steps_per_s": physics_steps / to,
@@ -129,7 +136,8 @@ def main() -> None:
         "mujoco": mujoco.__version__,
     }
     print(f"N = {args.n} rollouts x {args.horizon:g} s, {sub} physics steps of {cfg.timestep:g} s per control step "
-          f"({physics_steps:,} physics steps), {nthread} thread(s), best of {args.repeat}; L1-DRAC "
+          f"({physics_steps:,} physics steps), {nthread} thread(s), {res['lanes']} lane(s), best of {args.repeat}; "
+          f"L1-DRAC "
           f"{'in' if l1 is not None else 'not in'} the loop; {res['machine']}, mujoco {mujoco.__version__}")
     print(f"{'open loop, mujoco.rollout (hover thrust)':48s} {to:7.2f} s  {physics_steps / to / 1e6:6.3f} M steps/s")
     print(f"{'closed loop, rollout(plant=mujoco)':48s} {tc:7.2f} s  {physics_steps / tc / 1e6:6.3f} M steps/s  "

@@ -713,9 +713,8 @@ class MujocoPlant:
             u += self._c
             uc = self._uc
             np.maximum(u, self._lo, out=uc)
-            np.minimum(uc, self._hi, out=uc)
-            np.copyto(ctrl, uc)
-            np.not_equal(u, uc, out=self._clipped)
+            np.minimum(uc, self._hi, out=ctrl)
+            np.not_equal(u, ctrl, out=self._clipped)
             np.add(self._clip, self._clipped, out=self._clip)
             # Disturbance wrench through xfrc_applied (world frame, at the centre of mass).
             if self._has_wrench:
