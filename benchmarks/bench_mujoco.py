@@ -3,12 +3,22 @@
 N = 256 rollouts x 15 s (7500 physics steps of 0.002 s each): the full closed loop
 (rollout(plant="mujoco"): the expert planner every 0.1 s, L1-DRAC every 0.01 s when
 drsil_mj.control.l1_drac is importable, the LQR, clipping and the disturbance wrench
-every physics step, the paper's uncertainty, every state recorded) against
-open-loop ``mujoco.rollout`` of the same compiled model, N and thread count, with a
-constant hover thrust, recording the full physics state at every step. Both are timed
-alternately in the same process, best of --repeat after a short warm-up, and so is
-the linear plant's closed loop (same N, horizon, uncertainty, planner, L1) for the
-per-simulated-second comparison of issue 6.
+every physics step, the paper's uncertainty, every state recorded) against open-loop
+``mujoco.rollout`` of the same compiled model, N and thread count, recording the full
+physics state at every step, with two inputs:
+
+* **replay** (the target's baseline): the very controls and ``xfrc_applied`` wrenches
+  the closed loop applied, captured in one untimed closed-loop run (the benchmark wraps
+  the batch backend's step to copy them; (N, steps, nu + 6 nbody) doubles, 246 MB at the
+  defaults). The open loop then simulates the same motion without the loop, and the
+  script checks that it ends in the closed loop's final states;
+* **hover**: a constant hover thrust, no wrench. The bodies start level and at rest, so
+  they never rotate, and a non-rotating step is cheaper: this baseline underrates the
+  physics that the closed loop has to do, and is printed for comparison.
+
+All are timed alternately in the same process, best of --repeat after a short warm-up,
+and so is the linear plant's closed loop (same N, horizon, uncertainty, planner, L1)
+for the per-simulated-second comparison of issue 6.
 
 The closed loop runs in MujocoConfig's default 2 lanes (row groups with their own simulations and
 closed loops on their own threads); ``--lanes 1`` measures one batch of all N.
@@ -16,7 +26,7 @@ closed loops on their own threads); ``--lanes 1`` measures one batch of all N.
     python benchmarks/bench_mujoco.py [--n 256] [--horizon 15] [--repeat 3] [--nthread 0] [--lanes 2] [--no-l1]
                                       [--out F.json]
 
-Target: closed loop >= 0.5x the open loop's physics steps per second.
+Target: closed loop >= 0.5x the replayed open loop's physics steps per second.
 """
 
 from __future__ import annotations
@@ -34,15 +44,54 @@ from drsil_mj.initial_conditions import EVAL_LAW, sample_initial_conditions
 from drsil_mj.io import write_json
 from drsil_mj.model import UAVModel
 from drsil_mj.planner.expert import ExpertPlanner
-from drsil_mj.plant.mujoco import MujocoConfig, lane_count, qpos_qvel_from_state
+from drsil_mj.plant.mujoco import MujocoConfig, lane_count, qpos_qvel_from_state, state_from_qpos_qvel
 from drsil_mj.plant.uncertainty import UncertaintyConfig
 from drsil_mj.rollout import rollout
 from drsil_mj.task import TaskConfig
 from drsil_mj.timing import TimingConfig
 
 
-def open_loop(qm, x0: np.ndarray, nstep: int, nthread: int, chunk: int = 500) -> None:
-    """mujoco.rollout of the same model from the same states, hover thrust, in chunks of ``chunk`` steps."""
+INPUTS = mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_XFRC_APPLIED
+
+
+def capture_inputs(run, n: int, nstep: int, nu: int) -> np.ndarray:
+    """The (n, nstep, nu + 6 nbody) controls and xfrc_applied that ``run()`` (a one-lane closed loop) applied."""
+    from drsil_mj.plant import mujoco as plant_mujoco
+
+    backend = plant_mujoco._BatchBackend
+    inputs, k, step = None, 0, backend.step
+
+    def recording(self, ids=None):
+        nonlocal inputs, k
+        if inputs is None:
+            inputs = np.empty((n, nstep, nu + self.xfrc[0].size))
+        inputs[:, k, :nu] = self.ctrl
+        inputs[:, k, nu:] = self.xfrc.reshape(n, -1)
+        k += 1
+        return step(self, ids)
+
+    backend.step = recording
+    try:
+        tr = run()
+    finally:
+        backend.step = step
+    if k != nstep:
+        raise RuntimeError(f"captured {k} physics steps, expected {nstep}")
+    return inputs, tr
+
+
+def chunked(inputs: np.ndarray, chunk: int = 500) -> list[np.ndarray]:
+    """(N, nstep, w) inputs as contiguous (N, chunk, w) pieces (made before any timing)."""
+    return [np.ascontiguousarray(inputs[:, a:a + chunk]) for a in range(0, inputs.shape[1], chunk)]
+
+
+def open_loop(qm, x0: np.ndarray, nstep: int, nthread: int, inputs: list[np.ndarray] | None = None,
+              chunk: int = 500) -> np.ndarray:
+    """mujoco.rollout of the same model from the same states, in chunks of ``chunk`` steps; the final states.
+
+    ``inputs``: the controls and xfrc_applied per step, as :func:`chunked` pieces of ``chunk`` steps
+    (None: a constant hover thrust).
+    """
     m = qm.model
     spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
     datas = [mujoco.MjData(m) for _ in range(nthread)]
@@ -61,9 +110,13 @@ def open_loop(qm, x0: np.ndarray, nstep: int, nthread: int, chunk: int = 500) ->
         while done < nstep:
             k = min(chunk, nstep - done)
             buf = bufs.setdefault(k, np.empty((x0.shape[0], k, state.shape[1])))
-            r.rollout(m, datas, state, ctrl, nstep=k, state=buf)
+            if inputs is None:
+                r.rollout(m, datas, state, ctrl, nstep=k, state=buf)
+            else:
+                r.rollout(m, datas, state, inputs[done // chunk], control_spec=INPUTS, nstep=k, state=buf)
             state = np.ascontiguousarray(buf[:, -1])
             done += k
+    return state
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -103,33 +156,53 @@ def main() -> None:
     def linear():
         return rollout(model, expert, x0, d0, plant="linear", uncertainty=unc, l1=l1, seed=0, purpose="bench")
 
+    # The closed loop's inputs, from one untimed run in one lane (the same inputs up to rounding).
+    inputs, tr_one = capture_inputs(lambda: rollout(model, expert, x0, d0, plant="mujoco", uncertainty=unc, l1=l1,
+                                                    seed=0, purpose="bench",
+                                                    plant_options={"config": cfg.replace(lanes=1)}),
+                                    args.n, nstep, qm.model.nu)
+    inputs = chunked(inputs)
+    final = open_loop(qm, x0, nstep, nthread, inputs)
+    d = mujoco.MjData(qm.model)
+    x_end = np.empty((args.n, 12))
+    for i in range(args.n):
+        mujoco.mj_setState(qm.model, d, final[i], mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        x_end[i] = state_from_qpos_qvel(d.qpos, d.qvel, psi_ref=tr_one.x[i, -1:, 8])[0]
+    replay_error = float(np.abs(x_end - tr_one.x[:, -1]).max())
+    del tr_one
     # Warm-up: short runs (imports, thread pools, first touches of memory).
     short = UAVModel(timing=TimingConfig(horizon=model.timing.planner_period * 5))
     closed(short)
     open_loop(qm, x0, 50 * sub, nthread)
     linear()
-    t_closed, t_open, t_lin = [], [], []
+    t_closed, t_replay, t_open, t_lin = [], [], [], []
     info = {}
     for _ in range(args.repeat):
         t = time.perf_counter()
         tr = closed()
         t_closed.append(time.perf_counter() - t)
         info = tr.info
+        del tr
+        t = time.perf_counter()
+        open_loop(qm, x0, nstep, nthread, inputs)
+        t_replay.append(time.perf_counter() - t)
         t = time.perf_counter()
         open_loop(qm, x0, nstep, nthread)
         t_open.append(time.perf_counter() - t)
         t = time.perf_counter()
         linear()
         t_lin.append(time.perf_counter() - t)
-    tc, to, tl = min(t_closed), min(t_open), min(t_lin)
+    tc, tr_, to, tl = min(t_closed), min(t_replay), min(t_open), min(t_lin)
     sim_seconds = args.n * args.horizon
     res = {
         "n_rollouts": args.n, "horizon_s": args.horizon, "physics_timestep_s": cfg.timestep, "nthread": nthread,
         "lanes": lane_count(cfg, args.n, unc.sample(0, args.n, "bench")),
         "l1_in_loop": l1 is not None, "physics_steps": physics_steps,
-        "closed_loop_s": tc, "open_loop_s": to, "linear_closed_loop_s": tl,
-        "closed_loop_steps_per_s": physics_steps / tc, "open_loop_steps_per_s": physics_steps / to,
-        "closed_over_open": to / tc,
+        "closed_loop_s": tc, "open_loop_replay_s": tr_, "open_loop_hover_s": to, "linear_closed_loop_s": tl,
+        "closed_loop_steps_per_s": physics_steps / tc, "open_loop_replay_steps_per_s": physics_steps / tr_,
+        "open_loop_hover_steps_per_s": physics_steps / to,
+        "closed_over_open_replay": tr_ / tc, "closed_over_open_hover": to / tc,
+        "replay_final_state_error": replay_error,
         "real_time_factor_all_rollouts": sim_seconds / tc, "real_time_factor_per_rollout": args.horizon / tc,
         "mujoco_over_linear_wall_time": tc / tl,
         "clip_fraction": info.get("clip_fraction"), "machine": f"{platform.machine()}, {os.cpu_count()} CPUs",
@@ -139,9 +212,12 @@ def main() -> None:
           f"({physics_steps:,} physics steps), {nthread} thread(s), {res['lanes']} lane(s), best of {args.repeat}; "
           f"L1-DRAC "
           f"{'in' if l1 is not None else 'not in'} the loop; {res['machine']}, mujoco {mujoco.__version__}")
-    print(f"{'open loop, mujoco.rollout (hover thrust)':48s} {to:7.2f} s  {physics_steps / to / 1e6:6.3f} M steps/s")
+    print(f"{'open loop, mujoco.rollout, replayed inputs':48s} {tr_:7.2f} s  {physics_steps / tr_ / 1e6:6.3f} M steps/s"
+          f"  (ends {replay_error:.1e} from the closed loop's final states)")
+    print(f"{'open loop, mujoco.rollout, hover thrust':48s} {to:7.2f} s  {physics_steps / to / 1e6:6.3f} M steps/s"
+          f"  (never rotates: cheaper steps)")
     print(f"{'closed loop, rollout(plant=mujoco)':48s} {tc:7.2f} s  {physics_steps / tc / 1e6:6.3f} M steps/s  "
-          f"{to / tc:5.2f}x of open loop (target >= 0.5x)")
+          f"{tr_ / tc:5.2f}x of the replayed open loop (target >= 0.5x), {to / tc:.2f}x of hover")
     print(f"real-time factor: {sim_seconds / tc:,.1f} simulated s per wall s over all rollouts "
           f"({args.horizon / tc:.2f} per rollout batch)")
     print(f"{'linear plant, same closed loop':48s} {tl:7.2f} s  -> MuJoCo takes {tc / tl:.1f}x the linear plant's "
