@@ -128,8 +128,8 @@ class MujocoConfig(Config):
     of the nthread threads and, in ``rollout`` with a planner that declares ``rowwise``, its own closed loop on
     its own Python thread, so that one lane's numpy work (measurement, LQR, planner, L1-DRAC) runs while
     another's physics does. The disturbances are those of all N rollouts either way; the numbers depend on
-    lanes only by the rounding of batched products of other sizes (about 1e-15 relative, tested), and never
-    on nthread or the backend. 1: one batch of N, as before lanes existed."""
+    lanes only by the rounding of batched products of other sizes (tested to 1e-12 relative), and never
+    on nthread or the backend. 1: one batch of all N."""
 
     def __post_init__(self) -> None:
         o = type(self).__name__
