@@ -52,10 +52,12 @@ from drsil_mj.timing import TimingConfig
 
 
 INPUTS = mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_XFRC_APPLIED
+CHUNK = 500  # physics steps per mujoco.rollout call of the open loop
 
 
-def capture_inputs(run, n: int, nstep: int, nu: int) -> np.ndarray:
-    """The (n, nstep, nu + 6 nbody) controls and xfrc_applied that ``run()`` (a one-lane closed loop) applied."""
+def capture_inputs(run, n: int, nstep: int, nu: int):
+    """(inputs, trajectory): the (n, nstep, nu + 6 nbody) controls and xfrc_applied that ``run()`` (a
+    one-lane closed loop) applied, and the trajectory it returned."""
     from drsil_mj.plant import mujoco as plant_mujoco
 
     backend = plant_mujoco._BatchBackend
@@ -80,17 +82,16 @@ def capture_inputs(run, n: int, nstep: int, nu: int) -> np.ndarray:
     return inputs, tr
 
 
-def chunked(inputs: np.ndarray, chunk: int = 500) -> list[np.ndarray]:
-    """(N, nstep, w) inputs as contiguous (N, chunk, w) pieces (made before any timing)."""
-    return [np.ascontiguousarray(inputs[:, a:a + chunk]) for a in range(0, inputs.shape[1], chunk)]
+def chunked(inputs: np.ndarray) -> list[np.ndarray]:
+    """(N, nstep, w) inputs as contiguous (N, CHUNK, w) pieces (made before any timing)."""
+    return [np.ascontiguousarray(inputs[:, a:a + CHUNK]) for a in range(0, inputs.shape[1], CHUNK)]
 
 
-def open_loop(qm, x0: np.ndarray, nstep: int, nthread: int, inputs: list[np.ndarray] | None = None,
-              chunk: int = 500) -> np.ndarray:
-    """mujoco.rollout of the same model from the same states, in chunks of ``chunk`` steps; the final states.
+def open_loop(qm, x0: np.ndarray, nstep: int, nthread: int, inputs: list[np.ndarray] | None = None) -> np.ndarray:
+    """mujoco.rollout of the same model from the same states, CHUNK steps per call; the final states.
 
-    ``inputs``: the controls and xfrc_applied per step, as :func:`chunked` pieces of ``chunk`` steps
-    (None: a constant hover thrust).
+    ``inputs``: the controls and xfrc_applied per step, as :func:`chunked` pieces (None: a constant
+    hover thrust).
     """
     m = qm.model
     spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
@@ -108,12 +109,12 @@ def open_loop(qm, x0: np.ndarray, nstep: int, nthread: int, inputs: list[np.ndar
     with mj_rollout.Rollout(nthread=nthread if nthread > 1 else 0) as r:
         done = 0
         while done < nstep:
-            k = min(chunk, nstep - done)
+            k = min(CHUNK, nstep - done)
             buf = bufs.setdefault(k, np.empty((x0.shape[0], k, state.shape[1])))
             if inputs is None:
                 r.rollout(m, datas, state, ctrl, nstep=k, state=buf)
             else:
-                r.rollout(m, datas, state, inputs[done // chunk], control_spec=INPUTS, nstep=k, state=buf)
+                r.rollout(m, datas, state, inputs[done // CHUNK], control_spec=INPUTS, nstep=k, state=buf)
             state = np.ascontiguousarray(buf[:, -1])
             done += k
     return state

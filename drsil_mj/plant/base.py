@@ -9,7 +9,10 @@ last of those is the measured state that the planner and L1-DRAC read. A plant m
 also offer ``nominal_step(x, U)``, its own nominal one-step model, which L1-DRAC then
 uses for its predictor (otherwise the exact zero-order-hold map of (A_mu, B_c)), and
 ``advance(U, steps, out)``, several control steps with U held in one call (the linear
-plant), which the closed loop uses for a whole planner period when L1-DRAC is off.
+plant), which the closed loop uses for a whole planner period when L1-DRAC is off, and
+``lanes``, (rows, plant) pairs over contiguous rows with ``stop()`` to release them (the
+MuJoCo plant's :class:`~drsil_mj.plant.mujoco.MujocoLanes`), which the closed loop runs
+as concurrent loops for a row-wise planner.
 """
 
 from __future__ import annotations

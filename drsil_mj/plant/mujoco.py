@@ -73,8 +73,8 @@ from .noise import BrownianIncrements
 from .quadrotor_model import INTEGRATORS, QuadrotorModel, build_quadrotor
 from .uncertainty import SinusoidGrid, SumOfSinusoids, Uncertainty
 
-__all__ = ["MujocoConfig", "MujocoPlant", "MujocoLanes", "DisturbanceStream", "lane_count", "euler_to_quat", "quat_to_euler",
-           "state_from_qpos_qvel", "qpos_qvel_from_state", "refine_increments", "WARNING_NAMES"]
+__all__ = ["MujocoConfig", "MujocoPlant", "MujocoLanes", "DisturbanceStream", "lane_count", "euler_to_quat",
+           "quat_to_euler", "state_from_qpos_qvel", "qpos_qvel_from_state", "refine_increments", "WARNING_NAMES"]
 
 BACKENDS = ("batch", "serial")
 WARNING_NAMES = tuple(n for n in mujoco.mjtWarning.__members__ if n != "mjNWARNING")
@@ -513,6 +513,30 @@ class _SerialBackend:
         pass
 
 
+def _as_config(config: "MujocoConfig | dict[str, Any] | None") -> MujocoConfig:
+    """A MujocoConfig from itself, its dict or None (the defaults)."""
+    if isinstance(config, dict):
+        config = MujocoConfig.from_dict(config)
+    cfg = config if config is not None else MujocoConfig()
+    if not isinstance(cfg, MujocoConfig):
+        raise ConfigError(f"config must be a MujocoConfig, got {type(cfg).__name__}")
+    return cfg
+
+
+def _substeps(qm: QuadrotorModel, model: UAVModel) -> int:
+    """Physics steps per control interval (the physics step must divide dt)."""
+    return periods_ratio("MujocoConfig.timestep (the physics step)", qm.timestep,
+                         "TimingConfig.dt (the control interval)", model.dt)
+
+
+def _rowwise(unc: Uncertainty) -> bool:
+    """Whether the uncertainty can be split by rows: a time-only H_mu (or none) and no H_sigma.
+
+    A callable H_mu or an H_sigma is evaluated on the whole batch at once.
+    """
+    return unc.H_sigma is None and (unc.H_mu is None or isinstance(unc.H_mu, SumOfSinusoids))
+
+
 # --- the plant -----------------------------------------------------------------------------------
 class MujocoPlant:
     """N rigid-body quadrotors with the paper's LQR loop at the physics rate (the Plant protocol)."""
@@ -540,11 +564,7 @@ class MujocoPlant:
             of all the stream's rollouts (None: each plant draws its own stream of n rollouts).
           nthread: the simulation threads of this plant (None: ``config.nthread``).
         """
-        if isinstance(config, dict):
-            config = MujocoConfig.from_dict(config)
-        self.config = cfg = config if config is not None else MujocoConfig()
-        if not isinstance(cfg, MujocoConfig):
-            raise ConfigError(f"config must be a MujocoConfig, got {type(cfg).__name__}")
+        self.config = cfg = _as_config(config)
         self.model = model
         self.n = check_int("MujocoPlant", "n", n)
         self.dt = model.dt
@@ -555,15 +575,13 @@ class MujocoPlant:
         rows = slice(0, self.n) if rows is None else rows
         if rows.step not in (None, 1) or len(range(*rows.indices(n_all))) != self.n:
             raise ValueError(f"rows {rows} must be a contiguous range of {self.n} of the stream's {n_all} rollouts")
-        if stream is not None and (unc.H_sigma is not None
-                                   or (unc.H_mu is not None and not isinstance(unc.H_mu, SumOfSinusoids))):
+        if stream is not None and not _rowwise(unc):
             raise ConfigError("lanes of a shared disturbance stream need a time-only H_mu (SumOfSinusoids) and no "
                               "H_sigma: a callable sees one lane's rows only")
         self._rows, self._lane = rows, lane
         self.seed, self.purpose = seed, purpose
         self.qm = qm = quadrotor if quadrotor is not None else cfg.build(model.uav, task=task)
-        self.substeps = periods_ratio("MujocoConfig.timestep (the physics step)", qm.timestep,
-                                      "TimingConfig.dt (the control interval)", model.dt)
+        self.substeps = _substeps(qm, model)
         self.h = qm.timestep
         if qm.actuator_ids != (0, 1, 2, 3):
             raise ConfigError(f"the quadrotor's actuators must be declared in the order thrust, roll, pitch, yaw "
@@ -594,7 +612,7 @@ class MujocoPlant:
         self._dist = stream if stream is not None else DisturbanceStream(
             model, self.n, unc, seed=seed, purpose=purpose, substeps=self.substeps, h=self.h, block=cfg.block,
             external_force=np.asarray(cfg.external_force), background=cfg.background)
-        if self._dist.sub != self.substeps or abs(self._dist.h - self.h) > 0.0:
+        if self._dist.sub != self.substeps or self._dist.h != self.h:
             raise ValueError("the shared disturbance stream has another physics grid than this plant")
         # This plant's rows of the current block: wrench, force, increments (J, n, ...) or None.
         self._blk: tuple[Optional[np.ndarray], ...] = (None, None, None)
@@ -852,9 +870,11 @@ class MujocoPlant:
 
 
 def lane_count(config: MujocoConfig, n: int, uncertainty: Optional[Uncertainty]) -> int:
-    """How many lanes ``config`` gives n rollouts under ``uncertainty`` (``MujocoConfig.lanes``; not thread-dependent)."""
-    unc = uncertainty if uncertainty is not None else Uncertainty(aleatoric=False)
-    if unc.H_sigma is not None or not (unc.H_mu is None or isinstance(unc.H_mu, SumOfSinusoids)):
+    """How many lanes ``config`` gives n rollouts under ``uncertainty`` (``MujocoConfig.lanes``).
+
+    Never depends on the thread count.
+    """
+    if uncertainty is not None and not _rowwise(uncertainty):
         return 1
     return max(1, min(config.lanes, n // 2))
 
@@ -865,7 +885,7 @@ class MujocoLanes:
     The Plant protocol over all N rollouts (``step`` steps the lanes in turn), and ``lanes``, the
     (rows, plant) pairs that :func:`~drsil_mj.rollout.rollout` runs as concurrent closed loops. The
     stream is the one of all N rollouts and every computation is row by row, so the numbers are
-    those of a single MujocoPlant.
+    those of a single MujocoPlant up to the rounding of batched products of other sizes.
     """
 
     name = "mujoco"
@@ -874,21 +894,16 @@ class MujocoLanes:
                  purpose: str = "evaluate", config: "MujocoConfig | dict[str, Any] | None" = None,
                  task: Optional[TaskConfig] = None, quadrotor: Optional[QuadrotorModel] = None,
                  lanes: Optional[int] = None) -> None:
-        if isinstance(config, dict):
-            config = MujocoConfig.from_dict(config)
-        cfg = config if config is not None else MujocoConfig()
-        if not isinstance(cfg, MujocoConfig):
-            raise ConfigError(f"config must be a MujocoConfig, got {type(cfg).__name__}")
+        cfg = _as_config(config)
         n = check_int("MujocoLanes", "n", n)
         unc = uncertainty if uncertainty is not None else Uncertainty(aleatoric=False)
         G = lane_count(cfg, n, unc) if lanes is None else check_int("MujocoLanes", "lanes", lanes)
         if G > n:
             raise ConfigError(f"MujocoLanes.lanes = {G} must be at most the number of rollouts {n}")
         qm = quadrotor if quadrotor is not None else cfg.build(model.uav, task=task)
-        sub = periods_ratio("MujocoConfig.timestep (the physics step)", qm.timestep,
-                            "TimingConfig.dt (the control interval)", model.dt)
-        self.stream = DisturbanceStream(model, n, unc, seed=seed, purpose=purpose, substeps=sub, h=qm.timestep,
-                                        block=cfg.block, external_force=np.asarray(cfg.external_force),
+        self.stream = DisturbanceStream(model, n, unc, seed=seed, purpose=purpose, substeps=_substeps(qm, model),
+                                        h=qm.timestep, block=cfg.block,
+                                        external_force=np.asarray(cfg.external_force),
                                         background=cfg.background, lanes=G)
         threads = cfg.nthread or os.cpu_count() or 1
         edges = [round(i * n / G) for i in range(G + 1)]
@@ -971,10 +986,8 @@ def _factory(model: UAVModel, n: int, uncertainty: Uncertainty, *, seed: int, pu
     if unknown:
         raise ConfigError(f"mujoco plant: unknown plant option(s) {', '.join(map(repr, unknown))}; "
                           f"allowed: {', '.join(allowed)} (MujocoConfig fields go inside 'config')")
-    config = options.get("config")
-    if isinstance(config, dict):
-        config = options["config"] = MujocoConfig.from_dict(config)
-    if lane_count(config if config is not None else MujocoConfig(), n, uncertainty) > 1:
+    options["config"] = _as_config(options.get("config"))
+    if lane_count(options["config"], n, uncertainty) > 1:
         return MujocoLanes(model, n, uncertainty, seed=seed, purpose=purpose, **options)
     return MujocoPlant(model, n, uncertainty, seed=seed, purpose=purpose, **options)
 
