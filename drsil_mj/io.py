@@ -9,7 +9,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import tempfile
+import secrets
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -18,15 +18,17 @@ __all__ = ["atomic_path", "write_json", "write_text"]
 
 @contextlib.contextmanager
 def atomic_path(path: "str | os.PathLike[str]", suffix: str | None = None) -> Iterator[Path]:
-    """Yield a temporary file path next to ``path``; move it onto ``path`` on success."""
+    """Yield a temporary file path next to ``path``; move it onto ``path`` on success.
+
+    The temporary is created (exclusively) with mode 0o666, so the kernel applies the process's
+    umask and the result gets the usual permissions, without changing the umask (which is
+    process-wide and would race with other threads creating files).
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix or (path.suffix or ".tmp"), dir=path.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
+    tmp_path = _create_temporary(path, suffix or (path.suffix or ".tmp"))
     try:
         yield tmp_path
-        os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes 0600; results get the usual permissions
         os.replace(tmp_path, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -34,10 +36,16 @@ def atomic_path(path: "str | os.PathLike[str]", suffix: str | None = None) -> It
         raise
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+def _create_temporary(path: Path, suffix: str) -> Path:
+    """A new empty file ``.<name>.<random><suffix>`` beside ``path``, created with mode 0o666 & ~umask."""
+    for _ in range(100):
+        tmp = path.parent / f".{path.name}.{secrets.token_hex(4)}{suffix}"
+        try:
+            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+        except FileExistsError:
+            continue
+        return tmp
+    raise FileExistsError(f"could not create a temporary file beside {path}")
 
 
 def write_text(path: "str | os.PathLike[str]", text: str) -> Path:

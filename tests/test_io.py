@@ -1,0 +1,52 @@
+"""Atomic result files: all or nothing, usual permissions, no process-wide umask changes."""
+
+import os
+import stat
+
+import pytest
+
+from drsil_mj.io import atomic_path, write_json, write_text
+
+
+@pytest.mark.parametrize("mask, mode", [(0o022, 0o644), (0o027, 0o640), (0o077, 0o600)])
+def test_written_files_get_the_permissions_of_the_umask(tmp_path, mask, mode):
+    old = os.umask(mask)
+    try:
+        path = write_text(tmp_path / "a.txt", "hello")
+    finally:
+        os.umask(old)
+    assert path.read_text() == "hello"
+    assert stat.S_IMODE(path.stat().st_mode) == mode
+    assert [p.name for p in tmp_path.iterdir()] == ["a.txt"]
+
+
+def test_the_umask_is_never_changed(tmp_path, monkeypatch):
+    # os.umask is process-wide: flipping it to read it would race with threads creating files.
+    def forbidden(mask):
+        raise AssertionError("atomic_path changed the process umask")
+
+    monkeypatch.setattr(os, "umask", forbidden)
+    write_json(tmp_path / "b.json", {"x": 1})
+    assert (tmp_path / "b.json").read_text() == '{\n  "x": 1\n}\n'
+
+
+def test_an_interrupted_write_leaves_the_old_file_and_no_temporary(tmp_path):
+    target = tmp_path / "summary.json"
+    write_text(target, "old")
+    with pytest.raises(KeyboardInterrupt):
+        with atomic_path(target) as tmp:
+            tmp.write_text("half-writ")
+            raise KeyboardInterrupt
+    assert target.read_text() == "old"
+    assert [p.name for p in tmp_path.iterdir()] == ["summary.json"]
+
+
+def test_temporaries_are_unique_and_beside_the_target(tmp_path):
+    target = tmp_path / "sub" / "x.npz"
+    with atomic_path(target) as a, atomic_path(target) as b:
+        assert a != b and a.parent == b.parent == target.parent
+        assert a.name.startswith(".x.npz.") and a.suffix == ".npz"
+        a.write_bytes(b"a")
+        b.write_bytes(b"b")
+    assert target.read_bytes() == b"a"  # the outer block finished last
+    assert [p.name for p in target.parent.iterdir()] == ["x.npz"]
