@@ -196,7 +196,8 @@ def rollout(
     elif isinstance(uncertainty, Uncertainty):
         realization = uncertainty
     else:
-        raise TypeError(f"uncertainty must be an UncertaintyConfig, an Uncertainty or None, got {type(uncertainty).__name__}")
+        raise TypeError("uncertainty must be an UncertaintyConfig, an Uncertainty or None, "
+                        f"got {type(uncertainty).__name__}")
     sim = _make_plant(plant, model, n, realization, seed, purpose, dict(plant_options or {}))
     if sim.n != n:
         raise ValueError(f"the plant holds {sim.n} rollouts but x0 has {n}")

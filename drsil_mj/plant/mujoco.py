@@ -835,6 +835,11 @@ class MujocoPlant:
         return x.copy()
 
     # --- reporting -------------------------------------------------------------------------------
+    @property
+    def control_steps(self) -> int:
+        """Control steps taken since the last reset."""
+        return self._k
+
     def info(self) -> dict[str, Any]:
         """Clipping and MuJoCo-warning counts of the run so far.
 
@@ -954,7 +959,7 @@ class MujocoLanes:
             return {}
         first, names = parts[0], tuple(parts[0]["clip_counts"])
         per = np.concatenate([q["clip_counts_per_rollout"] for q in parts])
-        steps = max(self.lanes[0][1]._k * self.substeps * self.n, 1)  # the lanes step together
+        steps = max(self.lanes[0][1].control_steps * self.substeps * self.n, 1)  # the lanes step together
         warnings: dict[str, int] = {}
         for q in parts:
             for name, count in q["warnings"].items():
