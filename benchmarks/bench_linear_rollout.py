@@ -6,6 +6,12 @@ every state) against a bare numpy loop that only does x = x A^T + u B^T for the
 same N and steps, in the same process; then the same full rollout with L1-DRAC on.
 Best of --repeat runs after a warm-up.
 
+Where the full rollout's time goes (printed last): the linear plant computes each block of
+H_mu(t_k) and dW_k on a background thread while the loop runs. The two sides are timed
+apart: that thread's work alone (every block of a rollout, on this thread), and the loop
+alone (the full rollout with the blocks left as they are instead of recomputed: the loop's
+own cost; its numbers are not a real rollout's). A 3x target needs both under 3x the bare loop.
+
     python benchmarks/bench_linear_rollout.py [--n 1000] [--repeat 7]
 """
 
@@ -14,10 +20,14 @@ from __future__ import annotations
 import argparse
 import time
 
+import numpy as np
+
 from drsil_mj.control.l1_drac import L1Config
 from drsil_mj.initial_conditions import DEMO_LAW, sample_initial_conditions
 from drsil_mj.model import UAVModel
 from drsil_mj.planner.expert import ExpertPlanner
+from drsil_mj.plant.linear import LinearPlant
+from drsil_mj.plant.noise import BrownianIncrements
 from drsil_mj.plant.uncertainty import UncertaintyConfig
 from drsil_mj.rollout import rollout
 from drsil_mj.task import TaskConfig
@@ -69,6 +79,34 @@ def main() -> None:
     print(f"{'rollout, full + L1-DRAC':44s} {t_l1 * 1e3:8.1f} ms  {t_l1 / t_bare:5.2f}x")
     print(f"\nfull rollout / bare loop: {t_full / t_bare:.2f}x (target <= 3x)")
     print(f"full + L1-DRAC / full:    {t_l1 / t_full:.2f}x (target <= 1.5x)")
+    breakdown(model, expert, x0, d0, args.n, args.repeat, t_bare)
+
+
+def breakdown(model, expert, x0, d0, n: int, repeat: int, t_bare: float) -> None:
+    """The full rollout's two threads timed apart (module docstring)."""
+    unc = UncertaintyConfig()
+    block = 100  # LinearPlant's default block of steps
+    blocks = -(-model.timing.control_steps // block)
+    grid = unc.sample(0, n, "bench").H_mu.on_grid(model.dt, block)
+    H = np.empty((block, n, 4))
+    W = np.empty((block, n, model.n_w))
+
+    def background_work():
+        noise = BrownianIncrements(0, n, model.n_w, model.dt, "bench", chunk=block)
+        for b in range(blocks):
+            grid.values(b * block, out=H)
+            noise.block(out=W)
+
+    t_bg = best_of(background_work, repeat)
+    fill = LinearPlant._fill
+    LinearPlant._fill = lambda self, b: self._blocks[b % 2]  # the blocks as they are: no work
+    try:
+        t_loop = best_of(lambda: rollout(model, expert, x0, d0, uncertainty=unc, seed=0, purpose="bench"), repeat)
+    finally:
+        LinearPlant._fill = fill
+    print(f"\nwhere the full rollout's time goes ({blocks} blocks of {block} steps):")
+    print(f"  background thread's work alone (H_mu + dW blocks)   {t_bg * 1e3:8.1f} ms  {t_bg / t_bare:5.2f}x")
+    print(f"  the loop alone (blocks not recomputed)              {t_loop * 1e3:8.1f} ms  {t_loop / t_bare:5.2f}x")
 
 
 if __name__ == "__main__":
