@@ -78,6 +78,7 @@ __all__ = ["MujocoConfig", "MujocoPlant", "MujocoLanes", "DisturbanceStream", "l
 
 BACKENDS = ("batch", "serial")
 WARNING_NAMES = tuple(n for n in mujoco.mjtWarning.__members__ if n != "mjNWARNING")
+ACTUATOR_NAMES = ("thrust", "roll", "pitch", "yaw")  # the model's actuator order (checked at construction)
 _TWO_PI = 2.0 * math.pi
 
 
@@ -852,15 +853,11 @@ class MujocoPlant:
         if not self._ready:
             return {}
         per = np.where(self._retired[:, None], self._clip_frozen, self._clip)
-        steps = max(self._k * self.substeps * self.n, 1)
-        names = ("thrust", "roll", "pitch", "yaw")
         return {
             "physics_timestep": self.h,
             "substeps": self.substeps,
-            "ctrl_range": {nm: self.qm.ctrl_range[i].tolist() for i, nm in enumerate(names)},
-            "clip_counts": {nm: int(per[:, i].sum()) for i, nm in enumerate(names)},
-            "clip_fraction": {nm: float(per[:, i].sum() / steps) for i, nm in enumerate(names)},
-            "clip_counts_per_rollout": per,
+            "ctrl_range": {nm: self.qm.ctrl_range[i].tolist() for i, nm in enumerate(ACTUATOR_NAMES)},
+            **_clip_report(per, self._k * self.substeps * self.n),
             "warnings": {nm: int(self._warn_counts[:, i].sum()) for i, nm in enumerate(WARNING_NAMES)
                          if self._warn_counts[:, i].any()},
             "flagged_by_mujoco": int(self._ever_flagged.sum()),
@@ -872,6 +869,17 @@ class MujocoPlant:
         if self._owns_stream:
             self._dist.close()
         self._sim.close()
+
+
+def _clip_report(per: np.ndarray, steps: int) -> dict[str, Any]:
+    """Clip counts and fractions per actuator from the (N, 4) per-rollout counts over ``steps`` physics steps
+    of all rollouts together."""
+    steps = max(steps, 1)
+    return {
+        "clip_counts": {nm: int(per[:, i].sum()) for i, nm in enumerate(ACTUATOR_NAMES)},
+        "clip_fraction": {nm: float(per[:, i].sum() / steps) for i, nm in enumerate(ACTUATOR_NAMES)},
+        "clip_counts_per_rollout": per,
+    }
 
 
 def lane_count(config: MujocoConfig, n: int, uncertainty: Optional[Uncertainty]) -> int:
@@ -957,18 +965,16 @@ class MujocoLanes:
         parts = [plant.info() for _, plant in self.lanes]
         if not all(parts):
             return {}
-        first, names = parts[0], tuple(parts[0]["clip_counts"])
+        first = parts[0]
         per = np.concatenate([q["clip_counts_per_rollout"] for q in parts])
-        steps = max(self.lanes[0][1].control_steps * self.substeps * self.n, 1)  # the lanes step together
         warnings: dict[str, int] = {}
         for q in parts:
             for name, count in q["warnings"].items():
                 warnings[name] = warnings.get(name, 0) + count
         return {
             **{k: first[k] for k in ("physics_timestep", "substeps", "ctrl_range")},
-            "clip_counts": {nm: int(per[:, i].sum()) for i, nm in enumerate(names)},
-            "clip_fraction": {nm: float(per[:, i].sum() / steps) for i, nm in enumerate(names)},
-            "clip_counts_per_rollout": per,
+            # the lanes step together: all N rollouts took the first lane's physics steps
+            **_clip_report(per, self.lanes[0][1].control_steps * self.substeps * self.n),
             "warnings": {nm: warnings[nm] for nm in WARNING_NAMES if nm in warnings},
             "flagged_by_mujoco": sum(q["flagged_by_mujoco"] for q in parts),
             "errors": [e for q in parts for e in q["errors"]][:10],
@@ -985,7 +991,7 @@ class MujocoLanes:
 
 
 def _factory(model: UAVModel, n: int, uncertainty: Uncertainty, *, seed: int, purpose: str,
-             **options: Any) -> MujocoPlant:
+             **options: Any) -> "MujocoPlant | MujocoLanes":
     allowed = ("config", "task", "quadrotor")
     unknown = sorted(set(options) - set(allowed))
     if unknown:
