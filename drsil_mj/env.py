@@ -151,10 +151,10 @@ class CircleTracking(control.Task):
                  law: InitialConditionConfig = EVAL_LAW) -> None:
         if uncertainty is not None and not isinstance(uncertainty, UncertaintyConfig):
             raise ConfigError(f"uncertainty must be an UncertaintyConfig or None, got {type(uncertainty).__name__}")
-        check_seed(seed)
+        seed = check_seed(seed)
         check_purpose(purpose)
         self.model, self.task, self.uncertainty, self.l1 = model, task, uncertainty, l1
-        self.seed, self.purpose, self.law = int(seed), purpose, law
+        self.seed, self.purpose, self.law = seed, purpose, law
         self.episode = -1
 
     # --- specs ---------------------------------------------------------------------------------

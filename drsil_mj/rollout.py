@@ -298,8 +298,9 @@ class _Loop:
         rec.A[p] = a
         d = self.d = self.d + a
         c0 = p * spp
+        block = rec.X[1 + c0 * sub: 1 + (c0 + spp) * sub]  # the states of this planner period
         if self.advance is not None:
-            x = self.advance(d, spp, out=rec.X[1 + c0 * sub: 1 + (c0 + spp) * sub])[-1]
+            x = self.advance(d, spp, out=block)[-1]
         else:
             for c in range(c0, c0 + spp):
                 if aug is not None:
@@ -311,10 +312,9 @@ class _Loop:
                 x = self.sim.step(U, out=rec.X[1 + c * sub: 1 + (c + 1) * sub])[-1]
                 if aug is not None:
                     aug.update(x, d, out=rec.X_err[c])
-        block = rec.X[1 + p * spp * sub: 1 + (p + 1) * spp * sub]
         new = _out_of_bounds(block, self.cfg, self.bounds, out=self.check_buf) & ~rec.diverged
         if new.any():
-            rec.diverged_step[new] = 1 + p * spp * sub + _first_true(block, self.cfg)[new]
+            rec.diverged_step[new] = 1 + c0 * sub + _first_true(block, self.cfg)[new]
             rec.diverged |= new
             # Put them back to their (finite) start so they cannot overflow; never recorded again.
             x = self.sim.quarantine(new, self.x0)
