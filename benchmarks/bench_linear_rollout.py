@@ -20,14 +20,11 @@ from __future__ import annotations
 import argparse
 import time
 
-import numpy as np
-
 from drsil_mj.control.l1_drac import L1Config
 from drsil_mj.initial_conditions import DEMO_LAW, sample_initial_conditions
 from drsil_mj.model import UAVModel
 from drsil_mj.planner.expert import ExpertPlanner
 from drsil_mj.plant.linear import LinearPlant
-from drsil_mj.plant.noise import BrownianIncrements
 from drsil_mj.plant.uncertainty import UncertaintyConfig
 from drsil_mj.rollout import rollout
 from drsil_mj.task import TaskConfig
@@ -85,17 +82,15 @@ def main() -> None:
 def breakdown(model, expert, x0, d0, n: int, repeat: int, t_bare: float) -> None:
     """The full rollout's two threads timed apart (module docstring)."""
     unc = UncertaintyConfig()
-    block = 100  # LinearPlant's default block of steps
+    # The plant's own block work, inline (no background thread): every block of one rollout.
+    plant = LinearPlant(model, n, unc.sample(0, n, "bench"), seed=0, purpose="bench", background=False)
+    block = plant._block
     blocks = -(-model.timing.control_steps // block)
-    grid = unc.sample(0, n, "bench").H_mu.on_grid(model.dt, block)
-    H = np.empty((block, n, 4))
-    W = np.empty((block, n, model.n_w))
 
     def background_work():
-        noise = BrownianIncrements(0, n, model.n_w, model.dt, "bench", chunk=block)
+        plant.reset(x0)
         for b in range(blocks):
-            grid.values(b * block, out=H)
-            noise.block(out=W)
+            plant._fill(b)
 
     t_bg = best_of(background_work, repeat)
     fill = LinearPlant._fill
