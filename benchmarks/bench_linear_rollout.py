@@ -4,7 +4,8 @@ N = 1000 rollouts x 15 s (1500 steps of dt = 0.01): the full closed loop (expert
 planner every 0.1 s, sum-of-sinusoids H_mu, Euler-Maruyama noise, recording of
 every state) against a bare numpy loop that only does x = x A^T + u B^T for the
 same N and steps, in the same process; then the same full rollout with L1-DRAC on.
-Best of --repeat runs after a warm-up.
+Best of --repeat rounds after a warm-up, the cases interleaved in each round (a slow spell of
+the machine then slows every case alike).
 
 Where the full rollout's time goes (printed last): the linear plant computes each block of
 H_mu(t_k) and dW_k on a background thread while the loop runs. The two sides are timed
@@ -30,14 +31,21 @@ from drsil_mj.rollout import rollout
 from drsil_mj.task import TaskConfig
 
 
-def best_of(fn, repeat: int) -> float:
-    fn()  # warm-up (first touches of memory are slow on some VMs)
-    times = []
+def best_of(fns: dict, repeat: int) -> dict:
+    """Best wall time of each function over ``repeat`` rounds, the functions interleaved in each round.
+
+    Interleaving makes each ratio compare runs of the same moments: a slow spell of the machine
+    (common on shared VMs) then slows every case alike instead of one case's whole series.
+    """
+    for fn in fns.values():
+        fn()  # warm-up (first touches of memory are slow on some VMs)
+    times = {name: [] for name in fns}
     for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return min(times)
+        for name, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t)
+    return {name: min(ts) for name, ts in times.items()}
 
 
 def main() -> None:
@@ -56,31 +64,33 @@ def main() -> None:
         for _ in range(steps):
             x = x @ A.T + u @ B.T
 
+    def run(unc, l1=None):
+        return lambda: rollout(model, expert, x0, d0, uncertainty=unc, l1=l1, seed=0, purpose="bench")
+
+    full = "full (noise + sinusoids + expert)"
     cases = {
-        "full (noise + sinusoids + expert)": UncertaintyConfig(),
+        full: UncertaintyConfig(),
         "noise only": UncertaintyConfig.aleatoric_only(),
         "sinusoids only": UncertaintyConfig(aleatoric=False),
         "nominal (expert only)": None,
     }
-    t_bare = best_of(bare, args.repeat)
-    print(f"N = {args.n} rollouts x {model.timing.horizon:g} s ({steps} steps), best of {args.repeat}")
+    fns = {"bare": bare, **{name: run(unc) for name, unc in cases.items()},
+           "full + L1-DRAC": run(cases[full], L1Config())}
+    times = best_of(fns, args.repeat)
+    t_bare, t_full, t_l1 = times["bare"], times[full], times["full + L1-DRAC"]
+    print(f"N = {args.n} rollouts x {model.timing.horizon:g} s ({steps} steps), best of {args.repeat} "
+          "interleaved rounds")
     print(f"{'bare numpy loop (2 matmuls/step)':44s} {t_bare * 1e3:8.1f} ms   1.00x")
-    times = {}
-    for name, unc in cases.items():
-        times[name] = t = best_of(lambda: rollout(model, expert, x0, d0, uncertainty=unc, seed=0, purpose="bench"),
-                                  args.repeat)
-        print(f"{'rollout, ' + name:44s} {t * 1e3:8.1f} ms  {t / t_bare:5.2f}x")
-    t_l1 = best_of(lambda: rollout(model, expert, x0, d0, uncertainty=cases["full (noise + sinusoids + expert)"],
-                                   l1=L1Config(), seed=0, purpose="bench"), args.repeat)
-    t_full = times["full (noise + sinusoids + expert)"]
-    print(f"{'rollout, full + L1-DRAC':44s} {t_l1 * 1e3:8.1f} ms  {t_l1 / t_bare:5.2f}x")
+    for name in list(cases) + ["full + L1-DRAC"]:
+        label = "rollout, " + (name if name in cases else "full + L1-DRAC")
+        print(f"{label:44s} {times[name] * 1e3:8.1f} ms  {times[name] / t_bare:5.2f}x")
     print(f"\nfull rollout / bare loop: {t_full / t_bare:.2f}x (target <= 3x)")
     print(f"full + L1-DRAC / full:    {t_l1 / t_full:.2f}x (target <= 1.5x)")
-    breakdown(model, expert, x0, d0, args.n, args.repeat, t_bare)
+    breakdown(model, expert, x0, d0, args.n, args.repeat, bare)
 
 
-def breakdown(model, expert, x0, d0, n: int, repeat: int, t_bare: float) -> None:
-    """The full rollout's two threads timed apart (module docstring)."""
+def breakdown(model, expert, x0, d0, n: int, repeat: int, bare) -> None:
+    """The full rollout's two threads timed apart (module docstring), interleaved with the bare loop."""
     unc = UncertaintyConfig()
     # The plant's own block work, inline (no background thread): every block of one rollout.
     plant = LinearPlant(model, n, unc.sample(0, n, "bench"), seed=0, purpose="bench", background=False)
@@ -92,14 +102,19 @@ def breakdown(model, expert, x0, d0, n: int, repeat: int, t_bare: float) -> None
         for b in range(blocks):
             plant._fill(b)
 
-    t_bg = best_of(background_work, repeat)
     fill = LinearPlant._fill
-    LinearPlant._fill = lambda self, b: self._blocks[b % 2]  # the blocks as they are: no work
-    try:
-        t_loop = best_of(lambda: rollout(model, expert, x0, d0, uncertainty=unc, seed=0, purpose="bench"), repeat)
-    finally:
-        LinearPlant._fill = fill
-    print(f"\nwhere the full rollout's time goes ({blocks} blocks of {block} steps):")
+
+    def loop_alone():
+        LinearPlant._fill = lambda self, b: self._blocks[b % 2]  # the blocks as they are: no work
+        try:
+            rollout(model, expert, x0, d0, uncertainty=unc, seed=0, purpose="bench")
+        finally:
+            LinearPlant._fill = fill
+
+    times = best_of({"bare": bare, "background": background_work, "loop": loop_alone}, repeat)
+    t_bare, t_bg, t_loop = times["bare"], times["background"], times["loop"]
+    print(f"\nwhere the full rollout's time goes ({blocks} blocks of {block} steps; bare loop {t_bare * 1e3:.1f} ms "
+          "in these rounds):")
     print(f"  background thread's work alone (H_mu + dW blocks)   {t_bg * 1e3:8.1f} ms  {t_bg / t_bare:5.2f}x")
     print(f"  the loop alone (blocks not recomputed)              {t_loop * 1e3:8.1f} ms  {t_loop / t_bare:5.2f}x")
 
