@@ -11,7 +11,7 @@ On the default demonstrations (10 x 150 = 1500 samples, full batch), in one run:
 Ratios are to bc. Best of ``--repeat`` interleaved measurements. rho_a is fixed
 (``--rho-a``) so that no Monte Carlo runs inside the timed region. The table is printed
 for each torch thread count of ``--threads`` (default: 1, then torch's own choice, which
-is what ``drsil-mj train`` uses unless given ``--threads``). Targets (issue 3):
+is what ``drsil-mj train`` uses unless given ``--threads``), each in a fresh process. Targets (issue 3):
 tasil <= 3x bc, dr-tasil <= (ascent steps + 3)x bc.
 
     python benchmarks/bench_training.py [--iterations 100] [--repeat 3] [--threads 1,0] [--dtype float32]
@@ -20,6 +20,8 @@ tasil <= 3x bc, dr-tasil <= (ascent steps + 3)x bc.
 from __future__ import annotations
 
 import argparse
+import subprocess
+import sys
 import time
 
 import torch
@@ -85,11 +87,17 @@ def main() -> None:
         thread_counts = []
     if not thread_counts or min(thread_counts) < 0:
         ap.error(f"--threads must be comma-separated integers >= 0, got {args.threads!r}")
-    demos, model, task = generate_demonstrations(), UAVModel(), TaskConfig()
-    default_threads = torch.get_num_threads()
-    for threads in thread_counts:
-        torch.set_num_threads(threads or default_threads)
-        measure(args, demos, model, task)
+    if len(thread_counts) > 1:
+        # Each count in a fresh process: torch's thread pool keeps state across set_num_threads, and
+        # 2 threads measured after 1 in one process were slower (tasil 3.3-3.5x vs 2.4-2.6x of bc).
+        for threads in thread_counts:
+            subprocess.run([sys.executable, __file__, "--iterations", str(args.iterations), "--repeat",
+                            str(args.repeat), "--threads", str(threads), "--dtype", args.dtype,
+                            "--rho-a", repr(args.rho_a)], check=True)
+        return
+    if thread_counts[0]:
+        torch.set_num_threads(thread_counts[0])
+    measure(args, generate_demonstrations(), UAVModel(), TaskConfig())
 
 
 def measure(args: argparse.Namespace, demos, model: UAVModel, task: TaskConfig) -> None:
