@@ -31,7 +31,7 @@ import numpy as np
 
 from ..model import UAVModel
 from .noise import BrownianIncrements
-from .uncertainty import SinusoidGrid, SumOfSinusoids, Uncertainty
+from .uncertainty import SinusoidGrid, Uncertainty
 
 __all__ = ["LinearPlant"]
 
@@ -55,8 +55,7 @@ class LinearPlant:
         self._BT = np.ascontiguousarray(model.B.T)
         self._GT = np.ascontiguousarray(model.A_sigma.T)
         self._BcT = np.ascontiguousarray(model.B_c.T)
-        self._fast = (unc.H_sigma is None and unc.drift is None
-                      and (unc.H_mu is None or isinstance(unc.H_mu, SumOfSinusoids)))
+        self._fast = unc.time_only and unc.drift is None
         self._noisy = unc.aleatoric or unc.H_sigma is not None
         self._has_H = self._fast and unc.H_mu is not None
         # [x, u] @ [A^T; B^T]: the nominal one-step model (and the whole step without uncertainty).
@@ -65,7 +64,7 @@ class LinearPlant:
         self._nominal_out = np.empty((self.n, 12))
         self._grid: Optional[SinusoidGrid] = unc.H_mu.on_grid(self.dt, self._block) if self._has_H else None
         if self._fast:  # the row [x | u + H_mu | dw] and the step's matrix: x+ = row @ M
-            self._M = np.ascontiguousarray(np.vstack([self._AT, self._BT] + ([self._GT] if self._noisy else [])))
+            self._M = np.ascontiguousarray(np.vstack([self._M16, self._GT])) if self._noisy else self._M16
             self._row = np.zeros((self.n, self._M.shape[0]))
         self._blocks: Optional[list[tuple[np.ndarray, np.ndarray]]] = None  # (H, dW) work buffers, two of each
         self._b = -1
@@ -151,11 +150,11 @@ class LinearPlant:
             for i in range(steps):
                 self._step_general(U, out[i])
             return out
-        row, M, Bk = self._row, self._M, self._block
+        row, M, Bk, streams = self._row, self._M, self._block, self._streams
         if not self._has_H:  # u alone in its columns: set once for the whole call
             row[:, 12:16] = U
         for i in range(steps):
-            if self._streams:
+            if streams:
                 H, W = self._inputs(self._k // Bk)
                 j = self._k % Bk
                 if self._has_H:

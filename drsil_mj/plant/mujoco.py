@@ -530,14 +530,6 @@ def _substeps(qm: QuadrotorModel, model: UAVModel) -> int:
                          "TimingConfig.dt (the control interval)", model.dt)
 
 
-def _rowwise(unc: Uncertainty) -> bool:
-    """Whether the uncertainty can be split by rows: a time-only H_mu (or none) and no H_sigma.
-
-    A callable H_mu or an H_sigma is evaluated on the whole batch at once.
-    """
-    return unc.H_sigma is None and (unc.H_mu is None or isinstance(unc.H_mu, SumOfSinusoids))
-
-
 # --- the plant -----------------------------------------------------------------------------------
 class MujocoPlant:
     """N rigid-body quadrotors with the paper's LQR loop at the physics rate (the Plant protocol)."""
@@ -576,7 +568,7 @@ class MujocoPlant:
         rows = slice(0, self.n) if rows is None else rows
         if rows.step not in (None, 1) or len(range(*rows.indices(n_all))) != self.n:
             raise ValueError(f"rows {rows} must be a contiguous range of {self.n} of the stream's {n_all} rollouts")
-        if stream is not None and not _rowwise(unc):
+        if stream is not None and not unc.time_only:
             raise ConfigError("lanes of a shared disturbance stream need a time-only H_mu (SumOfSinusoids) and no "
                               "H_sigma: a callable sees one lane's rows only")
         self._rows, self._lane = rows, lane
@@ -887,7 +879,7 @@ def lane_count(config: MujocoConfig, n: int, uncertainty: Optional[Uncertainty])
 
     Never depends on the thread count.
     """
-    if uncertainty is not None and not _rowwise(uncertainty):
+    if uncertainty is not None and not uncertainty.time_only:
         return 1
     return max(1, min(config.lanes, n // 2))
 

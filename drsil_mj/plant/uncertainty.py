@@ -196,3 +196,13 @@ class Uncertainty:
     @property
     def deterministic(self) -> bool:
         return not self.aleatoric and self.H_sigma is None
+
+    @property
+    def time_only(self) -> bool:
+        """Whether H_mu depends on time only (a SumOfSinusoids, or none) and H_sigma is zero.
+
+        Then the uncertainty can be computed ahead in blocks (the linear plant's fast path, the
+        MuJoCo plant's disturbance stream) and split by rows (MuJoCo lanes); a callable H_mu or
+        an H_sigma is evaluated on the whole batch at each step.
+        """
+        return self.H_sigma is None and (self.H_mu is None or isinstance(self.H_mu, SumOfSinusoids))
