@@ -188,6 +188,15 @@ def test_physics_timestep_must_divide_the_control_interval(model):
     assert MujocoPlant(model, 1, config=MujocoConfig(timestep=0.0025)).substeps == 4
 
 
+def test_a_state_space_drift_is_refused_not_left_out(model):
+    """Uncertainty.drift acts on the linear model's 12-state; the rigid body has no such input."""
+    unc = Uncertainty(drift=lambda x, t: np.zeros_like(x), aleatoric=False)
+    with pytest.raises(ConfigError, match="MuJoCo plant takes no Uncertainty.drift"):
+        MujocoPlant(model, 2, unc)
+    with pytest.raises(ConfigError, match="MuJoCo plant takes no Uncertainty.drift"):
+        rollout(model, Hold(), _hover(2, [[0, 0, 1, 0]] * 2), plant="mujoco", uncertainty=unc)
+
+
 # --- state mapping ------------------------------------------------------------------------------
 def test_state_mapping_matches_mujoco_conventions(rng):
     eta = np.column_stack([rng.uniform(-1.2, 1.2, 50), rng.uniform(-1.4, 1.4, 50), rng.uniform(-3.1, 3.1, 50)])

@@ -562,6 +562,10 @@ class MujocoPlant:
         self.n = check_int("MujocoPlant", "n", n)
         self.dt = model.dt
         self.uncertainty = unc = uncertainty if uncertainty is not None else Uncertainty(aleatoric=False)
+        if unc.drift is not None:  # refused rather than silently left out of the physics
+            raise ConfigError("the MuJoCo plant takes no Uncertainty.drift (a drift of the linear model's 12-state "
+                              "has no rigid-body counterpart); use H_mu, H_sigma or MujocoConfig.external_force / "
+                              "external_torque")
         n_all = self.n if stream is None else stream.n
         if unc.H_mu is not None and isinstance(unc.H_mu, SumOfSinusoids) and unc.H_mu.n != n_all:
             raise ValueError(f"the epistemic realization holds {unc.H_mu.n} rollouts, the plant {n_all}")

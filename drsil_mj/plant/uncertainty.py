@@ -191,7 +191,8 @@ class Uncertainty:
     aleatoric: bool = True
     """Whether the Brownian term A_sigma dW acts."""
     drift: Optional[EpistemicFn] = None
-    """An extra state-space drift (x (N,12), t) -> (N, 12), e.g. an unmatched disturbance; zero in the case study."""
+    """An extra state-space drift (x (N,12), t) -> (N, 12), e.g. an unmatched disturbance; zero in the case study.
+    The linear plant only: the MuJoCo plant refuses it (the rigid body has no 12-state input)."""
 
     @property
     def deterministic(self) -> bool:
