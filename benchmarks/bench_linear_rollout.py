@@ -82,8 +82,7 @@ def main() -> None:
           "interleaved rounds")
     print(f"{'bare numpy loop (2 matmuls/step)':44s} {t_bare * 1e3:8.1f} ms   1.00x")
     for name in list(cases) + ["full + L1-DRAC"]:
-        label = "rollout, " + (name if name in cases else "full + L1-DRAC")
-        print(f"{label:44s} {times[name] * 1e3:8.1f} ms  {times[name] / t_bare:5.2f}x")
+        print(f"{'rollout, ' + name:44s} {times[name] * 1e3:8.1f} ms  {times[name] / t_bare:5.2f}x")
     print(f"\nfull rollout / bare loop: {t_full / t_bare:.2f}x (target <= 3x)")
     print(f"full + L1-DRAC / full:    {t_l1 / t_full:.2f}x (target <= 1.5x)")
     breakdown(model, expert, x0, d0, args.n, args.repeat, bare)

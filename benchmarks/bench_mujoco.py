@@ -211,8 +211,7 @@ def main() -> None:
     }
     print(f"N = {args.n} rollouts x {args.horizon:g} s, {sub} physics steps of {cfg.timestep:g} s per control step "
           f"({physics_steps:,} physics steps), {nthread} thread(s), {res['lanes']} lane(s), best of {args.repeat}; "
-          f"L1-DRAC "
-          f"{'in' if l1 is not None else 'not in'} the loop; {res['machine']}, mujoco {mujoco.__version__}")
+          f"L1-DRAC {'in' if l1 is not None else 'not in'} the loop; {res['machine']}, mujoco {mujoco.__version__}")
     print(f"{'open loop, mujoco.rollout, replayed inputs':48s} {tr_:7.2f} s  {physics_steps / tr_ / 1e6:6.3f} M steps/s"
           f"  (ends {replay_error:.1e} from the closed loop's final states)")
     print(f"{'open loop, mujoco.rollout, hover thrust':48s} {to:7.2f} s  {physics_steps / to / 1e6:6.3f} M steps/s"
