@@ -35,7 +35,10 @@ def test_rho_zero_is_exactly_tasil(p2_policy, p2_data, p, aggregation):
 @pytest.mark.parametrize("objective", ["loss", "value"])
 def test_inner_maximization_increases_the_inner_objective(p2_policy, p2_data, p, objective):
     adversary = WassersteinAdversary(p2_data, p, 0.05, gamma=10.0, dual_rate=0.0, objective=objective)
+    p2_policy.zero_grad(set_to_none=True)
     res = adversary.maximize(p2_policy, p2_data)
+    # the ascent differentiates in the states only: no gradient reached the weights, which require grad again
+    assert all(w.requires_grad and w.grad is None for w in p2_policy.parameters())
     order = p if objective == "loss" else 0
     x = p2_data.s
     start = adversary.relaxed_objective(adversary.errors(p2_policy, p2_data, x, order), x, x)

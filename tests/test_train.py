@@ -20,6 +20,7 @@ from drsil_mj.evaluation.monte_carlo import evaluate
 from drsil_mj.learning.checkpoint import load_policy
 from drsil_mj.learning.safety import SafetyConstraints
 from drsil_mj.learning.train import TightenedSetWarning, TrainConfig, train
+from drsil_mj.planner.policy import PolicyConfig
 from drsil_mj.presentation.cli import main
 
 SEEDS = (0, 1, 2)
@@ -59,6 +60,8 @@ def small_demos():
     (dict(aggregation="sum"), "TrainConfig.aggregation"),
     (dict(ascent_steps=0), "TrainConfig.ascent_steps"),
     (dict(dual_rate=2.0), "TrainConfig.dual_rate"),
+    (dict(compile="yes"), "TrainConfig.compile"),
+    (dict(p=2, compile=True), r"TrainConfig.compile = true supports p = 0 and 1 only"),
 ])
 def test_bad_config_is_rejected_with_the_field_and_range(kw, message):
     with pytest.raises(ConfigError, match=message):
@@ -95,7 +98,8 @@ def test_cli_rejects_bad_flags_before_work(tmp_path, capsys):
                            (["--rho", "-0.1"], "rho must be >= 0"),
                            (["--demos", str(tmp_path / "missing.npz")], "no demonstrations file"),
                            (["--set", "train.bogus=1"], "unknown option"),
-                           (["--device", "tpu"], "device must be cpu or cuda")]:
+                           (["--device", "tpu"], "device must be cpu or cuda"),
+                           (["--compile", "--p", "2"], "compile = true supports p = 0 and 1 only")]:
         assert main(["train", "--out", str(out), "--no-progress", *flags]) == 2, flags
         assert message in capsys.readouterr().err, flags
     assert not out.exists()
@@ -110,6 +114,38 @@ def test_same_seed_same_numbers(small_demos):
     assert a.log == b.log and a.log != c.log
     for (k, va), vb in zip(a.policy.state_dict().items(), b.policy.state_dict().values()):
         assert torch.equal(va, vb), k
+
+
+@pytest.mark.parametrize("method", ["bc", "drs-tasil"])
+def test_compiled_derivatives_train_like_eager(small_demos, method):
+    """train.compile = true runs the same iterations as eager (float64: agreement to rounding), reproducibly.
+
+    drs-tasil exercises every compiled graph: the ascent's step (gradient in the states, weights frozen),
+    the derivatives with gradients in the weights, and their no-grad evaluation; bc the plain forward.
+    """
+    cfg = TrainConfig(method=method, iterations=4, rho_a=0.02, policy=PolicyConfig(dtype="float64"))
+    eager = train(cfg, small_demos, seed=3, progress=False)
+    compiled = train(cfg.replace(compile=True), small_demos, seed=3, progress=False)
+    again = train(cfg.replace(compile=True), small_demos, seed=3, progress=False)
+    assert compiled.log == again.log
+    assert list(compiled.log[-1]) == list(eager.log[-1])
+    for rc, re in zip(compiled.log, eager.log):
+        for key, value in re.items():  # measured: <= 2e-16 relative; 1e-10 leaves room for other CPUs' kernels
+            assert rc[key] == pytest.approx(value, rel=1e-10, abs=1e-14), (rc["iteration"], key)
+    assert all(w.requires_grad for w in compiled.policy.parameters())  # the ascent's freeze was undone
+    for (k, w), w_eager in zip(compiled.policy.state_dict().items(), eager.policy.state_dict().values()):
+        torch.testing.assert_close(w, w_eager, rtol=1e-10, atol=1e-13, msg=k)
+
+
+def test_compile_without_a_cpp_compiler_is_a_clear_error(small_demos, monkeypatch, tmp_path):
+    from torch._inductor import config as inductor_config
+
+    monkeypatch.delenv("CXX", raising=False)
+    monkeypatch.setattr(inductor_config.cpp, "cxx", (None, "no-such-compiler++"))
+    out = tmp_path / "run"
+    with pytest.raises(ConfigError, match="train.compile = true needs a C\\+\\+ compiler"):
+        train(TrainConfig(compile=True, rho_a=0.0), small_demos, out=out, progress=False)
+    assert not out.exists()
 
 
 @pytest.fixture(scope="module")

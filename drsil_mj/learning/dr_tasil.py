@@ -40,6 +40,9 @@ point it evaluated, so the relaxed objective never ends below its value at x. On
 the physical state x of s = (x, d) is perturbed by default (DESIGN.md: the
 uncertainty acts on x; the planner knows its own reference); ``perturb="all"``
 perturbs all of s. The achieved transport is sqrt(E || y* - x ||^2) over all states.
+The ascent differentiates in y only: the policy's weights are frozen meanwhile. For a
+:class:`~drsil_mj.learning.tasil.CompiledPolicy` (``TrainConfig.compile``) each step (errors,
+relaxed objective, gradient) runs as compiled graphs.
 
 Dual update. gamma is the multiplier of the transport constraint E||y - x||^2 <= rho_L^2.
 The ascent's displacement scales like 1 / gamma, so each training iteration updates
@@ -56,18 +59,19 @@ runs, and the loss is exactly the TaSIL loss (the paper's Theorem).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
-from typing import Callable, Optional
+from typing import Callable, Iterator, Optional
 
 import torch
 
 from ..config import ConfigError, check_choice, check_int, check_nonnegative, check_positive, check_range
 from .expert_data import ExpertData
-from .tasil import aggregate, check_order, tasil_errors
+from .tasil import CompiledPolicy, aggregate, check_order, tasil_errors
 
 __all__ = ["ASCENT_OBJECTIVES", "GAMMA_MODES", "PERTURB", "AscentResult", "DRTerms", "WassersteinAdversary",
-           "dr_tasil_loss", "taylor_targets"]
+           "dr_tasil_loss", "frozen_weights", "taylor_targets"]
 
 PERTURB = ("state", "all")
 """Which part of s = (x, d) the adversary moves: the physical state x (12 entries) or all of s (16)."""
@@ -141,6 +145,7 @@ class WassersteinAdversary:
         mask = torch.zeros(dim, dtype=data.s.dtype, device=data.s.device)
         mask[: 12 if perturb == "state" else dim] = 1.0
         self.mask = mask
+        self._compiled: Optional[Callable[..., tuple[torch.Tensor, torch.Tensor]]] = None
 
     @property
     def gamma(self) -> torch.Tensor:
@@ -176,20 +181,27 @@ class WassersteinAdversary:
             with torch.no_grad():
                 errors = tasil_errors(policy, x, [data.label(j) for j in range(self.p + 1)])
             return self.at_center(data, errors)
+        with frozen_weights(policy):  # gradients in y only: no graph for the weights (nor compiled work for them)
+            return self._ascend(policy, data)
+
+    def _ascend(self, policy: Callable[[torch.Tensor], torch.Tensor], data: ExpertData) -> AscentResult:
+        """The safeguarded ascent of :meth:`maximize`."""
+        x = data.s
         order = self.p if self.objective == "loss" else 0
         rate = (self.step_size / (2.0 * self.gamma)).expand(x.shape[:-1]).unsqueeze(-1)
+        value_and_grad, module = self._value_and_grad, policy
+        if isinstance(policy, CompiledPolicy):  # the whole step (errors, objective, gradient) compiled
+            value_and_grad, module = self._compiled_value_and_grad(), policy.policy
         y = x.clone()
         best_y, best = x.clone(), torch.full(x.shape[:-1], -math.inf, dtype=x.dtype, device=x.device)
         inner_start = None
         for step in range(self.steps + 1):
             last = step == self.steps
-            with torch.enable_grad() if not last else torch.no_grad():
-                if not last:
-                    y.requires_grad_(True)
-                objective = self.relaxed_objective(self.errors(policy, data, y, order), y, x)
-                if not last:
-                    (grad,) = torch.autograd.grad(objective.sum(), y)
-            objective, y = objective.detach(), y.detach()
+            if last:
+                with torch.no_grad():
+                    objective = self.relaxed_objective(self.errors(policy, data, y, order), y, x)
+            else:
+                objective, grad = value_and_grad(module, data, y, order)
             if inner_start is None:
                 inner_start = objective.mean()
             better = objective >= best
@@ -204,6 +216,21 @@ class WassersteinAdversary:
         return AscentResult(y=best_y, displacement=displacement, transport=transport, inner_start=inner_start,
                             inner_end=best.mean())
 
+    def _value_and_grad(self, policy: Callable[[torch.Tensor], torch.Tensor], data: ExpertData, y: torch.Tensor,
+                        order: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The relaxed objective per state at ``y`` (n, L) and its gradient in y (n, L, 16), both detached."""
+        with torch.enable_grad():
+            y = y.detach().requires_grad_(True)
+            objective = self.relaxed_objective(self.errors(policy, data, y, order), y, data.s)
+            (grad,) = torch.autograd.grad(objective.sum(), y)
+        return objective.detach(), grad
+
+    def _compiled_value_and_grad(self) -> Callable[..., tuple[torch.Tensor, torch.Tensor]]:
+        """:meth:`_value_and_grad` by ``torch.compile``, built once per adversary."""
+        if self._compiled is None:
+            self._compiled = torch.compile(self._value_and_grad, dynamic=False)
+        return self._compiled
+
     def update_dual(self, result: AscentResult) -> None:
         """log gamma += dual_rate * log(displacement / rho_L) per state (or with the transport, shared)."""
         if self.rho_L == 0.0 or self.dual_rate == 0.0:
@@ -213,6 +240,19 @@ class WassersteinAdversary:
         step = torch.where(moved > 0, self.dual_rate * ratio.log(), torch.zeros_like(ratio))
         lo, hi = self.gamma_bounds
         self.log_gamma = (self.log_gamma + step).clamp(math.log(lo), math.log(hi))
+
+
+@contextlib.contextmanager
+def frozen_weights(policy: Callable[[torch.Tensor], torch.Tensor]) -> Iterator[None]:
+    """Within the block, the parameters of a ``torch.nn.Module`` policy do not require gradients."""
+    params = [w for w in policy.parameters() if w.requires_grad] if isinstance(policy, torch.nn.Module) else []
+    for w in params:
+        w.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for w in params:
+            w.requires_grad_(True)
 
 
 @dataclasses.dataclass(frozen=True)

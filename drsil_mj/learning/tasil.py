@@ -28,6 +28,7 @@ policy's weights (the Jacobian term's gradient is a second derivative of the net
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from typing import Callable, Sequence
 
 import torch
@@ -36,7 +37,7 @@ from torch.func import jacfwd, jacrev, vmap
 from ..config import ConfigError, check_choice, check_positive
 from .expert_data import ExpertData
 
-__all__ = ["AGGREGATIONS", "TaSILTerms", "aggregate", "check_order", "discrepancy_norm", "discrepancy_norms",
+__all__ = ["AGGREGATIONS", "CompiledPolicy", "TaSILTerms", "aggregate", "check_order", "discrepancy_norm", "discrepancy_norms",
            "policy_derivatives", "tasil_errors", "tasil_loss"]
 
 AGGREGATIONS = ("mean", "max", "smooth-max")
@@ -57,9 +58,17 @@ def policy_derivatives(policy: Callable[[torch.Tensor], torch.Tensor], s: torch.
     """[pi(s), d pi/ds (s), d^2 pi/ds^2 (s)] up to ``order``, per sample, for s of shape (..., 16).
 
     Returns tensors of shape (..., 4), (..., 4, 16), (..., 4, 16, 16). Differentiable
-    in the policy's parameters and in ``s``.
+    in the policy's parameters and in ``s``. A :class:`CompiledPolicy` computes them with
+    its compiled graphs (the same formula).
     """
     check_order(order)
+    if isinstance(policy, CompiledPolicy):
+        return policy.derivatives(s, order)
+    return _derivatives(policy, s, order)
+
+
+def _derivatives(policy: Callable[[torch.Tensor], torch.Tensor], s: torch.Tensor, order: int) -> list[torch.Tensor]:
+    """The body of :func:`policy_derivatives` (what a :class:`CompiledPolicy` compiles)."""
     lead = s.shape[:-1]
     flat = s.reshape(-1, STATE_DIM)
     if order == 0:
@@ -80,6 +89,37 @@ def policy_derivatives(policy: Callable[[torch.Tensor], torch.Tensor], s: torch.
             hess, (jac, value) = vmap(jacfwd(jacobian_twice, has_aux=True))(flat)
             out = [value, jac, hess]
     return [t.reshape(*lead, *t.shape[1:]) for t in out]
+
+
+class CompiledPolicy(torch.nn.Module):
+    """A policy whose per-sample derivatives (:func:`policy_derivatives`) run as ``torch.compile`` graphs.
+
+    Calling it is calling the wrapped policy (eager); only the derivatives of order >= 1 are compiled,
+    one graph per derivative order and autograd pattern (weights and/or states requiring gradients, or none),
+    built at first use. :class:`~drsil_mj.learning.dr_tasil.WassersteinAdversary` compiles its whole
+    ascent step (errors, relaxed objective, gradient in the states) for such a policy. The values are
+    those of the eager functions up to float rounding. Orders 0 and 1 only: torch 2.13's compiler fails
+    on the ``jacfwd(jacrev)`` Hessian (``TrainConfig`` refuses ``compile`` with p = 2).
+    """
+
+    def __init__(self, policy: torch.nn.Module) -> None:
+        super().__init__()
+        self.policy = policy
+        self._compiled = torch.compile(_derivatives, dynamic=False)
+        # torch's own inductor warns about one of its internal calls while it compiles; not ours to act on
+        warnings.filterwarnings("ignore", message=r"`torch\._prims_common\.check` is deprecated",
+                                category=FutureWarning)
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        return self.policy(s)
+
+    def derivatives(self, s: torch.Tensor, order: int) -> list[torch.Tensor]:
+        """[pi(s), d pi/ds, d^2 pi/ds^2] up to ``order``: by the compiled graph for order >= 1.
+
+        Order 0 is the plain forward, which compiling does not speed up (a BC iteration measured 2.99 ms
+        compiled against 2.52 ms eager, ``benchmarks/bench_training.py``): it runs eager.
+        """
+        return self._compiled(self.policy, s, order) if order >= 1 else _derivatives(self.policy, s, order)
 
 
 def discrepancy_norm(derivative: torch.Tensor, target: torch.Tensor, order: int) -> torch.Tensor:

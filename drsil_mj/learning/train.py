@@ -48,8 +48,8 @@ from typing import Any, Iterator, Optional
 import numpy as np
 import torch
 
-from ..config import (Config, ConfigError, check_choice, check_int, check_nonnegative, check_positive,
-                      check_range)
+from ..config import (Config, ConfigError, check_bool, check_choice, check_int, check_nonnegative,
+                      check_positive, check_range)
 from ..demos import Demonstrations
 from ..io import atomic_path, write_json, write_text
 from ..model import UAVModel
@@ -62,7 +62,7 @@ from .expert_data import ExpertData
 from .methods import METHODS, ROBUST_METHODS
 from .rho import COMPONENTS, estimate_rho_a
 from .safety import PENALTIES, SafetyConstraints, safe_loss, safety_penalty
-from .tasil import AGGREGATIONS, tasil_loss
+from .tasil import AGGREGATIONS, CompiledPolicy, tasil_loss
 
 __all__ = ["METHODS", "RUN_FORMAT", "TightenedSetWarning", "TrainConfig", "TrainResult", "resolve_device",
            "resolve_rho", "train"]
@@ -130,6 +130,11 @@ class TrainConfig(Config):
     """What the adversary perturbs: state (x, DESIGN.md) or all (x and d)."""
     ascent_objective: str = "loss"
     """What the ascent maximizes: loss (the per-state TaSIL loss, DESIGN.md) or value (its order-0 term)."""
+    compile: bool = False
+    """Run the policy's per-sample derivatives (value, vmap(jacrev) Jacobian, Hessian) as ``torch.compile``
+    graphs: several times faster per iteration, after a one-off compilation (seconds with torch's on-disk
+    cache, tens of seconds without). Needs a C++ compiler on CPU; p = 0 and 1 only. Results equal eager up to
+    float rounding."""
 
     def __post_init__(self) -> None:
         o = type(self).__name__
@@ -165,6 +170,10 @@ class TrainConfig(Config):
         check_choice(o, "gamma_mode", self.gamma_mode, GAMMA_MODES)
         check_choice(o, "perturb", self.perturb, PERTURB)
         check_choice(o, "ascent_objective", self.ascent_objective, ASCENT_OBJECTIVES)
+        check_bool(o, "compile", self.compile)
+        if self.compile and self.order == 2:
+            raise ConfigError(f"{o}.compile = true supports p = 0 and 1 only: torch.compile fails on the Hessian "
+                              "(jacfwd of jacrev) of p = 2; set compile = false for p = 2")
 
     @property
     def aggregation_used(self) -> str:
@@ -284,6 +293,8 @@ def train(
     if out is not None and Path(out).exists() and not Path(out).is_dir():
         raise ConfigError(f"the run directory {out} exists and is not a directory")
     _check_model_matches(demos, model)
+    if config.compile:
+        _check_compiler(dev)
     p = config.order
     dtype = config.policy.torch_dtype
     data = ExpertData.from_demonstrations(demos, p, dtype=dtype, device=dev)
@@ -314,6 +325,9 @@ def train(
             f"predictions lies inside the tightened set, so the safety term pushes the policy away from every "
             f"demonstration; lower rho_L or raise delta_s"), stacklevel=2)
 
+    # the losses differentiate ``net``: the policy itself, or the policy with compiled derivatives
+    net = CompiledPolicy(policy) if config.compile else policy
+
     # --- 3. full-batch iterations ---------------------------------------------------------------
     safety_kw = dict(penalty=config.penalty, sharpness=config.penalty_sharpness, horizon=config.safety_horizon)
     with _flush_denormals():
@@ -328,9 +342,9 @@ def train(
             lr = optimizer.param_groups[0]["lr"]
             # imitation loss: TaSIL at the expert states (eq. 3), or at the worst case of the W2 balls (eq. 10)
             if adversary is not None:
-                terms = dr_tasil_loss(policy, data, adversary, config.aggregation_used, config.temperature)
+                terms = dr_tasil_loss(net, data, adversary, config.aggregation_used, config.temperature)
             else:
-                terms = tasil_loss(policy, data, p, config.aggregation_used, config.temperature)
+                terms = tasil_loss(net, data, p, config.aggregation_used, config.temperature)
             # safety: tightened one-step predictions from the expert states (eq. 14); in the loss for drs-tasil
             # (eq. 15), otherwise only measured for the log
             if config.safe:
@@ -373,6 +387,19 @@ def train(
         result.run_dir = write_run(Path(out), result, seed=int(seed), device=str(dev), model=model, task=task,
                                    demos=demos, demos_source=demos_source)
     return result
+
+
+def _check_compiler(dev: torch.device) -> None:
+    """``compile = true`` on CPU needs the C++ compiler that torch.compile's inductor builds its kernels with."""
+    if dev.type != "cpu":
+        return
+    from torch._inductor.cpp_builder import get_cpp_compiler
+
+    try:
+        get_cpp_compiler()
+    except Exception as e:  # inductor raises its own error types when no compiler is found
+        raise ConfigError(f"train.compile = true needs a C++ compiler for torch.compile on CPU ({e}); install "
+                          "one (e.g. g++, or set CXX) or set train.compile = false") from e
 
 
 @contextlib.contextmanager

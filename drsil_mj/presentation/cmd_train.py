@@ -5,7 +5,7 @@
 
 Every field of :class:`drsil_mj.learning.train.TrainConfig` is a flag (``--ascent-steps``
 for ``ascent_steps``, ``--lambda`` for ``safety_weight``; the network's fields are
-``--hidden``, ``--activation``, ``--no-normalize``, ``--dtype``), a ``[train]`` table of
+``--hidden``, ``--activation``, ``--no-normalize``, ``--dtype``; ``compile`` is ``--compile``), a ``[train]`` table of
 the settings file (``[train.policy]`` for the network) or a ``--set train.field=value``
 (``--set train.policy.field=value`` for the network).
 Precedence: settings file < flags < ``--set``. Without ``--demos`` the default
@@ -68,6 +68,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
     p.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's choice)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--compile", action="store_true", default=None,
+                   help="run the policy's derivatives as torch.compile graphs (faster iterations after a "
+                        "one-off compilation; needs a C++ compiler on CPU)")
     for flag, field, tp, help_text in _FLAGS:
         p.add_argument(flag, dest=field, type=tp, default=None, help=help_text)
     p.add_argument("--hidden", type=int, nargs="+", help="hidden layer widths (default: 32 32)")
@@ -82,6 +85,8 @@ def _train_layers(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
                              if getattr(args, field) is not None}
     if args.method is not None:
         flags["method"] = args.method
+    if args.compile:
+        flags["compile"] = True
     policy_flags = {k: v for k, v in dict(hidden=args.hidden, activation=args.activation, dtype=args.dtype,
                                           normalize=False if args.no_normalize else None).items() if v is not None}
     layers = [load_settings(args.config), {"train": flags}, parse_overrides(args.set)]
