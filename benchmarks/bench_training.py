@@ -11,10 +11,14 @@ On the default demonstrations (10 x 150 = 1500 samples, full batch), in one run:
 Ratios are to bc. Best of ``--repeat`` interleaved measurements. rho_a is fixed
 (``--rho-a``) so that no Monte Carlo runs inside the timed region. The table is printed
 for each torch thread count of ``--threads`` (default: 1, then torch's own choice, which
-is what ``drsil-mj train`` uses unless given ``--threads``), each in a fresh process. Targets (issue 3):
+is what ``drsil-mj train`` uses unless given ``--threads``) and each mode of ``--modes``:
+``eager`` (the default of ``drsil-mj train``) and ``compiled`` (``train.compile = true``,
+``drsil-mj train --compile``: every method so, which leaves bc's plain forward eager), each
+in a fresh process; the one-off compilation happens in the untimed warm-up. Targets (issue 3):
 tasil <= 3x bc, dr-tasil <= (ascent steps + 3)x bc.
 
-    python benchmarks/bench_training.py [--iterations 100] [--repeat 3] [--threads 1,0] [--dtype float32]
+    python benchmarks/bench_training.py [--iterations 100] [--repeat 3] [--threads 1,0] [--modes eager,compiled]
+                                        [--dtype float32]
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ from drsil_mj.demos import generate_demonstrations
 from drsil_mj.learning.dr_tasil import WassersteinAdversary, dr_tasil_loss
 from drsil_mj.learning.expert_data import ExpertData
 from drsil_mj.learning.safety import SafetyConstraints, safe_loss, safety_penalty
-from drsil_mj.learning.tasil import tasil_loss
+from drsil_mj.learning.tasil import CompiledPolicy, tasil_loss
 from drsil_mj.learning.train import TrainConfig, _flush_denormals, train
 from drsil_mj.model import UAVModel
 from drsil_mj.planner.policy import MLPPolicy
@@ -54,12 +58,13 @@ def core_step(cfg: TrainConfig, demos, model: UAVModel, task: TaskConfig, rho_L:
     adversary = (WassersteinAdversary(data, cfg.order, rho_L, steps=cfg.ascent_steps, objective=cfg.ascent_objective)
                  if cfg.robust else None)
     constraints = SafetyConstraints.build(model, task, rho_L, cfg.delta_s, dtype=cfg.policy.torch_dtype)
+    net = CompiledPolicy(policy) if cfg.compile else policy
 
     def step() -> None:
         if adversary is not None:
-            terms = dr_tasil_loss(policy, data, adversary, cfg.aggregation_used, cfg.temperature)
+            terms = dr_tasil_loss(net, data, adversary, cfg.aggregation_used, cfg.temperature)
         else:
-            terms = tasil_loss(policy, data, cfg.order, cfg.aggregation_used, cfg.temperature)
+            terms = tasil_loss(net, data, cfg.order, cfg.aggregation_used, cfg.temperature)
         loss = terms.total
         if cfg.safe:
             loss = safe_loss(loss, safety_penalty(policy, data.s, constraints), cfg.safety_weight)
@@ -80,6 +85,8 @@ def main() -> None:
                     help="comma-separated torch intra-op thread counts, 0 = torch's choice (default 1,0)")
     ap.add_argument("--dtype", default="float32", choices=("float32", "float64"))
     ap.add_argument("--rho-a", type=float, default=0.03, help="fixed rho_a (default 0.03)")
+    ap.add_argument("--modes", default="eager,compiled",
+                    help="comma-separated: eager and/or compiled (train.compile = true) (default: both)")
     args = ap.parse_args()
     try:
         thread_counts = [int(t) for t in args.threads.split(",")]
@@ -87,22 +94,27 @@ def main() -> None:
         thread_counts = []
     if not thread_counts or min(thread_counts) < 0:
         ap.error(f"--threads must be comma-separated integers >= 0, got {args.threads!r}")
-    if len(thread_counts) > 1:
-        # Each count in a fresh process: torch's thread pool keeps state across set_num_threads, and
+    modes = args.modes.split(",")
+    if not modes or not set(modes) <= {"eager", "compiled"}:
+        ap.error(f"--modes must be comma-separated values of eager, compiled; got {args.modes!r}")
+    if len(thread_counts) * len(modes) > 1:
+        # Each in a fresh process: torch's thread pool keeps state across set_num_threads, and
         # 2 threads measured after 1 in one process were slower (tasil 3.3-3.5x vs 2.4-2.6x of bc).
-        for threads in thread_counts:
-            subprocess.run([sys.executable, __file__, "--iterations", str(args.iterations), "--repeat",
-                            str(args.repeat), "--threads", str(threads), "--dtype", args.dtype,
-                            "--rho-a", repr(args.rho_a)], check=True)
+        for mode in modes:
+            for threads in thread_counts:
+                subprocess.run([sys.executable, __file__, "--iterations", str(args.iterations), "--repeat",
+                                str(args.repeat), "--threads", str(threads), "--modes", mode, "--dtype", args.dtype,
+                                "--rho-a", repr(args.rho_a)], check=True)
         return
     if thread_counts[0]:
         torch.set_num_threads(thread_counts[0])
-    measure(args, generate_demonstrations(), UAVModel(), TaskConfig())
+    measure(args, modes[0] == "compiled", generate_demonstrations(), UAVModel(), TaskConfig())
 
 
-def measure(args: argparse.Namespace, demos, model: UAVModel, task: TaskConfig) -> None:
+def measure(args: argparse.Namespace, compiled: bool, demos, model: UAVModel, task: TaskConfig) -> None:
     """Time every case at the current torch thread count and print the table."""
-    configs = {name: TrainConfig.from_dict({**kw, "rho_a": args.rho_a, "policy": {"dtype": args.dtype}})
+    configs = {name: TrainConfig.from_dict({**kw, "rho_a": args.rho_a, "compile": compiled,
+                                                    "policy": {"dtype": args.dtype}})
                for name, kw in CASES.items()}
     rho_L = next(iter(configs.values())).rho + args.rho_a
     n = args.iterations
@@ -130,6 +142,7 @@ def measure(args: argparse.Namespace, demos, model: UAVModel, task: TaskConfig) 
                 best_core[name] = min(best_core[name], (time.perf_counter() - t) / n)
 
     print(f"{demos.n_samples} samples (full batch), {args.dtype}, {torch.get_num_threads()} torch threads, "
+          f"{'compiled (train.compile)' if compiled else 'eager'}, "
           f"ascent steps {configs['dr-tasil'].ascent_steps}, best of {args.repeat} x {n} iterations")
     print(f"| {'method':24s} | train() ms/it | ratio to bc | core ms/it | ratio to bc |")
     print(f"|{'-' * 26}|---------------|-------------|------------|-------------|")

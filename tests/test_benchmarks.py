@@ -4,6 +4,8 @@ import runpy
 import sys
 from pathlib import Path
 
+import torch
+
 from drsil_mj.plant.linear import LinearPlant
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
@@ -18,3 +20,18 @@ def test_linear_rollout_benchmark_runs_and_puts_the_plant_back(capsys, monkeypat
                  "the loop alone"):
         assert line in out
     assert LinearPlant._fill is fill  # the breakdown's stand-in is removed again
+
+
+def test_training_benchmark_prints_every_method(capsys, monkeypatch):
+    monkeypatch.setattr(sys, "argv", ["bench_training.py", "--iterations", "2", "--repeat", "1", "--threads", "1",
+                                      "--modes", "eager"])
+    before = torch.get_num_threads()
+    try:
+        runpy.run_path(str(BENCHMARKS / "bench_training.py"), run_name="__main__")
+    finally:
+        torch.set_num_threads(before)
+    out = capsys.readouterr().out
+    assert "1 torch threads, eager" in out
+    for method in ("| bc ", "| tasil (p=1) ", "| dr-tasil ", "| drs-tasil ", "| dr-tasil, value ascent "):
+        assert method in out
+    assert "dr-tasil <= (ascent steps + 3)x = 8x bc" in out
