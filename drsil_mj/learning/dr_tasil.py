@@ -226,9 +226,16 @@ class WassersteinAdversary:
         return objective.detach(), grad
 
     def _compiled_value_and_grad(self) -> Callable[..., tuple[torch.Tensor, torch.Tensor]]:
-        """:meth:`_value_and_grad` by ``torch.compile``, built once per adversary."""
+        """:meth:`_value_and_grad` by ``torch.compile``, built once per adversary.
+
+        With dynamo's ``trace_autograd_ops`` the ``torch.autograd.grad`` call is traced into the graph
+        instead of breaking it (a step measured 1.59 ms against 1.94 ms with the break).
+        """
         if self._compiled is None:
-            self._compiled = torch.compile(self._value_and_grad, dynamic=False)
+            from torch._dynamo import config as dynamo_config
+
+            compiled = torch.compile(self._value_and_grad, dynamic=False)
+            self._compiled = dynamo_config.patch(trace_autograd_ops=True)(compiled)
         return self._compiled
 
     def update_dual(self, result: AscentResult) -> None:
