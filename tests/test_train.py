@@ -116,6 +116,17 @@ def test_same_seed_same_numbers(small_demos):
         assert torch.equal(va, vb), k
 
 
+def _has_cpp_compiler() -> bool:
+    from torch._inductor.cpp_builder import get_cpp_compiler
+
+    try:
+        get_cpp_compiler()
+    except Exception:
+        return False
+    return True
+
+
+@pytest.mark.skipif(not _has_cpp_compiler(), reason="torch.compile on CPU needs a C++ compiler (CI installs g++)")
 @pytest.mark.parametrize("method", ["bc", "drs-tasil"])
 def test_compiled_derivatives_train_like_eager(small_demos, method):
     """train.compile = true runs the same iterations as eager (float64: agreement to rounding), reproducibly.
