@@ -127,12 +127,12 @@ def _has_cpp_compiler() -> bool:
 
 
 @pytest.mark.skipif(not _has_cpp_compiler(), reason="torch.compile on CPU needs a C++ compiler (CI installs g++)")
-@pytest.mark.parametrize("method", ["bc", "drs-tasil"])
+@pytest.mark.parametrize("method", ["tasil", "drs-tasil"])
 def test_compiled_derivatives_train_like_eager(small_demos, method):
     """train.compile = true runs the same iterations as eager (float64: agreement to rounding), reproducibly.
 
     drs-tasil exercises every compiled graph: the ascent's step (gradient in the states, weights frozen),
-    the derivatives with gradients in the weights, and their no-grad evaluation; bc the plain forward.
+    the derivatives with gradients in the weights, and their no-grad evaluation; tasil the second alone.
     """
     cfg = TrainConfig(method=method, iterations=4, rho_a=0.02, policy=PolicyConfig(dtype="float64"))
     eager = train(cfg, small_demos, seed=3, progress=False)
