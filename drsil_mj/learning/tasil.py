@@ -37,8 +37,8 @@ from torch.func import jacfwd, jacrev, vmap
 from ..config import ConfigError, check_choice, check_positive
 from .expert_data import ExpertData
 
-__all__ = ["AGGREGATIONS", "CompiledPolicy", "TaSILTerms", "aggregate", "check_order", "discrepancy_norm", "discrepancy_norms",
-           "policy_derivatives", "tasil_errors", "tasil_loss"]
+__all__ = ["AGGREGATIONS", "CompiledPolicy", "TaSILTerms", "aggregate", "check_order", "discrepancy_norm",
+           "discrepancy_norms", "policy_derivatives", "tasil_errors", "tasil_loss"]
 
 AGGREGATIONS = ("mean", "max", "smooth-max")
 STATE_DIM = 16
@@ -117,7 +117,7 @@ class CompiledPolicy(torch.nn.Module):
         """[pi(s), d pi/ds, d^2 pi/ds^2] up to ``order``: by the compiled graph for order >= 1.
 
         Order 0 is the plain forward, which compiling does not speed up (a BC iteration measured 2.99 ms
-        compiled against 2.52 ms eager, ``benchmarks/bench_training.py``): it runs eager.
+        compiled against 2.52 ms eager, in two runs of ``benchmarks/bench_training.py``): it runs eager.
         """
         return self._compiled(self.policy, s, order) if order >= 1 else _derivatives(self.policy, s, order)
 

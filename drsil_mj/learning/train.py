@@ -131,8 +131,8 @@ class TrainConfig(Config):
     ascent_objective: str = "loss"
     """What the ascent maximizes: loss (the per-state TaSIL loss, DESIGN.md) or value (its order-0 term)."""
     compile: bool = False
-    """Run the policy's per-sample derivatives (value, vmap(jacrev) Jacobian, Hessian) as ``torch.compile``
-    graphs: several times faster per iteration, after a one-off compilation (seconds with torch's on-disk
+    """Run the policy's vmap(jacrev) Jacobians and the adversary's ascent steps as ``torch.compile`` graphs: a
+    DR-TaSIL iteration in less than half the time, after a one-off compilation (seconds with torch's on-disk
     cache, tens of seconds without). Needs a C++ compiler on CPU; p = 0 and 1 only. Results equal eager up to
     float rounding."""
 
