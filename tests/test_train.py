@@ -19,7 +19,7 @@ from drsil_mj.demos import DemoConfig, Demonstrations, generate_demonstrations
 from drsil_mj.evaluation.monte_carlo import evaluate
 from drsil_mj.learning.checkpoint import load_policy
 from drsil_mj.learning.safety import SafetyConstraints
-from drsil_mj.learning.train import TightenedSetWarning, TrainConfig, train
+from drsil_mj.learning.train import TightenedSetWarning, TrainConfig, _check_compiler, train
 from drsil_mj.planner.policy import PolicyConfig
 from drsil_mj.presentation.cli import main
 
@@ -117,11 +117,10 @@ def test_same_seed_same_numbers(small_demos):
 
 
 def _has_cpp_compiler() -> bool:
-    from torch._inductor.cpp_builder import get_cpp_compiler
-
+    """train()'s own check (train.compile = true on CPU) passes."""
     try:
-        get_cpp_compiler()
-    except Exception:
+        _check_compiler(torch.device("cpu"))
+    except ConfigError:
         return False
     return True
 
