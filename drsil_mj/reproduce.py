@@ -156,7 +156,9 @@ def reproduce(
         write_json(tmp / "timings.json", {"wall_s": stages.timings,
                                          "note": "seconds on the machine of provenance.json; 0 = reused"})
 
-    write_directory(out, report)
+    dropped = write_directory(out, report, log)
+    if not cfg.video and any(name.startswith("mosaic.") for name in dropped):
+        log("  (the mosaic video is made by `drsil-mj reproduce --video`)")
     log("\n" + markdown_table(summary))
     log("\nstage wall times (s): " + ", ".join(f"{k} {v:.1f}" for k, v in stages.timings.items()))
     log(f"wrote {out}")

@@ -72,16 +72,22 @@ class StageCache:
         return final
 
 
-def write_directory(out: "str | os.PathLike[str]", write: Callable[[Path], None]) -> Path:
+def write_directory(out: "str | os.PathLike[str]", write: Callable[[Path], None],
+                    log: Callable[[str], None] = print) -> list[str]:
     """Build a results directory with ``write(tmp)`` aside, then move it onto ``out`` at once.
 
-    An interruption leaves ``out`` as it was (the partial directory is removed).
+    An interruption leaves ``out`` as it was (the partial directory is removed). Returns (and
+    logs, if any) what :func:`replace_directory` returns: the names an earlier ``out`` held that
+    this one does not.
     """
     out = Path(out)
     with _scratch(out.with_name(f".{out.name}.tmp-{os.getpid()}")) as tmp:
         write(tmp)
-        replace_directory(tmp, out)
-    return out
+        dropped = replace_directory(tmp, out)
+    if dropped:
+        them = "them" if len(dropped) > 1 else "it"
+        log(f"replaced the earlier {out}; removed with it, as this run does not make {them}: {', '.join(dropped)}")
+    return dropped
 
 
 @contextlib.contextmanager
@@ -97,16 +103,20 @@ def _scratch(tmp: Path) -> Iterator[Path]:
         raise
 
 
-def replace_directory(src: Path, dst: Path) -> None:
+def replace_directory(src: Path, dst: Path) -> list[str]:
     """Move the finished directory ``src`` onto ``dst`` (replacing it) with two renames.
 
     At every instant either the old or the new complete directory exists under ``dst``
     (or, between the renames, under ``dst``'s backup name): never a half-written one.
+    The whole old directory goes, so nothing of an earlier run can pass for this one's;
+    returns the sorted names of its entries that ``src`` does not have (for the caller to say so).
     """
-    dst = Path(dst)
+    dst, src = Path(dst), Path(src)
     backup = dst.with_name(f".{dst.name}.old-{os.getpid()}")
+    dropped = sorted({p.name for p in dst.iterdir()} - {p.name for p in src.iterdir()}) if dst.is_dir() else []
     if dst.exists():
         os.replace(dst, backup)
     os.replace(src, dst)
     if backup.exists():
         shutil.rmtree(backup)
+    return dropped

@@ -257,7 +257,7 @@ def run_suite(
         _suite_figures(tmp, suite, rows, first_evals, build(suite.settings_at(first_point))["task"])
         write_json(tmp / "timings.json", {"wall_s": {**stages.timings, "total": time.perf_counter() - t0}})
 
-    write_directory(out, report)
+    write_directory(out, report, log)
     log("\n" + table)
     log(f"wrote {out}")
     return summary

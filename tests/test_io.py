@@ -50,3 +50,22 @@ def test_temporaries_are_unique_and_beside_the_target(tmp_path):
         b.write_bytes(b"b")
     assert target.read_bytes() == b"a"  # the outer block finished last
     assert [p.name for p in target.parent.iterdir()] == ["x.npz"]
+
+
+def test_replacing_a_directory_reports_what_the_earlier_one_had_and_the_new_one_lacks(tmp_path):
+    from drsil_mj.stages import replace_directory
+
+    old, new = tmp_path / "out", tmp_path / "new"
+    old.mkdir()
+    new.mkdir()
+    for name in ("summary.json", "mosaic.gif", "mosaic.mp4"):
+        (old / name).write_text("old")
+    (new / "summary.json").write_text("new")
+    (new / "fig.png").write_text("new")
+    assert replace_directory(new, old) == ["mosaic.gif", "mosaic.mp4"]
+    assert sorted(p.name for p in old.iterdir()) == ["fig.png", "summary.json"]
+    assert (old / "summary.json").read_text() == "new"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no backup or source left behind
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    assert replace_directory(fresh, tmp_path / "none-yet") == []  # nothing replaced

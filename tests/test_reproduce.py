@@ -105,14 +105,21 @@ TINY = ["--n", "6", "--plants", "linear", "--set", "train.iterations=30", "--set
         "--set", "demos.n_rollouts=2", "--set", "demos.steps=30"]
 
 
-def test_same_seed_gives_an_identical_summary(tmp_path):
+def test_same_seed_gives_an_identical_summary(tmp_path, capsys):
     a, b = tmp_path / "a", tmp_path / "b"
     assert main(["reproduce", "--out", str(a), *TINY]) == 0
     assert main(["reproduce", "--out", str(b), "--cache", str(tmp_path / "other-cache"), *TINY]) == 0
     assert (a / "summary.json").read_bytes() == (b / "summary.json").read_bytes()
-    # A rerun reuses every finished stage and writes the same summary again.
+    # A rerun reuses every finished stage and writes the same summary again. It replaces the whole
+    # directory, and says which files of the earlier one it did not make (a --video run's mosaic).
+    (a / "mosaic.gif").write_bytes(b"from an earlier --video run")
+    capsys.readouterr()
     assert main(["reproduce", "--out", str(a), *TINY]) == 0
     assert (a / "summary.json").read_bytes() == (b / "summary.json").read_bytes()
+    assert not (a / "mosaic.gif").exists()
+    out = capsys.readouterr().out
+    assert f"replaced the earlier {a}; removed with it, as this run does not make it: mosaic.gif" in out
+    assert "reproduce --video" in out
 
 
 def test_an_interrupted_run_leaves_no_half_written_results(tmp_path, monkeypatch):
