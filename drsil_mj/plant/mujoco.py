@@ -567,7 +567,7 @@ class MujocoPlant:
                               "has no rigid-body counterpart); use H_mu, H_sigma or MujocoConfig.external_force / "
                               "external_torque")
         n_all = self.n if stream is None else stream.n
-        if unc.H_mu is not None and isinstance(unc.H_mu, SumOfSinusoids) and unc.H_mu.n != n_all:
+        if isinstance(unc.H_mu, SumOfSinusoids) and unc.H_mu.n != n_all:
             raise ValueError(f"the epistemic realization holds {unc.H_mu.n} rollouts, the plant {n_all}")
         rows = slice(0, self.n) if rows is None else rows
         if rows.step not in (None, 1) or len(range(*rows.indices(n_all))) != self.n:
