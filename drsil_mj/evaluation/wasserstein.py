@@ -9,7 +9,8 @@ estimate would be wrong, so that is an error, never a silent number.
 Sampling error. The empirical estimate converges to W2 of the underlying laws as the
 sample size n grows, but slowly in high dimension d: between two samples of one law it is
 not zero but of order n^{-1/d} times the law's spread (plus n^{-1/2} fluctuations). In
-d = 2 with n = 1000 the error on Gaussians is ~1 % of their spread (tests/test_wasserstein.py);
+d = 2 with n = 1000, on the Gaussians of tests/test_wasserstein.py (W2 = 0.35, spreads 0.24 and
+0.35), the estimate has a standard deviation of 0.010 (3 %) and a bias of +0.002 (40 seeds);
 for the 12-dimensional UAV state, :func:`drsil_mj.evaluation.l1_bound.estimate_rho` reports
 the estimator's floor (two independent samples of the same nominal law) beside its
 estimate, so that the bound is read against it.
