@@ -4,13 +4,10 @@ import pytest
 import torch
 
 from drsil_mj.config import ConfigError
-from drsil_mj.learning.dr_tasil import WassersteinAdversary, dr_tasil_loss, taylor_targets
+from drsil_mj.learning.dr_tasil import AscentResult, WassersteinAdversary, dr_tasil_loss, taylor_targets
 from drsil_mj.learning.expert_data import ExpertData
 from drsil_mj.learning.tasil import tasil_loss
 from drsil_mj.planner.expert import ExpertPlanner
-
-
-
 
 
 @pytest.mark.parametrize("p", [0, 1, 2])
@@ -31,6 +28,51 @@ def test_rho_zero_is_exactly_tasil(p2_policy, p2_data, p, aggregation):
     assert float(dr.ascent.transport) == 0.0 and torch.equal(dr.ascent.y, p2_data.s)
 
 
+def _given_ascent(x, y):
+    """An AscentResult at chosen worst-case states y (the loss is then a function of y alone)."""
+    displacement = torch.linalg.vector_norm(y - x, dim=-1)
+    zero = torch.zeros((), dtype=x.dtype)
+    return AscentResult(y=y, displacement=displacement, transport=(displacement**2).mean().sqrt(),
+                        inner_start=zero, inner_end=zero)
+
+
+@pytest.mark.parametrize("p", [1, 2])
+def test_robust_loss_at_given_worst_case_states_matches_an_independent_computation(p2_policy, p2_data, p):
+    """rho_L > 0: the loss at worst-case states y is eq. (3)'s terms at y against the expert's Taylor
+    surrogate around x, here recomputed with torch.func on single states (float64, so to rounding)."""
+    from torch.func import hessian, jacrev
+
+    x = p2_data.s
+    g = torch.Generator().manual_seed(3)
+    delta = 0.05 * torch.randn(x.shape, generator=g, dtype=x.dtype)
+    delta[..., 12:] = 0.0  # the adversary moves the physical state only
+    y = x + delta
+    adversary = WassersteinAdversary(p2_data, p, 0.05)
+    dr = dr_tasil_loss(p2_policy, p2_data, adversary, "max", ascent=_given_ascent(x, y))
+    f = lambda v: p2_policy(v[None])[0]  # noqa: E731
+    a, J, H = p2_data.a, p2_data.jacobian, p2_data.hessian
+    n, L = x.shape[:2]
+    e = torch.zeros(p + 1, n, L, dtype=x.dtype)
+    with torch.no_grad():
+        for i in range(n):
+            for k in range(L):
+                dk = delta[i, k]
+                Hd = H[i, k] @ dk  # (4, 16): the Hessian applied once along the displacement
+                value = a[i, k] + J[i, k] @ dk + (0.5 * Hd @ dk if p == 2 else 0.0)  # pi~*(y)
+                jac = J[i, k] + (Hd if p == 2 else 0.0)  # d pi~*(y)
+                e[0, i, k] = torch.linalg.vector_norm(f(y[i, k]) - value)
+                e[1, i, k] = torch.linalg.matrix_norm(jacrev(f)(y[i, k]) - jac)
+                if p == 2:
+                    e[2, i, k] = torch.linalg.vector_norm(hessian(f)(y[i, k]) - H[i, k])
+    torch.testing.assert_close(dr.errors.detach(), e, rtol=1e-10, atol=1e-12)
+    per_order = e.amax(-1).mean(-1)  # eq. (3): max over time, mean over trajectories
+    torch.testing.assert_close(dr.per_order.detach(), per_order, rtol=1e-10, atol=1e-12)
+    assert float(dr.total.detach()) == pytest.approx(float(per_order.sum()), rel=1e-10)
+    # the robust path at y = x is TaSIL's loss again (the surrogate equals the labels there)
+    at_x = dr_tasil_loss(p2_policy, p2_data, adversary, "max", ascent=_given_ascent(x, x.clone()))
+    torch.testing.assert_close(at_x.total, tasil_loss(p2_policy, p2_data, p, "max").total, rtol=1e-12, atol=0.0)
+
+
 @pytest.mark.parametrize("p", [0, 1, 2])
 @pytest.mark.parametrize("objective", ["loss", "value"])
 def test_inner_maximization_increases_the_inner_objective(p2_policy, p2_data, p, objective):
@@ -46,7 +88,9 @@ def test_inner_maximization_increases_the_inner_objective(p2_policy, p2_data, p,
     assert float(res.inner_end) > float(res.inner_start) > 0.0
     torch.testing.assert_close(res.inner_start, start.mean().detach())
     assert bool((end >= start).all())  # per state, never below its value at x
-    # and close to the optimum of the linearized problem, max_d g.d - gamma |d|^2 = |g|^2 / (4 gamma)
+    # and close to the optimum of the linearized problem, max_d g.d - gamma |d|^2 = |g|^2 / (4 gamma). The
+    # objective curves over the step (measured gain / linearized optimum: 1.01 for the value term, 1.16 for
+    # p = 1 and 0.90 for p = 2 with the whole loss), so 30 % is about twice the largest measured departure.
     y = x.clone().requires_grad_(True)
     (g,) = torch.autograd.grad(adversary.errors(p2_policy, p2_data, y, order).sum(), y)
     linearized = ((g * adversary.mask) ** 2).sum(-1) / (4 * 10.0)
