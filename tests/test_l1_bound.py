@@ -18,9 +18,21 @@ def test_l1_shrinks_the_wasserstein_bound(estimate):
     assert estimate.rho < 0.75 * estimate.rho_without_l1
     assert estimate.floor < estimate.rho  # the estimate stands above the estimator's floor
     lo, hi = estimate.ci95
-    # The estimate is biased upward at finite sample size; the interval is for the true rho.
+    # Consistency of the basic bootstrap (by its construction: the bias-corrected estimate lies inside its
+    # interval, which does not lie above the upward-biased estimate); its statistics are checked below.
     assert lo <= estimate.rho_bias_corrected <= hi and hi > lo and lo <= estimate.rho
     assert estimate.diverged == 0
+
+
+def test_the_interval_narrows_like_one_over_root_n(model, expert, task):
+    """Four times the samples halve the bootstrap interval, as a sampling interval should (measured: 0.0121
+    at n = 60, 0.0063 at n = 240, ratio 0.52; the bounds allow for the 20 replicates' own noise)."""
+    widths = []
+    for n in (60, 240):
+        lo, hi = estimate_rho(model, expert, task=task, seed=1,
+                              config=RhoConfig(n_samples=n, n_initial=1, every=2, n_bootstrap=20)).ci95
+        widths.append(hi - lo)
+    assert 0.35 < widths[1] / widths[0] < 0.75, widths
 
 
 def test_curves_have_one_point_per_compared_tick(estimate, model):
