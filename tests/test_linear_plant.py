@@ -117,13 +117,49 @@ def test_state_dependent_epistemic_and_diffusion_are_pluggable(model, rng):
     np.testing.assert_allclose(x1, (model.B_c[:, 0:1] * dw[:, 0]).T, rtol=1e-12, atol=1e-16)
 
 
+def test_state_and_time_dependent_uncertainty_follows_eq_8(model, rng):
+    """H_mu(x, t) and H_sigma(x) that really depend on the state: the plant is eq. (8) step by step,
+    x+ = A x + B (u + H_mu(x, t)) + (A_sigma + B_c H_sigma(x)) dW, written out here as a direct recursion."""
+    n, steps = 5, 60
+    G = rng.normal(scale=0.3, size=(4, 4))
+    D = rng.normal(scale=1e-3, size=(4, 6))  # small: B_c amplifies the reference channels (~1e3)
+
+    def H_mu(x, t):
+        return x[:, [0, 1, 2, 8]] @ G.T + 0.05 * np.sin(3.0 * t)
+
+    def H_sigma(x):
+        return D[None] * (1.0 + 10.0 * x[:, 3:4, None])  # scales with the x-velocity
+
+    x0 = rng.normal(scale=0.1, size=(n, 12))
+    U = rng.normal(scale=0.1, size=(n, 4))
+
+    def run(h_mu, h_sigma):
+        return _run(LinearPlant(model, n, Uncertainty(H_mu=h_mu, H_sigma=h_sigma, aleatoric=True), seed=5),
+                    x0, U, steps)
+
+    xs = run(H_mu, H_sigma)
+    noise = BrownianIncrements(5, n, 6, model.dt)
+    x, ref = x0.copy(), []
+    for k in range(steps):
+        dW = noise.next()
+        x = (x @ model.A.T + (U + H_mu(x, k * model.dt)) @ model.B.T + dW @ model.A_sigma.T
+             + np.einsum("nmw,nw->nm", H_sigma(x), dW) @ model.B_c.T)
+        ref.append(x)
+    np.testing.assert_allclose(xs, np.stack(ref, 1), rtol=1e-10, atol=1e-14)
+    # and each state dependence matters: evaluated at x = 0 instead, the path differs (measured: position
+    # by 0.10 m without H_mu's, body rates by 7.0 rad/s without H_sigma's)
+    assert np.abs(xs - run(lambda x, t: H_mu(0 * x, t), H_sigma))[..., :3].max() > 0.01
+    assert np.abs(xs - run(H_mu, lambda x: H_sigma(0 * x))).max() > 0.5
+
+
 def test_brownian_increments_blocks_equal_steps():
     a = BrownianIncrements(seed=3, n=5, n_w=6, dt=0.01, chunk=10)
     b = BrownianIncrements(seed=3, n=5, n_w=6, dt=0.01, chunk=10)
     blocks = np.concatenate([a.block(), a.block()])
     steps = np.stack([b.next() for _ in range(20)])
     np.testing.assert_array_equal(blocks, steps)
-    assert np.std(blocks) == pytest.approx(0.1, rel=0.3)
+    # sqrt(dt) = 0.1; the sample std of 600 draws has a relative standard error 1/sqrt(1200) = 2.9 %: 5 of them
+    assert np.std(blocks) == pytest.approx(0.1, rel=0.15)
 
 
 def test_advance_equals_stepping_bit_for_bit(model, rng):

@@ -13,7 +13,7 @@ from drsil_mj.timing import TimingConfig
 
 
 def test_A_q_B_q_match_the_paper_entry_by_entry():
-    cfg = UAVConfig(psi_0=0.3, mass=1.3, J_x=0.011, J_y=0.012, J_z=0.021, g=9.7)
+    cfg = UAVConfig(psi_0=0.3, mass=1.3, J_x=0.011, J_y=0.012, J_z=0.021, g=9.7, sigma_v=0.07, sigma_eta=0.13)
     m = UAVModel(cfg)
     s, c, g = math.sin(0.3), math.cos(0.3), 9.7
     A = np.zeros((12, 12))
@@ -27,7 +27,7 @@ def test_A_q_B_q_match_the_paper_entry_by_entry():
     B[5, 0], B[9, 1], B[10, 2], B[11, 3] = 1 / 1.3, 1 / 0.011, 1 / 0.012, 1 / 0.021
     np.testing.assert_array_equal(m.B_q, B)
     G = np.zeros((12, 6))
-    for j, (row, sig) in enumerate(zip((3, 4, 5, 9, 10, 11), (0.1,) * 6)):
+    for j, (row, sig) in enumerate(zip((3, 4, 5, 9, 10, 11), (0.07,) * 3 + (0.13,) * 3)):  # velocity, body rate
         G[row, j] = sig
     np.testing.assert_array_equal(m.A_sigma, G)
 
