@@ -1,6 +1,7 @@
 """The dm_control environment (issue 5): dm_env contract, full episodes, pairing with the rollout, errors."""
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ from dm_env import test_utils
 
 from drsil_mj import env as drsil_env
 from drsil_mj.config import ConfigError
+from drsil_mj.control.l1_drac import L1Config
 from drsil_mj.initial_conditions import EVAL_LAW, sample_initial_conditions
 from drsil_mj.model import UAVModel
 from drsil_mj.plant.mujoco import MujocoConfig
@@ -132,8 +134,7 @@ def test_bad_actions_and_configs_are_rejected_clearly():
 
 
 def test_l1_option_runs_in_the_environment():
-    l1mod = pytest.importorskip("drsil_mj.control.l1_drac")
-    env = drsil_env.load(uncertainty=UncertaintyConfig(), l1=l1mod.L1Config(), seed=0, time_limit=1.0)
+    env = drsil_env.load(uncertainty=UncertaintyConfig(), l1=L1Config(), seed=0, time_limit=1.0)
     ts = env.reset()
     while not ts.last():
         ts = env.step(np.zeros(4))
@@ -145,14 +146,17 @@ def test_l1_option_runs_in_the_environment():
 
 @pytest.mark.parametrize("camera", ["top_down", "chase"])
 def test_renders_through_physics_render(camera):
+    from drsil_mj.presentation.video import GLBackendError, select_gl_backend
+
+    try:  # only a missing GL backend skips (and not where CI requires one); any rendering error fails
+        select_gl_backend(announce=None)
+    except GLBackendError as e:
+        if os.environ.get("DRSIL_MJ_REQUIRE_GL"):
+            pytest.fail(f"DRSIL_MJ_REQUIRE_GL is set but there is no offscreen GL backend: {e}")
+        pytest.skip(f"no offscreen GL backend: {e}")
     env = drsil_env.load(seed=0, time_limit=0.5)
     env.reset()
     env.step(np.zeros(4))
-    try:
-        frame = env.physics.render(48, 64, camera_id=camera)
-    except Exception as e:  # no OpenGL backend on this machine
-        if "gl" in f"{type(e).__name__} {e}".lower() or "display" in str(e).lower() or "render" in str(e).lower():
-            pytest.skip(f"no usable OpenGL backend for rendering: {e}")
-        raise
+    frame = env.physics.render(48, 64, camera_id=camera)
     assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8
     assert frame.std() > 5  # not blank

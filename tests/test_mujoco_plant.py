@@ -10,7 +10,7 @@ import pytest
 import scipy.linalg
 
 from drsil_mj.config import ConfigError
-from drsil_mj.control.l1_drac import L1Config
+from drsil_mj.control.l1_drac import L1Config, steady_state_gain
 from drsil_mj.evaluation.metrics import per_rollout
 from drsil_mj.evaluation.monte_carlo import evaluate, expert_reference
 from drsil_mj.initial_conditions import EVAL_LAW, sample_initial_conditions
@@ -673,7 +673,6 @@ def test_l1_drac_estimates_and_cancels_a_constant_external_force():
     closed-form steady-state gain of the piecewise-constant law (0.95 at the defaults), and the
     offset shrinks to (1 - g) sigma.
     """
-    l1mod = pytest.importorskip("drsil_mj.control.l1_drac")
     model = UAVModel(timing=TimingConfig(horizon=10.0))
     cfg = MujocoConfig(external_force=(0.0, 0.0, -2.0), external_torque=(0.0, 0.0, 0.1))
     x0 = _hover(2, np.array([[0.0, 0.0, 1.0, 0.0], [0.3, -0.4, 1.2, 0.0]]))
@@ -681,12 +680,12 @@ def test_l1_drac_estimates_and_cancels_a_constant_external_force():
     sigma = np.array([0.0, 0.0, -2.0 / model.L[0, 2], 0.1 / model.L[3, 3]])
     opts = {"config": cfg}
     plain = rollout(model, Hold(), x0, plant="mujoco", plant_options=opts)
-    aug = rollout(model, Hold(), x0, plant="mujoco", l1=l1mod.L1Config(), plant_options=opts)
+    aug = rollout(model, Hold(), x0, plant="mujoco", l1=L1Config(), plant_options=opts)
     ref = [0, 1, 2, 8]
     off_plain = plain.x[:, -1][:, ref] - d
     off_aug = aug.x[:, -1][:, ref] - d
     np.testing.assert_allclose(off_plain, np.tile(sigma, (2, 1)), atol=2e-3)
-    g = l1mod.steady_state_gain(l1mod.L1Config(), model.dt)
+    g = steady_state_gain(L1Config(), model.dt)
     np.testing.assert_allclose(aug.u_l1[:, -1], np.tile(-g * sigma, (2, 1)), atol=0.03 * np.abs(sigma).max())
     np.testing.assert_allclose(off_aug, np.tile((1 - g) * sigma, (2, 1)), atol=0.03 * np.abs(sigma).max())
     assert np.abs(off_aug).max() < 0.1 * np.abs(off_plain).max()

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from drsil_mj.config import ConfigError
+from drsil_mj.evaluation.cases import PAPER_CASES
 from drsil_mj.evaluation.monte_carlo import evaluate
 from drsil_mj.model import UAVModel
 from drsil_mj.planner.expert import ExpertPlanner
@@ -241,9 +242,7 @@ def test_mosaic_layout_panels_and_captions(tmp_path, backend, task, evaluations)
 
 
 def test_mosaic_captions_are_the_paper_figure_titles():
-    assert tuple(V.PANEL_TITLES) == V.MOSAIC_CASES
-    figures = pytest.importorskip("drsil_mj.presentation.figures")
-    assert V._PAPER_TITLES == figures.PANEL_TITLES and V.PANEL_TITLES is figures.PANEL_TITLES
+    assert tuple(V.PANEL_TITLES) == V.MOSAIC_CASES == tuple(c.name for c in PAPER_CASES)
 
 
 # --- GL backends --------------------------------------------------------------------------------
@@ -404,7 +403,6 @@ def test_render_defaults_write_results_render_video_mp4(tmp_path, monkeypatch, c
 
 
 def test_cli_mosaic_of_the_paper_cases(tmp_path, capsys, backend):
-    pytest.importorskip("drsil_mj.control.l1_drac")
     out = tmp_path / "m.gif"
     assert main(["render", "--mosaic", *TINY, "--out", str(out)]) == 0
     ch = V.caption_height(48, max(len(V.caption_lines(t, 64, 48)) for t in V.PANEL_TITLES.values()))
@@ -414,7 +412,7 @@ def test_cli_mosaic_of_the_paper_cases(tmp_path, capsys, backend):
 
 
 def test_l1_config_is_built_lazily():
-    l1 = pytest.importorskip("drsil_mj.control.l1_drac")
+    from drsil_mj.control.l1_drac import L1Config
     from drsil_mj.presentation.cmd_render import _l1_config
 
-    assert isinstance(_l1_config({}), l1.L1Config)
+    assert isinstance(_l1_config({}), L1Config)

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 
-__all__ = ["Case", "PAPER_CASES", "CASES_BY_NAME", "PLANTS"]
+__all__ = ["Case", "PAPER_CASES", "CASES_BY_NAME", "PANEL_TITLES", "PLANTS"]
 
 PLANTS = ("linear", "mujoco")
 
@@ -40,3 +40,11 @@ PAPER_CASES = (
     Case("drs_tasil_l1_uncertain", "drs-tasil", uncertain=True, l1=True),
 )
 CASES_BY_NAME = {c.name: c for c in PAPER_CASES}
+PANEL_TITLES = {
+    "tasil_nominal": "Standard TaSIL, no uncertainty",
+    "tasil_uncertain": "Standard TaSIL, with uncertainty",
+    "tasil_l1_uncertain": "TaSIL + L1-DRAC, with uncertainty",
+    "drs_tasil_l1_uncertain": "DR and safe TaSIL + L1-DRAC, with uncertainty",
+}
+"""Each case's panel title in the paper's Fig. 1 (its caption, shortened), in the panel order: the figures'
+and the video mosaic's captions."""

@@ -15,20 +15,13 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from ..evaluation.cases import PANEL_TITLES  # noqa: E402
 from ..evaluation.metrics import METRIC_KEYS  # noqa: E402
 from ..io import atomic_path  # noqa: E402
 from ..task import TaskConfig  # noqa: E402
 
 __all__ = ["PANEL_TITLES", "paper_figure", "plant_comparison_figure", "time_figure", "sweep_figure", "seeds_figure",
            "tradeoff_figure", "save"]
-
-#: The four cases of the paper's Fig. 1, in its panel order, with its captions.
-PANEL_TITLES = {
-    "tasil_nominal": "Standard TaSIL, no uncertainty",
-    "tasil_uncertain": "Standard TaSIL, with uncertainty",
-    "tasil_l1_uncertain": "TaSIL + L1-DRAC, with uncertainty",
-    "drs_tasil_l1_uncertain": "DR and safe TaSIL + L1-DRAC, with uncertainty",
-}
 
 _COLORS = {"linear": "tab:blue", "mujoco": "tab:orange"}
 

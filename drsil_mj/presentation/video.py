@@ -55,7 +55,7 @@ from typing import Any, Callable, Iterable, Iterator, Mapping, Optional, Sequenc
 import numpy as np
 
 from ..config import Config, ConfigError, check_bool, check_choice, check_int, check_nonnegative, check_positive
-from ..evaluation.cases import PAPER_CASES
+from ..evaluation.cases import PANEL_TITLES, PAPER_CASES
 from ..io import atomic_path
 from ..task import TaskConfig
 
@@ -80,17 +80,6 @@ ANTIALIAS_SAMPLES = (0, 2, 4, 8)
 
 MOSAIC_CASES = tuple(c.name for c in PAPER_CASES)
 """The paper's four cases in Fig. 1's panel order."""
-_PAPER_TITLES = {
-    "tasil_nominal": "Standard TaSIL, no uncertainty",
-    "tasil_uncertain": "Standard TaSIL, with uncertainty",
-    "tasil_l1_uncertain": "TaSIL + L1-DRAC, with uncertainty",
-    "drs_tasil_l1_uncertain": "DR and safe TaSIL + L1-DRAC, with uncertainty",
-}
-"""The paper's Fig. 1 panel titles, as :data:`drsil_mj.presentation.figures.PANEL_TITLES` (a test keeps them equal)."""
-try:  # one source of truth where the figures module is installed
-    from .figures import PANEL_TITLES
-except ImportError:  # pragma: no cover - the figures layer is not part of every installation
-    PANEL_TITLES = dict(_PAPER_TITLES)
 
 
 # --- GL backend ----------------------------------------------------------------------------------
