@@ -88,7 +88,9 @@ def test_noise_only_u_l1_matches_its_stationary_law(model, expert, law):
 
     On the linear plant the predictor's residual is exactly A_sigma dW, so (X_tilde, U_L1) is a linear
     system driven by white noise of covariance A_sigma A_sigma^T / dt; its stationary covariance is the
-    solution of a discrete Lyapunov equation. The bound: |U_L1| < 4 of its stationary standard deviations.
+    solution of a discrete Lyapunov equation. The bound: |U_L1| stays within 4.5 of its stationary standard
+    deviations in all but 1e-4 of the samples (a Gaussian leaves it with probability 7e-6; measured 7e-6,
+    the largest of the 2.4 M correlated samples at 5.2 sd).
     """
     cfg = L1Config(adaptation=law)
     n = 400
@@ -104,7 +106,9 @@ def test_noise_only_u_l1_matches_its_stationary_law(model, expert, law):
     sigma = scipy.linalg.solve_discrete_lyapunov(F, E @ cov_d @ E.T)
     sd = np.sqrt(np.diag(sigma)[12:])
     u = tr.u_l1[:, 200:]  # after 2 s of burn-in
-    np.testing.assert_allclose(u.std(axis=(0, 1)), sd, rtol=0.05)  # 400 x 1300 samples (correlated)
+    # 400 x 1300 samples, correlated over ~1/omega = 0.2 s: ~13 000 independent ones, so the sample std has
+    # a relative standard error ~ 1/sqrt(2 x 13 000) = 0.6 %; measured within 0.8 %, 3 % is 5 standard errors
+    np.testing.assert_allclose(u.std(axis=(0, 1)), sd, rtol=0.03)
     assert (np.abs(tr.u_l1) < 4.5 * sd).mean() > 0.9999
     # Small: at the defaults sd = (0.15 mm, 0.15 mm, 15 mm, 0.3 mrad) of reference (x_d, y_d, z_d, psi_d);
     # z_d is the largest because the vertical-velocity noise is fully matched (it enters with the thrust).

@@ -79,14 +79,16 @@ def test_gradients_reach_every_weight_and_match_finite_differences(p2_policy, p2
     analytic = sum((prm.grad * vi).sum() for prm, vi in zip(params, v))
     eps = 1e-6
 
+    saved = [prm.detach().clone() for prm in params]
+
     def loss_at(sign):
         with torch.no_grad():
             for prm, vi in zip(params, v):
                 prm.add_(sign * eps * vi)
         value = tasil_loss(p2_policy, p2_data, p, "mean").total.detach()
-        with torch.no_grad():
-            for prm, vi in zip(params, v):
-                prm.sub_(sign * eps * vi)
+        with torch.no_grad():  # restored exactly (x + e - e can differ from x in the last bit): the policy is shared
+            for prm, w in zip(params, saved):
+                prm.copy_(w)
         return value
 
     numeric = (loss_at(1) - loss_at(-1)) / (2 * eps)
