@@ -8,21 +8,26 @@ per case and the defaults otherwise (training 1000 iterations, calibrated rho_L)
 3. with L1-DRAC it shrinks again;
 4. DRS-TaSIL + L1-DRAC has a lower violation rate than the other two uncertain cases, below delta_s;
    and away from the unsafe corner (the bottom-left quadrant, >= 0.8 m from the unsafe set) it follows
-   the circle about as closely as TaSIL + L1-DRAC: cross-track error within 2x.
+   the circle about as closely as TaSIL + L1-DRAC: cross-track error within 2x (measured 1.5x on both
+   plants in the reference run; 2x leaves room for the spread over rollouts at N = 50).
 
-Measured (seed 0, printed by the test): on the linear plant the DRS path's bottom-left cross-track
-error is 1.5x TaSIL + L1's; its time-synchronized gap there is much larger (the expert's phase has no
-restoring force, so the lap lost near the corner stays lost; README, "Results"), and the test does
-not claim it. The same four claims hold on the rigid body.
+What does not hold, on either plant: the issue's "imitation gap away from the unsafe corner stays close to
+TaSIL + L1" in its time-synchronized sense. The reference run (results/paper, N = 100) measures
+imitation_gap_far_mean 0.575 vs 0.085 m on the linear plant and 0.627 vs 0.080 m on the rigid body: the
+expert's phase has no restoring force, so the arc lost near the corner stays lost (README, "What does not
+match, and why"). The test records that it fails (by more than 3x), so that a change that made it hold
+would show here and in the README. The same claims, and the same failure, hold on the rigid body.
 """
 
 import json
 import math
+from pathlib import Path
 
+import jsonschema
 import pytest
 
 from drsil_mj.config import ConfigError
-from drsil_mj.evaluation.summary import validate_summary
+from drsil_mj.evaluation.summary import SUMMARY_SCHEMA, validate_summary
 from drsil_mj.presentation.cli import main
 
 
@@ -55,11 +60,14 @@ def test_the_papers_qualitative_claims(paper, plant):
     assert drs["violation_rate"] < min(unc["violation_rate"], l1["violation_rate"])  # 4.
     assert drs["violation_rate"] < delta_s
     assert drs["tracking_rmse_far"] < 2.0 * l1["tracking_rmse_far"]
+    # the time-synchronized gap there does not stay close (module docstring; README): recorded, not claimed
+    assert drs["imitation_gap_far_mean"] > 3.0 * l1["imitation_gap_far_mean"]
 
 
 def test_summary_schema_and_report_files(paper):
     out, summary = paper
     validate_summary(summary)
+    jsonschema.validate(summary, SUMMARY_SCHEMA)  # the published JSON Schema, by a standard validator
     assert {(c["plant"], c["case"]) for c in summary["cases"]} == {
         (p, c) for p in ("linear", "mujoco")
         for c in ("tasil_nominal", "tasil_uncertain", "tasil_l1_uncertain", "drs_tasil_l1_uncertain")}
@@ -79,20 +87,37 @@ def test_summary_schema_and_report_files(paper):
     assert not list(out.parent.glob(".paper.tmp-*"))
 
 
+def test_the_committed_reference_summary_follows_the_schema():
+    summary = json.loads((Path(__file__).parents[1] / "results" / "paper" / "summary.json").read_text())
+    validate_summary(summary)
+    jsonschema.validate(summary, SUMMARY_SCHEMA)
+
+
 def test_schema_rejects_what_it_should():
     good = {"cases": [{"plant": "linear", "case": "x", "metrics": {
         **{k: {"value": 0.1, "ci95": [0.0, 0.2]} for k in __import__("drsil_mj.evaluation.metrics",
                                                                       fromlist=["METRIC_KEYS"]).METRIC_KEYS},
         "n_rollouts": 3, "n_diverged": 0, "seed": 0}}], "config": {}}
     validate_summary(good)
+    jsonschema.validate(good, SUMMARY_SCHEMA)
     bad = json.loads(json.dumps(good))
     del bad["cases"][0]["metrics"]["violation_rate"]
     with pytest.raises(ValueError, match="missing metric 'violation_rate'"):
         validate_summary(bad)
+    with pytest.raises(jsonschema.ValidationError, match="violation_rate"):
+        jsonschema.validate(bad, SUMMARY_SCHEMA)
     bad = json.loads(json.dumps(good))
     bad["cases"][0]["plant"] = "gazebo"
     with pytest.raises(ValueError, match="plant"):
         validate_summary(bad)
+    with pytest.raises(jsonschema.ValidationError, match="gazebo"):
+        jsonschema.validate(bad, SUMMARY_SCHEMA)
+    bad = json.loads(json.dumps(good))
+    bad["cases"][0]["metrics"]["seed"] = 0.5
+    with pytest.raises(ValueError, match="seed"):
+        validate_summary(bad)
+    with pytest.raises(jsonschema.ValidationError, match="integer"):
+        jsonschema.validate(bad, SUMMARY_SCHEMA)
     bad = json.loads(json.dumps(good))
     bad["cases"][0]["metrics"]["tracking_rmse"]["ci95"] = [0.3, 0.1]
     with pytest.raises(ValueError, match="low > high"):
