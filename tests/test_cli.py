@@ -43,3 +43,19 @@ def test_bad_settings_fail_before_work(tmp_path, capsys):
     assert "unknown option" in capsys.readouterr().err
     assert main(["demos", "--out", str(tmp_path / "x.npz"), "--seed", "-1"]) == 2
     assert not (tmp_path / "x.npz").exists()
+
+
+def test_train_help_states_the_true_defaults():
+    """Every number a `drsil-mj train` flag's help gives as its default is TrainConfig's default."""
+    import re
+
+    from drsil_mj.learning.train import TrainConfig
+    from drsil_mj.presentation.cmd_train import _FLAGS
+
+    defaults, checked = TrainConfig(), 0
+    for flag, field, _, help_text in _FLAGS:
+        m = re.search(r"\(default:? ([-+0-9.e]+)[;)]", help_text)
+        if m:
+            assert float(m.group(1)) == getattr(defaults, field), (flag, help_text, getattr(defaults, field))
+            checked += 1
+    assert checked >= 10

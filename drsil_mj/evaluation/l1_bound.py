@@ -17,7 +17,17 @@ projection is 1-Lipschitz, so a full-state bound is valid but only more conserva
 full-state distance mixes m, m/s, rad and rad/s and is dominated by the body-rate noise and by
 the body-rate transient when the epistemic disturbance switches on at t = 0: measured with the
 expert (n_samples = 200), full state 0.43 with L1-DRAC vs 0.39 without, position 0.037 vs 0.077;
-a full-state rho_L ~ 0.5 would tighten x <= 0.8 by ~2 m and leave no feasible circle. Its 95 % interval is a basic (pivotal) bootstrap over rollouts (resampling
+a full-state rho_L ~ 0.5 would tighten x <= 0.8 by ~2 m and leave no feasible circle. (Training uses
+the same rho_L as the radius of eq. 10's balls, where the adversary moves the whole state: those balls
+are position-sized too.)
+
+Epistemic realizations. Each rollout of the true system draws its own realization of H_mu, so the
+cloud is a sample of the law over the noise and the realization together: the law over which the
+evaluations count violations. The paper's W2 is for one fixed (unknown) H_mu, a law over the noise
+alone; holding one realization fixed gives a larger distance (TaSIL policy: 0.06-0.13 m for six
+realizations against 0.04 m over the mixture, two initial conditions, n_samples = 100).
+
+The estimate's 95 % interval is a basic (pivotal) bootstrap over rollouts (resampling
 both clouds) of the max over the ``bootstrap_times`` largest points of each curve: resamples
 repeat points, which biases their empirical W2 upward, and the basic interval corrects for
 that shift where the percentile interval would not even contain the estimate. The empirical

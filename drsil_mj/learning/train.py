@@ -125,7 +125,7 @@ class TrainConfig(Config):
     dual_rate: float = 0.5
     """Dual update rate in [0, 1] of log gamma towards transport = rho_L (0: gamma fixed)."""
     gamma_mode: str = "per-state"
-    """per-state (one gamma per expert state and order: eq. 10's balls) or shared (one per order)."""
+    """per-state (one gamma per expert state: each state's own ball of eq. 10) or shared (one gamma for all states)."""
     perturb: str = "state"
     """What the adversary perturbs: state (x, DESIGN.md) or all (x and d)."""
     ascent_objective: str = "loss"

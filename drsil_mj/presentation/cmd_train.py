@@ -1,7 +1,7 @@
 """``drsil-mj train``: train an imitation policy (bc, tasil, dr-tasil, drs-tasil) into a run directory.
 
     drsil-mj train [--method tasil] [--demos PATH] [--out results/train] [--seed 0] [--device cpu]
-                   [--p 1] [--iterations 1000] [--lambda 0.5] [--rho 0] ... [--config FILE] [--set train.field=value]
+                   [--p 1] [--iterations 1000] [--lambda 0.6] [--rho 0] ... [--config FILE] [--set train.field=value]
 
 Every field of :class:`drsil_mj.learning.train.TrainConfig` is a flag (``--ascent-steps``
 for ``ascent_steps``, ``--lambda`` for ``safety_weight``; the network's fields are
@@ -40,7 +40,7 @@ _FLAGS: tuple[tuple[str, str, Any, str], ...] = (
     ("--rho-a-initial", "rho_a_initial", int, "initial conditions of the rho_a Monte Carlo (default 16)"),
     ("--rho-a-noise", "rho_a_noise", int, "noise paths per initial condition of the rho_a Monte Carlo (default 16)"),
     ("--delta-s", "delta_s", float, "risk level delta_s in (0, 1) (default 0.1)"),
-    ("--lambda", "safety_weight", float, "safety weight lambda >= 0 of eq. (15), drs-tasil (default 0.5)"),
+    ("--lambda", "safety_weight", float, "safety weight lambda >= 0 of eq. (15), drs-tasil (default 0.6)"),
     ("--penalty", "penalty", str, "penalty: relu (default), elu or softplus"),
     ("--penalty-sharpness", "penalty_sharpness", float, "sharpness (1/m) of elu / softplus (default 100)"),
     ("--safety-horizon", "safety_horizon", int, "planner steps of the penalized predictions (default 1)"),
