@@ -47,18 +47,18 @@ def check_bool(owner: str, field: str, value: Any) -> bool:
     return value
 
 
-def check_finite(owner: str, field: str, value: Any) -> float:
-    """Return ``value`` as a float; reject non-numbers, NaN and infinities."""
+def check_finite(owner: str, field: str, value: Any, allowed: str = "") -> float:
+    """Return ``value`` as a float; reject non-numbers, NaN and infinities (``allowed``: the range, for the message)."""
     if isinstance(value, bool) or not isinstance(value, Real):
-        raise ConfigError(f"{_where(owner, field)} must be a finite real number, got {value!r}")
+        raise ConfigError(f"{_where(owner, field)} must be a finite real number{allowed}, got {value!r}")
     if not math.isfinite(float(value)):
-        raise ConfigError(f"{_where(owner, field)} must be finite, got {value!r}")
+        raise ConfigError(f"{_where(owner, field)} must be finite{allowed}, got {value!r}")
     return float(value)
 
 
 def check_positive(owner: str, field: str, value: Any) -> float:
     """A finite number > 0."""
-    v = check_finite(owner, field, value)
+    v = check_finite(owner, field, value, " and > 0")
     if not v > 0:
         raise ConfigError(f"{_where(owner, field)} must be > 0 (finite), got {value!r}")
     return v
@@ -66,7 +66,7 @@ def check_positive(owner: str, field: str, value: Any) -> float:
 
 def check_nonnegative(owner: str, field: str, value: Any) -> float:
     """A finite number >= 0."""
-    v = check_finite(owner, field, value)
+    v = check_finite(owner, field, value, " and >= 0")
     if not v >= 0:
         raise ConfigError(f"{_where(owner, field)} must be >= 0 (finite), got {value!r}")
     return v
@@ -76,11 +76,11 @@ def check_range(
     owner: str, field: str, value: Any, lo: float, hi: float, *, lo_open: bool = False, hi_open: bool = False
 ) -> float:
     """A finite number in the interval [lo, hi] (ends open where asked)."""
-    v = check_finite(owner, field, value)
+    interval = f"{'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
+    v = check_finite(owner, field, value, f" in {interval}")
     ok_lo = v > lo if lo_open else v >= lo
     ok_hi = v < hi if hi_open else v <= hi
     if not (ok_lo and ok_hi):
-        interval = f"{'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
         raise ConfigError(f"{_where(owner, field)} must lie in {interval}, got {value!r}")
     return v
 
@@ -124,16 +124,22 @@ def check_divides(fast_name: str, fast: float, slow_name: str, slow: float) -> i
     return periods_ratio(fast_name, fast, slow_name, slow)
 
 
-def _coerce(tp: Any, value: Any) -> Any:
-    """Turn JSON-ish data into the declared field type (tuples, nested configs)."""
+def _coerce(tp: Any, value: Any, where: str = "") -> Any:
+    """Turn JSON-ish data into the declared field type (tuples, nested configs); ``where`` names the field.
+
+    A tuple field needs a list (or tuple): a number or a string there is an error naming the field.
+    """
     origin = typing.get_origin(tp)
     if isinstance(tp, type) and issubclass(tp, Config) and isinstance(value, Mapping):
         return tp.from_dict(value)
-    if origin is tuple and isinstance(value, (list, tuple)):
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where} must be a list, got {value!r}")
         args = typing.get_args(tp)
         if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_coerce(args[0], v) for v in value)
-        return tuple(value)
+            return tuple(_coerce(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
+        return tuple(_coerce(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value))) + tuple(
+            value[len(args):])  # a wrong length is left to the config's own check, which says what it holds
     if origin is typing.Union:
         for arg in typing.get_args(tp):
             if arg is type(None) and value is None:
@@ -166,7 +172,7 @@ class Config:
                 f"allowed: {', '.join(allowed)}"
             )
         hints = typing.get_type_hints(cls)
-        kwargs = {k: _coerce(hints.get(k, Any), v) for k, v in data.items()}
+        kwargs = {k: _coerce(hints.get(k, Any), v, f"{cls.__name__}.{k}") for k, v in data.items()}
         return cls(**kwargs)
 
     def to_dict(self) -> dict[str, Any]:

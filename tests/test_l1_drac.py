@@ -196,12 +196,15 @@ def test_discretized_predictor_and_filter_match_fine_integration(model, rng, T_s
 
 @pytest.mark.parametrize(
     "kwargs, fragment",
-    [({"omega": 0.0}, "omega"), ({"omega": math.inf}, "omega"), ({"T_s": -0.01}, "T_s"),
-     ({"lambda_s": math.nan}, "lambda_s"), ({"adaptation": "fast"}, "adaptation")],
+    [({"omega": 0.0}, "omega"), ({"omega": math.inf}, "omega"), ({"omega": -5.0}, "omega"),
+     ({"T_s": -0.01}, "T_s"), ({"T_s": 0.0}, "T_s"), ({"T_s": math.inf}, "T_s"), ({"T_s": math.nan}, "T_s"),
+     ({"lambda_s": math.nan}, "lambda_s"), ({"lambda_s": 0.0}, "lambda_s"), ({"lambda_s": -5.0}, "lambda_s"),
+     ({"lambda_s": math.inf}, "lambda_s"), ({"adaptation": "fast"}, "adaptation")],
 )
 def test_bad_parameters_rejected(kwargs, fragment):
-    with pytest.raises(ConfigError, match=fragment):
+    with pytest.raises(ConfigError, match=fragment) as e:
         L1Config(**kwargs)
+    assert "L1Config" in str(e.value)  # the message names the config and the field
 
 
 def test_T_s_must_be_a_multiple_of_dt(model):
