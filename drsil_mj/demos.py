@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import zipfile
 from pathlib import Path
 from typing import Any, Optional
 
@@ -136,6 +137,9 @@ class Demonstrations:
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"no demonstrations file at {path}")
+        if not zipfile.is_zipfile(path):
+            raise ValueError(f"{path} is not a readable demonstrations .npz file (not a zip archive; "
+                             "`drsil-mj demos` writes one)")
         try:
             with np.load(path, allow_pickle=False) as f:
                 data = {k: f[k] for k in f.files}

@@ -2,6 +2,9 @@
 
 Every writer goes through :func:`atomic_path`, which yields a temporary path in the
 target's directory and renames it over the target only once the block finished.
+:func:`check_output_file` and :func:`check_output_directory` check an output path before any
+work starts, so that a run never fails at its end for want of a place to write, and never
+replaces a directory that is not an earlier result of its own kind.
 """
 
 from __future__ import annotations
@@ -13,7 +16,13 @@ import secrets
 from pathlib import Path
 from typing import Any, Iterator
 
-__all__ = ["atomic_path", "write_json", "write_text"]
+from .config import ConfigError
+
+#: The file every results directory of ``reproduce`` and ``bench`` holds: what marks it as one that a
+#: later run may replace.
+RESULT_MARKER = "summary.json"
+
+__all__ = ["RESULT_MARKER", "atomic_path", "check_output_directory", "check_output_file", "write_json", "write_text"]
 
 
 @contextlib.contextmanager
@@ -56,3 +65,51 @@ def write_text(path: "str | os.PathLike[str]", text: str) -> Path:
 
 def write_json(path: "str | os.PathLike[str]", data: Any) -> Path:
     return write_text(path, json.dumps(data, indent=2, sort_keys=False) + "\n")
+
+
+def _check_parents(path: Path, flag: str) -> None:
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ConfigError(f"{flag} {path}: {parent} is a file, not a directory")
+            return
+
+
+def _check_name(path: Path, flag: str, kind: str) -> None:
+    if path.name in ("", ".", ".."):
+        raise ConfigError(f"{flag} must name a {kind}, got {str(path)!r}")
+
+
+def check_output_file(path: "str | os.PathLike[str]", flag: str = "--out") -> Path:
+    """``path`` as a file to (over)write: not a directory, and below directories (or nothing) only."""
+    p = Path(path)
+    _check_name(p, flag, "file")
+    if p.is_dir():
+        raise ConfigError(f"{flag} {p} is a directory; name the file to write")
+    _check_parents(p, flag)
+    return p
+
+
+def check_output_directory(path: "str | os.PathLike[str]", flag: str = "--out", *, replaces: bool = False) -> Path:
+    """``path`` as a directory to write into (``replaces``: to replace as a whole).
+
+    A run that replaces its output directory (``reproduce``, ``bench``) refuses, before any work,
+    one that holds anything but an earlier result (no :data:`RESULT_MARKER` in it), and the current
+    directory or one above it: a mistyped ``--out`` must never delete someone's files.
+    """
+    p = Path(path)
+    _check_name(p, flag, "directory")
+    if p.exists() and not p.is_dir():
+        raise ConfigError(f"{flag} {p} exists and is not a directory")
+    _check_parents(p, flag)
+    if replaces and p.is_dir():
+        here = Path.cwd().resolve()
+        if p.resolve() == here or p.resolve() in here.parents:
+            raise ConfigError(f"{flag} {p} is the current directory or above it; the run replaces its whole "
+                              "output directory, so name a directory of its own (e.g. results/paper)")
+        if any(p.iterdir()) and not (p / RESULT_MARKER).is_file():
+            raise ConfigError(f"{flag} {p} is a non-empty directory without a {RESULT_MARKER}, so not an earlier "
+                              "result; the run replaces its whole output directory, so it leaves this one alone: "
+                              "name another directory, or empty this one")
+    return p
+

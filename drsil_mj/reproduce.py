@@ -24,10 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import platform
-import sys
 import time
-from importlib import metadata
 from pathlib import Path
 from typing import Any, Callable, Optional
 
@@ -35,8 +32,8 @@ from .config import Config, ConfigError, check_bool, check_choice, check_int
 from .evaluation.cases import PAPER_CASES, PLANTS
 from .evaluation.l1_bound import RhoConfig
 from .evaluation.summary import markdown_table, summary_csv, validate_summary
-from .io import write_json, write_text
-from .stages import StageCache, write_directory
+from .io import check_output_directory, write_json, write_text
+from .stages import StageCache, provenance, write_directory
 
 __all__ = ["ReproduceConfig", "reproduce"]
 
@@ -65,23 +62,17 @@ class ReproduceConfig(Config):
             raise ConfigError(f"{o}.plants must name at least one plant of {', '.join(PLANTS)}")
         for i, p in enumerate(self.plants):
             check_choice(o, f"plants[{i}]", p, PLANTS)
+        if len(set(self.plants)) != len(self.plants):
+            raise ConfigError(f"{o}.plants names a plant more than once: {list(self.plants)}")
         object.__setattr__(self, "plants", tuple(self.plants))
         check_bool(o, "calibrate", self.calibrate)
         if not isinstance(self.rho, RhoConfig):
             raise ConfigError(f"{o}.rho must be a RhoConfig")
         check_int(o, "n_bootstrap", self.n_bootstrap, minimum=0)
         check_bool(o, "video", self.video)
-
-
-def _versions() -> dict[str, str]:
-    out = {"python": sys.version.split()[0], "platform": platform.platform(), "machine": platform.machine()}
-    for pkg in ("drsil-mj", "numpy", "scipy", "torch", "mujoco", "dm-control", "control", "pot", "matplotlib",
-                "imageio", "imageio-ffmpeg"):
-        try:
-            out[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            out[pkg] = "not installed"
-    return out
+        if self.video and "mujoco" not in self.plants:
+            raise ConfigError(f"{o}.video renders the rigid-body rollouts, so plants must include 'mujoco'; "
+                              f"got {list(self.plants)}")
 
 
 def reproduce(
@@ -101,7 +92,9 @@ def reproduce(
     base_train = settings["train"]
     if "mujoco" in cfg.plants:
         from .plant.mujoco import MujocoConfig  # noqa: F401  (fail early if MuJoCo is missing)
-    out = Path(out)
+    out = check_output_directory(out, replaces=True)
+    if cache is not None:
+        check_output_directory(cache, "--cache")
     stages = StageCache(Path(cache) if cache is not None else out.parent / ".cache" / out.name, log=log)
     exp = Experiment(settings, stages, log=log)
     t_start = time.perf_counter()
@@ -188,4 +181,4 @@ def _write_report(tmp: Path, summary: dict[str, Any], evaluations: dict[str, dic
         render_mosaic(evs, task, tmp / "mosaic.mp4", rollout=i, config=VideoConfig(width=320, height=240, fps=30))
         render_mosaic(evs, task, tmp / "mosaic.gif", rollout=i, config=VideoConfig(width=200, height=150, fps=10),
                       announce=None)
-    write_json(tmp / "provenance.json", {"command": command or " ".join(sys.argv), "versions": _versions()})
+    write_json(tmp / "provenance.json", provenance(command))

@@ -16,12 +16,17 @@ import functools
 import hashlib
 import json
 import os
+import platform
 import shutil
+import sys
 import time
+from importlib import metadata
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-__all__ = ["StageCache", "code_version", "replace_directory", "write_directory"]
+from .io import check_output_directory
+
+__all__ = ["StageCache", "code_version", "provenance", "replace_directory", "write_directory"]
 
 
 @functools.lru_cache(maxsize=1)
@@ -80,7 +85,7 @@ def write_directory(out: "str | os.PathLike[str]", write: Callable[[Path], None]
     logs, if any) what :func:`replace_directory` returns: the names an earlier ``out`` held that
     this one does not.
     """
-    out = Path(out)
+    out = check_output_directory(out, replaces=True)  # checked at the start of the run too; again, before replacing
     with _scratch(out.with_name(f".{out.name}.tmp-{os.getpid()}")) as tmp:
         write(tmp)
         dropped = replace_directory(tmp, out)
@@ -120,3 +125,15 @@ def replace_directory(src: Path, dst: Path) -> list[str]:
     if backup.exists():
         shutil.rmtree(backup)
     return dropped
+
+
+def provenance(command: "str | None" = None) -> dict[str, Any]:
+    """What made a results directory: the command (default: this process's) and the package versions."""
+    versions = {"python": sys.version.split()[0], "platform": platform.platform(), "machine": platform.machine()}
+    for pkg in ("drsil-mj", "numpy", "scipy", "torch", "mujoco", "dm-control", "control", "pot", "matplotlib",
+                "imageio", "imageio-ffmpeg"):
+        try:
+            versions[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            versions[pkg] = "not installed"
+    return {"command": command or " ".join(sys.argv), "versions": versions}

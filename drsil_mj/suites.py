@@ -31,6 +31,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import os
+import sysconfig
 import time
 import tomllib
 from pathlib import Path
@@ -40,15 +41,25 @@ from .config import ConfigError
 from .evaluation.cases import CASES_BY_NAME, PLANTS, Case
 from .evaluation.metrics import METRIC_KEYS
 from .evaluation.summary import markdown_table, summary_csv, validate_summary
-from .io import write_json, write_text
+from .io import check_output_directory, write_json, write_text
 from .learning.methods import METHODS, ROBUST_METHODS
-from .stages import StageCache, write_directory
+from .stages import StageCache, provenance, write_directory
 
-__all__ = ["CONDITIONS", "METHODS", "Suite", "load_suite", "run_suite", "SUITES_DIR"]
+__all__ = ["CONDITIONS", "METHODS", "Suite", "check_overrides", "load_suite", "run_suite", "suites_dir", "SUITES_DIR"]
 
 #: Operating conditions: (uncertain, l1).
 CONDITIONS = {"nominal": (False, False), "uncertain": (True, False), "uncertain_l1": (True, True)}
-SUITES_DIR = Path(__file__).resolve().parent.parent / "benchmarks"
+
+
+def suites_dir(source: Optional[Path] = None, installed: Optional[Path] = None) -> Path:
+    """The shipped suites: ``benchmarks/`` of the source tree (a checkout, ``pip install -e .``), else the
+    copies that a regular install puts under ``<prefix>/share/drsil-mj/benchmarks/`` (pyproject's data-files)."""
+    source = source or Path(__file__).resolve().parent.parent / "benchmarks"
+    installed = installed or Path(sysconfig.get_path("data")) / "share" / "drsil-mj" / "benchmarks"
+    return source if (source / "paper.toml").is_file() or not installed.is_dir() else installed
+
+
+SUITES_DIR = suites_dir()
 _TOP_KEYS = ("name", "description", "plants", "n", "eval_seed", "training_seeds", "policies", "conditions", "cases",
              "calibrate", "sweep", "figure", "settings")
 _FIGURE_KEYS = ("x", "metrics", "kind")
@@ -101,6 +112,21 @@ def _seed(where: str, v: Any) -> int:
     return v
 
 
+def _names(where: str, v: Any, what: str, allowed: Any) -> tuple[str, ...]:
+    """A non-empty list of distinct names, each one of ``allowed`` (``what``: e.g. "policy", for the messages)."""
+    allowed = tuple(allowed)
+    if not isinstance(v, list) or not v:
+        raise _err(where, f"must be a non-empty list of {what} names (e.g. [{allowed[0]!r}]), got {v!r}; "
+                          f"allowed: {', '.join(allowed)}")
+    for x in v:
+        if x not in allowed:
+            raise _err(where, f"unknown {what} {x!r}; allowed: {', '.join(allowed)}")
+    repeated = sorted({x for x in v if v.count(x) > 1})
+    if repeated:
+        raise _err(where, f"names {', '.join(map(repr, repeated))} more than once")
+    return tuple(v)
+
+
 def resolve_suite_path(spec: "str | os.PathLike[str]") -> Path:
     """A suite name (``benchmarks/<name>.toml``) or a path to a TOML file."""
     p = Path(spec)
@@ -121,8 +147,8 @@ def load_suite(spec: "str | os.PathLike[str]") -> Suite:
 
     path = resolve_suite_path(spec)
     try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise ConfigError(f"suite file {path} does not parse: {e}") from e
     where = str(path)
     unknown = sorted(set(data) - set(_TOP_KEYS))
@@ -130,12 +156,7 @@ def load_suite(spec: "str | os.PathLike[str]") -> Suite:
         raise _err(where, f"unknown key(s) {', '.join(map(repr, unknown))}; allowed: {', '.join(_TOP_KEYS)}")
     if not isinstance(data.get("name"), str) or not data["name"]:
         raise _err(where, "needs a 'name' (a non-empty string)")
-    plants = tuple(data.get("plants", PLANTS))
-    for p in plants:
-        if p not in PLANTS:
-            raise _err(f"{where}: plants", f"must be among {', '.join(PLANTS)}, got {p!r}")
-    if not plants:
-        raise _err(f"{where}: plants", "must name at least one plant")
+    plants = _names(f"{where}: plants", data.get("plants", list(PLANTS)), "plant", PLANTS)
     n = _positive_int(f"{where}: n", data.get("n", 100))
     eval_seed = _seed(f"{where}: eval_seed", data.get("eval_seed", 0))
     seeds = data.get("training_seeds", [0, 1, 2])
@@ -146,21 +167,13 @@ def load_suite(spec: "str | os.PathLike[str]") -> Suite:
     if "cases" in data:
         if "policies" in data or "conditions" in data:
             raise _err(where, "give either 'cases' or 'policies' + 'conditions', not both")
-        for c in data["cases"]:
-            if c not in CASES_BY_NAME:
-                raise _err(f"{where}: cases", f"unknown case {c!r}; allowed: {', '.join(CASES_BY_NAME)}")
-            runs.append(CASES_BY_NAME[c])
+        runs = [CASES_BY_NAME[c] for c in _names(f"{where}: cases", data["cases"], "case", CASES_BY_NAME)]
     else:
-        policies = data.get("policies")
-        if not isinstance(policies, list) or not policies:
+        if "policies" not in data:
             raise _err(where, f"needs 'policies' (a non-empty list of {', '.join(METHODS)}) or 'cases'")
-        conditions = data.get("conditions", ["uncertain_l1"])
-        for m in policies:
-            if m not in METHODS:
-                raise _err(f"{where}: policies", f"unknown policy {m!r}; allowed: {', '.join(METHODS)}")
-        for c in conditions:
-            if c not in CONDITIONS:
-                raise _err(f"{where}: conditions", f"unknown condition {c!r}; allowed: {', '.join(CONDITIONS)}")
+        policies = _names(f"{where}: policies", data["policies"], "policy", METHODS)
+        conditions = _names(f"{where}: conditions", data.get("conditions", ["uncertain_l1"]), "condition",
+                            CONDITIONS)
         runs = [Case(f"{m}_{c}", m, *CONDITIONS[c]) for m in policies for c in conditions]
     calibrate = data.get("calibrate", True)
     if not isinstance(calibrate, bool):
@@ -173,15 +186,19 @@ def load_suite(spec: "str | os.PathLike[str]") -> Suite:
             raise _err(f"{where}: sweep", f"parameter {key!r} must be 'section.field'")
         if not isinstance(values, list) or not values:
             raise _err(f"{where}: sweep.{key}", f"must be a non-empty list of values, got {values!r}")
-    figure = dict(data.get("figure", {}))
+    figure = data.get("figure", {})
+    if not isinstance(figure, dict):
+        raise _err(f"{where}: figure", f"must be a table (x, metrics, kind), got {figure!r}")
+    figure = dict(figure)
     unknown = sorted(set(figure) - set(_FIGURE_KEYS))
     if unknown:
         raise _err(f"{where}: figure", f"unknown key(s) {', '.join(map(repr, unknown))}; allowed: "
                    f"{', '.join(_FIGURE_KEYS)}")
-    figure.setdefault("metrics", ["imitation_gap_mean", "violation_rate"])
-    for m in figure["metrics"]:
-        if m not in METRIC_KEYS:
-            raise _err(f"{where}: figure.metrics", f"unknown metric {m!r}; allowed: {', '.join(METRIC_KEYS)}")
+    figure["metrics"] = list(_names(f"{where}: figure.metrics", figure.get("metrics", ["imitation_gap_mean",
+                                                                                       "violation_rate"]),
+                                    "metric", METRIC_KEYS))
+    if figure.get("kind") == "tradeoff" and len(figure["metrics"]) != 2:
+        raise _err(f"{where}: figure.metrics", f"a tradeoff figure plots two metrics, got {figure['metrics']!r}")
     figure.setdefault("kind", "lines")
     if figure["kind"] not in ("lines", "tradeoff"):
         raise _err(f"{where}: figure.kind", f"must be 'lines' or 'tradeoff', got {figure['kind']!r}")
@@ -189,6 +206,8 @@ def load_suite(spec: "str | os.PathLike[str]") -> Suite:
         figure.setdefault("x", next(iter(sweep)))
         if figure["x"] not in sweep:
             raise _err(f"{where}: figure.x", f"must be one of the swept parameters {', '.join(sweep)}")
+    elif "x" in figure:
+        raise _err(f"{where}: figure.x", "names the swept parameter on the x axis, but the suite has no [sweep]")
     settings = data.get("settings", {})
     if not isinstance(settings, dict) or not all(isinstance(v, dict) for v in settings.values()):
         raise _err(f"{where}: settings", "must be a table of sections, each a table of fields")
@@ -203,6 +222,23 @@ def load_suite(spec: "str | os.PathLike[str]") -> Suite:
     return suite
 
 
+def check_overrides(suite: Suite, overrides: Mapping[str, Mapping[str, Any]]) -> None:
+    """Settings given on top of a suite (``--set``, ``--config``): none of them a swept parameter (it would
+    replace every point's value, and mislabel the rows), and valid at every point."""
+    from .presentation.settings import build, merge
+
+    swept = sorted(k for k in suite.sweep if k.split(".", 1)[1] in overrides.get(k.split(".", 1)[0], {}))
+    if swept:
+        raise ConfigError(f"the settings given on top of suite {suite.name!r} set {', '.join(swept)}, which the suite "
+                          f"sweeps ({'; '.join(f'{k} = {suite.sweep[k]}' for k in swept)}); drop them, or change "
+                          "the suite's [sweep]")
+    for point in suite.points():
+        try:
+            build(merge(suite.settings_at(point), overrides))
+        except ConfigError as e:
+            raise ConfigError(f"suite {suite.name!r}, point {point or '(no sweep)'}: {e}") from e
+
+
 def run_suite(
     suite: Suite,
     *,
@@ -210,13 +246,19 @@ def run_suite(
     cache: "str | os.PathLike[str] | None" = None,
     overrides: Optional[Mapping[str, Mapping[str, Any]]] = None,
     log: Callable[[str], None] = print,
+    command: Optional[str] = None,
 ) -> dict[str, Any]:
-    """Train, calibrate and evaluate every point; write summary.json/csv/md and the figures to ``out``."""
+    """Train, calibrate and evaluate every point; write summary.json/csv/md, provenance.json and the figures
+    to ``out``."""
     from .learning.checkpoint import load_run_config
     from .pipeline import Experiment
     from .presentation.settings import build, merge
 
-    out = Path(out)
+    overrides = {k: dict(v) for k, v in (overrides or {}).items()}
+    check_overrides(suite, overrides)
+    out = check_output_directory(out, replaces=True)
+    if cache is not None:
+        check_output_directory(cache, "--cache")
     stages = StageCache(Path(cache) if cache is not None else out.parent / ".cache" / out.name, log=log)
     rows: list[dict[str, Any]] = []
     t0 = time.perf_counter()
@@ -225,7 +267,7 @@ def run_suite(
     points = suite.points()
     first_point = points[0]
     for point in points:
-        exp = Experiment(build(merge(suite.settings_at(point), overrides or {})), stages, log=log)
+        exp = Experiment(build(merge(suite.settings_at(point), overrides)), stages, log=log)
         for seed in suite.training_seeds:
             demos = exp.demos(seed)
             rho_changes: dict[str, Any] = {}
@@ -245,7 +287,7 @@ def run_suite(
     summary = {"cases": rows, "config": {"suite": suite.name, "description": suite.description,
                                          "file": str(suite.path), "n": suite.n, "eval_seed": suite.eval_seed,
                                          "training_seeds": list(suite.training_seeds), "sweep": suite.sweep,
-                                         "settings": suite.settings}}
+                                         "settings": suite.settings, "overrides": overrides}}
     validate_summary(summary)
     columns = ("seed", *suite.sweep)  # which training seed and sweep point each row is
     table = markdown_table(summary, columns=columns)
@@ -256,6 +298,7 @@ def run_suite(
         write_text(tmp / "summary.md", table + "\n")
         _suite_figures(tmp, suite, rows, first_evals, build(suite.settings_at(first_point))["task"])
         write_json(tmp / "timings.json", {"wall_s": {**stages.timings, "total": time.perf_counter() - t0}})
+        write_json(tmp / "provenance.json", provenance(command))
 
     write_directory(out, report, log)
     log("\n" + table)

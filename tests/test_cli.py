@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from drsil_mj.demos import Demonstrations
 from drsil_mj.presentation.cli import main
@@ -59,3 +60,90 @@ def test_train_help_states_the_true_defaults():
             assert float(m.group(1)) == getattr(defaults, field), (flag, help_text, getattr(defaults, field))
             checked += 1
     assert checked >= 10
+
+
+def test_output_paths_are_refused_before_any_work(tmp_path, capsys):
+    """A mistyped --out never deletes a directory that is not an earlier result, nor fails after the work."""
+    precious = tmp_path / "thesis"
+    precious.mkdir()
+    (precious / "notes.txt").write_text("my data")
+    a_file = tmp_path / "a.txt"
+    a_file.write_text("x")
+    for argv, fragment in (
+        (["reproduce", "--out", str(precious)], "without a summary.json"),
+        (["bench", "paper", "--out", str(precious)], "without a summary.json"),
+        (["reproduce", "--out", str(a_file)], "exists and is not a directory"),
+        (["reproduce", "--out", str(tmp_path / "paper"), "--cache", str(a_file)], "--cache"),
+        (["evaluate", "--out", str(a_file)], "exists and is not a directory"),
+        (["demos", "--out", str(tmp_path)], "is a directory; name the file"),
+        (["calibrate", "--out", str(tmp_path)], "is a directory; name the file"),
+        (["render", "--out", str(a_file / "v.mp4")], "is a file, not a directory"),
+    ):
+        assert main(argv) == 2, argv
+        assert fragment in capsys.readouterr().err, argv
+    assert (precious / "notes.txt").read_text() == "my data" and sorted(p.name for p in tmp_path.iterdir()) == [
+        "a.txt", "thesis"]  # nothing written, no stage cache started
+
+
+def test_a_settings_file_seed_is_kept_without_a_seed_flag(tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[demos]\nseed = 5\nn_rollouts = 2\nsteps = 10\n")
+    for name, extra in (("file.npz", []), ("flag.npz", ["--seed", "5"]), ("zero.npz", ["--seed", "0"])):
+        assert main(["demos", "--config", str(cfg), "--out", str(tmp_path / name), *extra]) == 0
+    a, b, c = (Demonstrations.load(tmp_path / n) for n in ("file.npz", "flag.npz", "zero.npz"))
+    assert np.array_equal(a.s, b.s) and not np.array_equal(a.s, c.s)  # the flag, when given, wins
+
+
+def test_more_bad_input_gets_a_message_not_a_traceback(tmp_path, capsys):
+    not_npz = tmp_path / "demos.json"
+    not_npz.write_text("{}")
+    run = tmp_path / "run"
+    run.mkdir()
+    yaml = tmp_path / "c.yaml"
+    yaml.write_text("uav:\n  mass: 1.0\n")
+    for argv, fragment in (
+        (["model", "--set", "uav.Q=1"], "UAVConfig.Q must be a list, got 1"),
+        (["model", "--set", "uncertainty.amplitude_ranges=[1, 2, 3, 4]"], "amplitude_ranges[0] must be a list"),
+        (["model", "--set", "reproduce.plants=linear"], "ReproduceConfig.plants must be a list, got 'linear'"),
+        (["reproduce", "--plants", "linear", "linear"], "names a plant more than once"),
+        (["reproduce", "--plants", "linear", "--video"], "plants must include 'mujoco'"),
+        (["model", "--config", str(yaml)], "is read as JSON"),
+        (["train", "--demos", str(not_npz), "--out", str(tmp_path / "t")], "not a zip archive"),
+        (["render", "--rollout", "-1"], "--rollout indices are 0 or more"),
+        (["render", "--robust-policy", "expert"], "needs --mosaic or --case drs_tasil_l1_uncertain"),
+    ):
+        assert main(argv) == 2, argv
+        assert fragment in capsys.readouterr().err, argv
+    # a policy.pt that is not a torch checkpoint
+    from drsil_mj.learning.checkpoint import load_policy
+    from drsil_mj.planner.policy import PolicyConfig
+
+    (run / "config.json").write_text(json.dumps({"train": {"policy": PolicyConfig().to_dict()}}))
+    (run / "policy.pt").write_bytes(b"\x80\x04 garbage")
+    with pytest.raises(ValueError, match="not a readable policy checkpoint .not a torch zip archive"):
+        load_policy(run)
+
+
+def test_an_unknown_mujoco_gl_is_a_message(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "MUJOCO_GL": "none"}
+    r = subprocess.run([sys.executable, "-m", "drsil_mj", "model"], env=env, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2 and "MUJOCO_GL" in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_a_policy_evaluated_under_other_settings_than_its_training_says_so(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(["train", "--out", str(run), "--iterations", "2", "--no-progress", "--set", "task.radius=1.2",
+                 "--set", "demos.n_rollouts=2", "--set", "demos.steps=10"]) == 0
+    capsys.readouterr()
+    assert main(["evaluate", "--policy", str(run), "--n", "2", "--out", str(tmp_path / "ev"),
+                 "--set", "timing.horizon=1.0"]) == 0
+    err = capsys.readouterr().err
+    assert "trained with task.radius = 1.2; this run uses 0.8" in err and "horizon" not in err
+    assert main(["evaluate", "--policy", str(run), "--n", "2", "--out", str(tmp_path / "ev2"),
+                 "--set", "timing.horizon=1.0", "--set", "task.radius=1.2"]) == 0
+    assert "warning" not in capsys.readouterr().err

@@ -69,3 +69,42 @@ def test_replacing_a_directory_reports_what_the_earlier_one_had_and_the_new_one_
     fresh = tmp_path / "fresh"
     fresh.mkdir()
     assert replace_directory(fresh, tmp_path / "none-yet") == []  # nothing replaced
+
+
+def test_output_paths_are_checked_before_any_work(tmp_path, monkeypatch):
+    from drsil_mj.config import ConfigError
+    from drsil_mj.io import check_output_directory, check_output_file
+
+    a_file = tmp_path / "a.txt"
+    a_file.write_text("x")
+    precious = tmp_path / "thesis"
+    precious.mkdir()
+    (precious / "notes.txt").write_text("my data")
+    earlier = tmp_path / "paper"
+    earlier.mkdir()
+    (earlier / "summary.json").write_text("{}")
+    (earlier / "fig1_linear.png").write_text("")
+    # files
+    assert check_output_file(tmp_path / "new" / "demos.npz") == tmp_path / "new" / "demos.npz"
+    with pytest.raises(ConfigError, match="is a directory; name the file"):
+        check_output_file(tmp_path)
+    with pytest.raises(ConfigError, match="a.txt is a file, not a directory"):
+        check_output_file(a_file / "demos.npz")
+    # directories written into
+    assert check_output_directory(precious) == precious  # evaluate adds its files beside the others
+    with pytest.raises(ConfigError, match="exists and is not a directory"):
+        check_output_directory(a_file)
+    with pytest.raises(ConfigError, match="must name a directory"):
+        check_output_directory(".")
+    # directories replaced as a whole: an earlier result or an empty one only, never the working directory
+    assert check_output_directory(earlier, replaces=True) == earlier
+    (tmp_path / "empty").mkdir()
+    assert check_output_directory(tmp_path / "empty", replaces=True) == tmp_path / "empty"
+    with pytest.raises(ConfigError, match="without a summary.json, so not an earlier result"):
+        check_output_directory(precious, replaces=True)
+    monkeypatch.chdir(earlier)
+    with pytest.raises(ConfigError, match="the current directory or above it"):
+        check_output_directory(earlier, replaces=True)
+    with pytest.raises(ConfigError, match="the current directory or above it"):
+        check_output_directory(tmp_path, replaces=True)
+    assert (precious / "notes.txt").read_text() == "my data"

@@ -1,12 +1,14 @@
 """Benchmark suites: validation before anything runs, a tiny end-to-end run, the shipped files."""
 
 import json
+import tomllib
+from pathlib import Path
 
 import pytest
 
 from drsil_mj.config import ConfigError
 from drsil_mj.presentation.cli import main
-from drsil_mj.suites import SUITES_DIR, load_suite
+from drsil_mj.suites import SUITES_DIR, load_suite, suites_dir
 
 
 def _write(tmp_path, text, name="s.toml"):
@@ -38,6 +40,13 @@ def test_shipped_suites_validate(name):
         ('name = "x"\npolicies = ["tasil"]\n[figure]\nmetrics = ["speed"]\n', "unknown metric 'speed'"),
         ('name = "x"\npolicies = ["tasil"]\nplants = ["gazebo"]\n', "plants"),
         ('name = "x"\npolicies = ["tasil"\n', "does not parse"),
+        ('name = "x"\npolicies = ["tasil"]\nplants = "linear"\n', "must be a non-empty list of plant names"),
+        ('name = "x"\ncases = "tasil_nominal"\n', "must be a non-empty list of case names"),
+        ('name = "x"\ncases = ["tasil_nominal", "tasil_nominal"]\n', "names 'tasil_nominal' more than once"),
+        ('name = "x"\npolicies = ["tasil"]\nfigure = 3\n', "figure: must be a table"),
+        ('name = "x"\npolicies = ["tasil"]\n[figure]\nx = "train.lr"\n', "has no [sweep]"),
+        ('name = "x"\npolicies = ["tasil"]\n[sweep]\n"train.lr" = [1e-3]\n[figure]\nkind = "tradeoff"\n'
+         'metrics = ["violation_rate"]\n', "a tradeoff figure plots two metrics"),
     ],
 )
 def test_bad_suites_are_rejected_before_anything_runs(tmp_path, text, fragment):
@@ -57,6 +66,12 @@ def test_bench_cli_errors_before_work(tmp_path, capsys):
     assert "positive integer" in capsys.readouterr().err and not (tmp_path / "out").exists()
     assert main(["bench", "paper", "--out", str(tmp_path / "out"), "--n", "0"]) == 2
     assert main(["bench", "paper", "--out", str(tmp_path / "out"), "--set", "train.lr=-1"]) == 2
+    assert main(["bench", "paper", "--out", str(tmp_path / "out"), "--seed", "-1"]) == 2
+    assert "--seed must be a non-negative integer" in capsys.readouterr().err
+    # a setting on top of the suite must not replace a swept parameter (every row would be mislabelled)
+    assert main(["bench", "uncertainty_sweep", "--out", str(tmp_path / "out"),
+                 "--set", "uncertainty.amplitude_scale=1.0"]) == 2
+    assert "which the suite sweeps" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
 
 
@@ -69,6 +84,7 @@ training_seeds = [0, 1]
 policies = ["bc", "tasil"]
 conditions = ["nominal", "uncertain_l1"]
 calibrate = false
+eval_seed = 3
 [sweep]
 "uncertainty.amplitude_scale" = [0.5, 2.0]
 [figure]
@@ -84,12 +100,16 @@ demos = { n_rollouts = 2, steps = 20 }
     drawn = []
     real = figures.sweep_figure
     monkeypatch.setattr(figures, "sweep_figure", lambda rows, x, m, **kw: drawn.append(kw) or real(rows, x, m, **kw))
-    assert main(["bench", str(p), "--out", str(out)]) == 0
+    assert main(["bench", str(p), "--out", str(out), "--seed", "0", "--set", "train.lr=0.002"]) == 0
     assert drawn[0]["group_key"] == "case"  # two conditions: a line per (method, condition), not one per method
     summary = json.loads((out / "summary.json").read_text())
     rows = summary["cases"]
     assert len(rows) == 2 * 2 * 2 * 2  # points x seeds x (method, condition) pairs x plants(1)
     assert {r["uncertainty.amplitude_scale"] for r in rows} == {0.5, 2.0} and {r["seed"] for r in rows} == {0, 1}
+    assert {r["metrics"]["seed"] for r in rows} == {0}  # --seed 0 replaced the suite's eval_seed = 3
+    assert summary["config"]["eval_seed"] == 0 and summary["config"]["overrides"] == {"train": {"lr": 0.002}}
+    command = json.loads((out / "provenance.json").read_text())["command"]
+    assert command.startswith("drsil-mj bench ") and command.endswith("--seed 0 --set train.lr=0.002")
     assert (out / "tiny.png").is_file() and (out / "summary.csv").is_file()
     # Each table row says which training seed and sweep point it is; the CSV's columns are unique.
     head = (out / "summary.md").read_text().splitlines()[0]
@@ -101,8 +121,19 @@ demos = { n_rollouts = 2, steps = 20 }
     assert sum(n.startswith("train-") for n in stages) == 2 * 2
 
 
-def test_the_suites_live_in_benchmarks():
+def test_the_suites_live_in_benchmarks_and_ship_with_an_install(tmp_path):
     assert SUITES_DIR.name == "benchmarks" and (SUITES_DIR / "paper.toml").is_file()
+    # a regular install (no source tree) finds the copies that pyproject's data-files put under <prefix>/share
+    source, installed = tmp_path / "src" / "benchmarks", tmp_path / "share" / "drsil-mj" / "benchmarks"
+    assert suites_dir(source, installed) == source  # neither exists: the source path, for the error to name
+    installed.mkdir(parents=True)
+    assert suites_dir(source, installed) == installed
+    source.mkdir(parents=True)
+    (source / "paper.toml").write_text("")
+    assert suites_dir(source, installed) == source
+    pyproject = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())
+    shipped = pyproject["tool"]["setuptools"]["data-files"]["share/drsil-mj/benchmarks"]
+    assert sorted(shipped) == sorted(f"benchmarks/{f.name}" for f in SUITES_DIR.glob("*.toml"))
 
 
 def test_a_tiny_tradeoff_suite(tmp_path):

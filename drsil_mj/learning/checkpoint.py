@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import zipfile
 from pathlib import Path
 
 import torch
@@ -50,6 +51,9 @@ def load_policy(run_dir: "str | os.PathLike[str]", device: "str | torch.device" 
     weights = run / "policy.pt"
     if not weights.is_file():
         raise FileNotFoundError(f"{run} lacks the checkpoint policy.pt")
+    if not zipfile.is_zipfile(weights):  # torch.save writes a zip archive
+        raise ValueError(f"{weights} is not a readable policy checkpoint (not a torch zip archive: corrupted or "
+                         "another file)")
     try:
         state = torch.load(weights, map_location="cpu", weights_only=True)
     except Exception as e:  # truncated zip, wrong magic number, disallowed pickle global, ...

@@ -24,6 +24,7 @@ from typing import Any, Callable, Optional, Sequence
 import numpy as np
 
 from ..config import ConfigError
+from ..io import check_output_directory, check_output_file
 from . import cmd_bench, cmd_calibrate, cmd_render, cmd_reproduce, cmd_train
 from .settings import build, load_settings, merge, parse_overrides
 
@@ -33,13 +34,17 @@ __all__ = ["main"]
 VERBS: dict[str, tuple[Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int], str]] = {}
 
 
-def _common(p: argparse.ArgumentParser, *, writes: bool, default_out: Optional[str] = None) -> None:
-    p.add_argument("--config", metavar="FILE", help="settings file (JSON or TOML), one table per section")
+def _common(p: argparse.ArgumentParser, *, writes: bool, default_out: Optional[str] = None,
+            out_help: Optional[str] = None, seed_default: Optional[int] = 0,
+            seed_help: str = "the run's seed (default: 0)") -> None:
+    p.add_argument("--config", metavar="FILE", help="settings file (TOML if it ends in .toml, JSON otherwise), one "
+                                                    "table per section")
     p.add_argument("--set", metavar="SECTION.FIELD=VALUE", action="append", default=[],
                    help="override one setting (repeatable), e.g. --set uav.psi_0=0.1")
     if writes:
-        p.add_argument("--out", metavar="PATH", default=default_out, help=f"output path (default: {default_out})")
-        p.add_argument("--seed", type=int, default=0, help="the run's seed (default: 0)")
+        p.add_argument("--out", metavar="PATH", default=default_out,
+                       help=out_help or f"output path (default: {default_out})")
+        p.add_argument("--seed", type=int, default=seed_default, help=seed_help)
 
 
 def _settings(args: argparse.Namespace, **cli_layer: dict[str, Any]) -> dict[str, Any]:
@@ -83,7 +88,8 @@ VERBS["model"] = (_model_parser, _model_run, "print the UAV model's matrices and
 
 # --- demos ---------------------------------------------------------------------------------
 def _demos_parser(p: argparse.ArgumentParser) -> None:
-    _common(p, writes=True, default_out="results/demos.npz")
+    _common(p, writes=True, default_out="results/demos.npz", seed_default=None,
+            seed_help="the demonstrations' seed (default: the settings' demos.seed, 0)")
     p.add_argument("--n-rollouts", type=int, help="number of demonstrations (default 10)")
     p.add_argument("--steps", type=int, help="planner steps per demonstration (default 150)")
     p.add_argument("--hessian", action="store_true", help="also store the expert Hessians (TaSIL p = 2)")
@@ -94,7 +100,9 @@ def _demos_run(args: argparse.Namespace) -> int:
 
     demos_layer = {k: v for k, v in dict(n_rollouts=args.n_rollouts, steps=args.steps,
                                          hessian=True if args.hessian else None).items() if v is not None}
-    demos_layer["seed"] = _seed(args.seed)
+    if args.seed is not None:  # a flag overrides the settings file's [demos] seed; no flag keeps it
+        demos_layer["seed"] = _seed(args.seed)
+    check_output_file(args.out)
     cfg = _settings(args, demos=demos_layer)
     data = generate_demonstrations(cfg["demos"], uav=cfg["uav"], timing=cfg["timing"], task=cfg["task"],
                                    expert=cfg["expert"])
@@ -122,9 +130,28 @@ def _load_planner(spec: str, cfg: dict[str, Any]) -> Any:
 
     if spec == "expert":
         return ExpertPlanner(cfg["task"], cfg["expert"], cfg["timing"].planner_period)
-    from ..learning.checkpoint import load_policy
+    from ..learning.checkpoint import load_policy, load_run_config
 
-    return load_policy(spec)
+    policy = load_policy(spec)
+    for line in _trained_elsewhere(load_run_config(spec), cfg):
+        print(f"warning: {line}", file=sys.stderr)
+    return policy
+
+
+def _trained_elsewhere(run: dict[str, Any], cfg: dict[str, Any]) -> list[str]:
+    """The settings a policy was trained under (its run's config.json) that differ from this run's: the UAV,
+    the task and the timing of the planner (the horizon may differ). Evaluating elsewhere may be the point
+    (a robustness test), so these are warnings."""
+    out = []
+    for section, skip in (("uav", ()), ("task", ()), ("timing", ("horizon",))):
+        trained, now = run.get(section), cfg[section].to_dict()
+        if not isinstance(trained, dict):
+            continue
+        for field, value in now.items():
+            if field not in skip and field in trained and trained[field] != value:
+                out.append(f"the policy was trained with {section}.{field} = {trained[field]!r}; this run uses "
+                           f"{value!r}")
+    return out
 
 
 def _evaluate_run(args: argparse.Namespace) -> int:
@@ -134,6 +161,7 @@ def _evaluate_run(args: argparse.Namespace) -> int:
     if args.n < 1:
         raise ConfigError(f"--n must be a positive integer, got {args.n}")
     seed = _seed(args.seed)
+    check_output_directory(args.out)
     cfg = _settings(args)
     model = UAVModel(cfg["uav"], cfg["timing"])
     planner = _load_planner(args.policy, cfg)
@@ -200,6 +228,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return run(args)
     except (ConfigError, FileNotFoundError, ValueError) as e:
         print(f"drsil-mj {args.verb}: error: {e}", file=sys.stderr)
+        return 2
+    except RuntimeError as e:
+        if "MUJOCO_GL" not in str(e):  # mujoco refuses, at import, a MUJOCO_GL it does not know
+            raise
+        print(f"drsil-mj {args.verb}: error: {e}; use MUJOCO_GL=egl or MUJOCO_GL=osmesa for offscreen rendering, "
+              "or unset it", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"drsil-mj {args.verb}: interrupted; no partial result file was left behind", file=sys.stderr)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import shlex
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -11,7 +12,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("suite", nargs="?", default="paper",
                    help="suite name (benchmarks/<name>.toml: paper, uncertainty_sweep, demos_sweep, rho_sweep) "
                         "or a .toml path (default: paper)")
-    _common(p, writes=True, default_out=None)
+    _common(p, writes=True, default_out=None, out_help="output directory (default: results/bench/<suite name>)",
+            seed_default=None, seed_help="evaluation seed (default: the suite's eval_seed; the training seeds are "
+                                         "the suite's training_seeds)")
     p.add_argument("--n", type=int, help="override the suite's number of evaluation rollouts")
     p.add_argument("--cache", metavar="DIR", help="stage cache for resuming (default: <out>/../.cache/<out name>)")
 
@@ -20,7 +23,8 @@ def run(args: argparse.Namespace) -> int:
     import dataclasses
 
     from ..config import ConfigError
-    from ..suites import load_suite, run_suite
+    from ..suites import check_overrides, load_suite, run_suite
+    from .cli import _seed
     from .settings import load_settings, merge, parse_overrides
 
     suite = load_suite(args.suite)
@@ -28,12 +32,10 @@ def run(args: argparse.Namespace) -> int:
         if args.n < 1:
             raise ConfigError(f"--n must be a positive integer, got {args.n}")
         suite = dataclasses.replace(suite, n=args.n)
-    if args.seed:
-        suite = dataclasses.replace(suite, eval_seed=args.seed)
+    if args.seed is not None:
+        suite = dataclasses.replace(suite, eval_seed=_seed(args.seed))
     overrides = merge(load_settings(args.config), parse_overrides(args.set))
-    from .settings import build
-
-    for point in suite.points():  # validate the overrides at every point before running anything
-        build(merge(suite.settings_at(point), overrides))
-    run_suite(suite, out=args.out or f"results/bench/{suite.name}", cache=args.cache, overrides=overrides)
+    check_overrides(suite, overrides)  # at every point, before running anything
+    run_suite(suite, out=args.out or f"results/bench/{suite.name}", cache=args.cache, overrides=overrides,
+              command="drsil-mj " + " ".join(shlex.quote(a) for a in args.argv))
     return 0

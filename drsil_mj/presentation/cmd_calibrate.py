@@ -25,12 +25,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..config import ConfigError
     from ..evaluation.l1_bound import estimate_rho
-    from ..io import write_json
+    from ..io import check_output_file, write_json
     from ..learning.rho import estimate_rho_a
     from ..model import UAVModel
     from .cli import _load_planner, _seed, _settings
 
     seed = _seed(args.seed)
+    check_output_file(args.out)
     cfg = _settings(args)
     rho_cfg = cfg["rho"]
     if rho_cfg.coordinates not in ("position", "full"):

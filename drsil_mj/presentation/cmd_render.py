@@ -77,6 +77,8 @@ def _parse_rollouts(text: str, n: int) -> list[int]:
         raise ConfigError(f"--rollout must be an integer index or comma-separated indices, got {text!r}") from None
     if not idx:
         raise ConfigError(f"--rollout must name at least one rollout index, got {text!r}")
+    if min(idx) < 0:
+        raise ConfigError(f"--rollout indices are 0 or more (rollout 0 is the first), got {text!r}")
     bad = [i for i in idx if not 0 <= i < n]
     if bad:
         raise ConfigError(f"--rollout index {bad[0]} is out of range for --n {n} (allowed 0 ... {n - 1}); "
@@ -152,6 +154,9 @@ def run(args: argparse.Namespace) -> int:
     cases = _cases(args)
     if args.mosaic and len(rollouts) != 1:
         raise ConfigError("--mosaic shows one rollout per case; give one --rollout index")
+    if args.robust_policy is not None and not any(c[3] for c in cases):
+        raise ConfigError("--robust-policy is the policy of case drs_tasil_l1_uncertain; it needs --mosaic or "
+                          "--case drs_tasil_l1_uncertain (otherwise --policy is the one shown)")
     video = _video_config(args)
     _check_policy("--policy", args.policy)
     _check_policy("--robust-policy", args.robust_policy)

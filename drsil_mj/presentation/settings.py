@@ -58,11 +58,13 @@ def load_settings(path: "str | Path | None") -> dict[str, dict[str, Any]]:
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"settings file {p} does not exist")
-    text = p.read_text()
+    toml = p.suffix.lower() == ".toml"
     try:
-        data = tomllib.loads(text) if p.suffix.lower() == ".toml" else json.loads(text)
-    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as e:
-        raise ConfigError(f"settings file {p} does not parse: {e}") from e
+        text = p.read_text(encoding="utf-8")
+        data = tomllib.loads(text) if toml else json.loads(text)
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError, UnicodeDecodeError) as e:
+        how = "TOML" if toml else "JSON (a file whose name does not end in .toml is read as JSON)"
+        raise ConfigError(f"settings file {p} does not parse as {how}: {e}") from e
     if not isinstance(data, dict):
         raise ConfigError(f"settings file {p} must hold a table of sections")
     return data

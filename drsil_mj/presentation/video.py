@@ -56,7 +56,7 @@ import numpy as np
 
 from ..config import Config, ConfigError, check_bool, check_choice, check_int, check_nonnegative, check_positive
 from ..evaluation.cases import PANEL_TITLES, PAPER_CASES
-from ..io import atomic_path
+from ..io import atomic_path, check_output_file
 from ..task import TaskConfig
 
 __all__ = [
@@ -265,7 +265,7 @@ class VideoConfig(Config):
 
 def check_output_path(path: "str | os.PathLike[str]", config: VideoConfig) -> Path:
     """The output path, after checking its suffix and (for MP4) that the frame size is even."""
-    p = Path(path)
+    p = check_output_file(path)
     suffix = p.suffix.lower()
     if suffix not in FORMATS:
         raise ConfigError(f"the video path (--out) must end in {' or '.join(FORMATS)} (H.264 MP4 or GIF); "
