@@ -183,3 +183,29 @@ def test_reproduce_config_validation():
 
     with pytest.raises(ConfigError, match="plants"):
         ReproduceConfig(plants=("gazebo",))
+
+
+def test_the_readme_table_is_the_committed_summary():
+    """Every number of the README's results table is results/paper/summary.json's, rounded (3 decimals;
+    violation rate 2; diverged as a count), so the table cannot drift from the reference it shows."""
+    root = Path(__file__).parents[1]
+    summary = json.loads((root / "results" / "paper" / "summary.json").read_text())
+    names = {"TaSIL, nominal": "tasil_nominal", "TaSIL, uncertain": "tasil_uncertain",
+             "TaSIL + L1-DRAC, uncertain": "tasil_l1_uncertain",
+             "DRS-TaSIL + L1-DRAC, uncertain": "drs_tasil_l1_uncertain"}
+    lines = [ln for ln in (root / "README.md").read_text().splitlines() if ln.startswith(("| linear |", "| mujoco |"))]
+    assert len(lines) == 8
+    for line in lines:
+        cells = [c.strip().strip("*") for c in line.strip("|").split("|")]
+        plant, case, gap, rate, max_v, rmse, rmse_far, diverged = cells
+        m = _cases(summary, plant)[names[case]]
+        value, interval = gap.split(" [")
+        lo, hi = interval.rstrip("]").split(", ")
+        for shown, exact, digits in ((value, m["imitation_gap_mean"]["value"], 3),
+                                     (lo, m["imitation_gap_mean"]["ci95"][0], 3),
+                                     (hi, m["imitation_gap_mean"]["ci95"][1], 3),
+                                     (rate, m["violation_rate"]["value"], 2), (max_v, m["max_violation"]["value"], 3),
+                                     (rmse, m["tracking_rmse"]["value"], 3),
+                                     (rmse_far, m["tracking_rmse_far"]["value"], 3)):
+            assert float(shown) == round(exact, digits), (plant, case, shown, exact)
+        assert int(diverged) == m["n_diverged"]
