@@ -147,3 +147,11 @@ def test_a_policy_evaluated_under_other_settings_than_its_training_says_so(tmp_p
     assert main(["evaluate", "--policy", str(run), "--n", "2", "--out", str(tmp_path / "ev2"),
                  "--set", "timing.horizon=1.0", "--set", "task.radius=1.2"]) == 0
     assert "warning" not in capsys.readouterr().err
+
+
+def test_an_unknown_option_is_reported_with_its_verbs_usage(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["model", "--bogus"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "drsil-mj model: error: unrecognized arguments: --bogus" in err
+    assert "usage: drsil-mj model" in err

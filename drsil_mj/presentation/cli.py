@@ -213,15 +213,19 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="drsil-mj", description="Distributionally robust and safe imitation "
                                      "learning on a quadrotor: the paper's linear model and a MuJoCo rigid body.")
     sub = parser.add_subparsers(dest="verb", metavar="VERB", required=True)
+    parser.verb_parsers = {}  # type: ignore[attr-defined]  (main reports a verb's unknown option with its usage)
     for name, (add, _, help_text) in VERBS.items():
-        add(sub.add_parser(name, help=help_text, description=help_text))
+        parser.verb_parsers[name] = p = sub.add_parser(name, help=help_text, description=help_text)  # type: ignore
+        add(p)
     return parser
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:  # said by the verb's own parser: its usage, not the top-level one
+        parser.verb_parsers[args.verb].error(f"unrecognized arguments: {' '.join(unknown)}")
     args.argv = argv  # the exact command, for the provenance of results
     _, run, _ = VERBS[args.verb]
     try:
