@@ -155,3 +155,13 @@ def test_an_unknown_option_is_reported_with_its_verbs_usage(capsys):
     err = capsys.readouterr().err
     assert e.value.code == 2 and "drsil-mj model: error: unrecognized arguments: --bogus" in err
     assert "usage: drsil-mj model" in err
+
+
+def test_demonstrations_made_under_other_settings_say_so(tmp_path, capsys):
+    assert main(["demos", "--out", str(tmp_path / "d.npz"), "--n-rollouts", "2", "--steps", "10",
+                 "--set", "expert.radial_gain=0.3"]) == 0
+    capsys.readouterr()
+    assert main(["train", "--demos", str(tmp_path / "d.npz"), "--out", str(tmp_path / "run"), "--iterations", "2",
+                 "--no-progress"]) == 0
+    assert "the demonstrations were generated with expert.radial_gain = 0.3; this run uses 0.2" in \
+        capsys.readouterr().err

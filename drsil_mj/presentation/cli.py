@@ -133,24 +133,25 @@ def _load_planner(spec: str, cfg: dict[str, Any]) -> Any:
     from ..learning.checkpoint import load_policy, load_run_config
 
     policy = load_policy(spec)
-    for line in _trained_elsewhere(load_run_config(spec), cfg):
-        print(f"warning: {line}", file=sys.stderr)
+    warn_if_settings_differ(load_run_config(spec), cfg, "the policy was trained")
     return policy
 
 
-def _trained_elsewhere(run: dict[str, Any], cfg: dict[str, Any]) -> list[str]:
-    """The settings a policy was trained under (its run's config.json) that differ from this run's: the UAV,
-    the task and the timing of the planner (the horizon may differ). Evaluating elsewhere may be the point
-    (a robustness test), so these are warnings."""
+def warn_if_settings_differ(recorded: dict[str, Any], cfg: dict[str, Any], made: str,
+                            sections: Sequence[str] = ("uav", "task", "timing")) -> list[str]:
+    """Warn (on stderr) about each setting that a policy or a dataset was ``made`` under (its recorded
+    config) and that differs from this run's, and return the lines. The horizon may differ. Running under
+    other settings may be the point (a robustness test), so these are warnings, not errors."""
     out = []
-    for section, skip in (("uav", ()), ("task", ()), ("timing", ("horizon",))):
-        trained, now = run.get(section), cfg[section].to_dict()
-        if not isinstance(trained, dict):
+    for section in sections:
+        then, now = recorded.get(section), cfg[section].to_dict()
+        if not isinstance(then, dict):
             continue
         for field, value in now.items():
-            if field not in skip and field in trained and trained[field] != value:
-                out.append(f"the policy was trained with {section}.{field} = {trained[field]!r}; this run uses "
-                           f"{value!r}")
+            if (section, field) != ("timing", "horizon") and field in then and then[field] != value:
+                out.append(f"{made} with {section}.{field} = {then[field]!r}; this run uses {value!r}")
+    for line in out:
+        print(f"warning: {line}", file=sys.stderr)
     return out
 
 

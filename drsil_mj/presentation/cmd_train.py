@@ -116,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
     from ..learning.train import resolve_device, train
     from ..model import UAVModel
     from ..planner.expert import ExpertPlanner
+    from .cli import warn_if_settings_differ
 
     if args.seed < 0:
         raise ConfigError(f"--seed must be a non-negative integer, got {args.seed}")
@@ -130,6 +131,8 @@ def run(args: argparse.Namespace) -> int:
     if args.demos is not None:
         demos = Demonstrations.load(args.demos)
         source = str(args.demos)
+        warn_if_settings_differ(demos.config, cfg, "the demonstrations were generated",
+                                ("uav", "task", "timing", "expert"))
     else:
         demos_cfg = cfg["demos"].replace(hessian=True) if train_cfg.order == 2 else cfg["demos"]
         demos = generate_demonstrations(demos_cfg, uav=cfg["uav"], timing=cfg["timing"], task=cfg["task"],
