@@ -163,3 +163,31 @@ demos = { n_rollouts = 2, steps = 20 }
     assert {(r["train.rho"], r["train.safety_weight"]) for r in rows} == {(a, b) for a in (0.0, 0.04) for b in (0.3, 0.6)}
     assert {round(r["rho_L"], 6) for r in rows} == {0.03, 0.07}
     assert (out / "tiny_rho.png").is_file()
+
+
+def test_an_interrupted_bench_leaves_the_earlier_results_whole(tmp_path, monkeypatch):
+    p = _write(tmp_path, """
+name = "tiny_stop"
+plants = ["linear"]
+n = 3
+training_seeds = [0]
+policies = ["bc"]
+conditions = ["nominal"]
+calibrate = false
+[settings]
+train = { iterations = 5 }
+timing = { horizon = 2.0 }
+demos = { n_rollouts = 2, steps = 20 }
+""")
+    out = tmp_path / "out"
+    assert main(["bench", str(p), "--out", str(out)]) == 0
+    before = (out / "summary.json").read_bytes()
+    from drsil_mj.presentation import figures
+
+    def interrupted(*args, **kwargs):  # Ctrl-C while the new report is being written
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(figures, "save", interrupted)
+    assert main(["bench", str(p), "--out", str(out), "--seed", "1"]) == 130
+    assert (out / "summary.json").read_bytes() == before  # the earlier results, whole
+    assert not [q for q in tmp_path.rglob("*") if ".tmp-" in q.name or ".old-" in q.name]

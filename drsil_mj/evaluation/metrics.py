@@ -19,6 +19,10 @@ bottom-left quadrant x < 0, y < 0. ``tracking_rmse_far`` measures how closely th
 *path* follows the circle there; ``imitation_gap_far_mean`` compares positions at
 equal times there, so it also carries any lag in phase accumulated elsewhere.
 
+The depth outside the safe set is that of the most violated constraint, max_j (c_j^T p - d_j) / ||c_j||
+(:meth:`~drsil_mj.task.TaskConfig.violation_depth`): past one edge it is the distance to the safe set;
+in the corner beyond both edges (x > 0.8 and y > 0.8) the Euclidean distance is up to sqrt(2) times larger.
+
 The imitation gap compares positions at the control steps (every dt), where the
 expert's nominal deterministic rollout from the same initial condition is
 defined on either plant. Diverged rollouts are never dropped: ``diverged_rate``
