@@ -129,6 +129,8 @@ def test_only_the_physical_state_is_perturbed_by_default(p2_policy, p2_data):
     assert torch.equal(y[..., 12:], p2_data.s[..., 12:]) and not torch.equal(y[..., :12], p2_data.s[..., :12])
     y_all = WassersteinAdversary(p2_data, 1, 0.05, gamma=10.0, perturb="all").maximize(p2_policy, p2_data).y
     assert not torch.equal(y_all[..., 12:], p2_data.s[..., 12:])
+    y_p = WassersteinAdversary(p2_data, 1, 0.05, gamma=10.0, perturb="position").maximize(p2_policy, p2_data).y
+    assert torch.equal(y_p[..., 3:], p2_data.s[..., 3:]) and not torch.equal(y_p[..., :3], p2_data.s[..., :3])
 
 
 def test_taylor_surrogate_of_the_expert(p2_demos, p2_data):
@@ -166,7 +168,7 @@ def test_bad_adversary_settings(p2_data):
     with pytest.raises(ConfigError, match="gamma_mode"):
         WassersteinAdversary(p2_data, 1, 0.05, gamma_mode="global")
     with pytest.raises(ConfigError, match="perturb"):
-        WassersteinAdversary(p2_data, 1, 0.05, perturb="position")
+        WassersteinAdversary(p2_data, 1, 0.05, perturb="velocity")
     no_hessian = ExpertData(s=p2_data.s, a=p2_data.a, jacobian=p2_data.jacobian)
     with pytest.raises(ConfigError, match="Hessians"):
         WassersteinAdversary(no_hessian, 2, 0.05)

@@ -39,7 +39,9 @@ relaxed objective is undone and that state's step halved, and each state keeps t
 point it evaluated, so the relaxed objective never ends below its value at x. Only
 the physical state x of s = (x, d) is perturbed by default (DESIGN.md: the
 uncertainty acts on x; the planner knows its own reference); ``perturb="all"``
-perturbs all of s. The achieved transport is sqrt(E || y* - x ||^2) over all states.
+perturbs all of s, and ``perturb="position"`` the position p alone: the coordinates on which
+rho_L is measured by default (position W2, :mod:`drsil_mj.evaluation.l1_bound`), so that the
+ball's radius and what it moves agree. The achieved transport is sqrt(E || y* - x ||^2) over all states.
 The ascent differentiates in y only: the policy's weights are frozen meanwhile. For a
 :class:`~drsil_mj.learning.tasil.CompiledPolicy` (``TrainConfig.compile``) each step (errors,
 relaxed objective, gradient) runs as compiled graphs.
@@ -73,8 +75,9 @@ from .tasil import CompiledPolicy, aggregate, check_order, tasil_errors
 __all__ = ["ASCENT_OBJECTIVES", "GAMMA_MODES", "PERTURB", "AscentResult", "DRTerms", "WassersteinAdversary",
            "dr_tasil_loss", "frozen_weights", "taylor_targets"]
 
-PERTURB = ("state", "all")
-"""Which part of s = (x, d) the adversary moves: the physical state x (12 entries) or all of s (16)."""
+PERTURB = ("state", "all", "position")
+"""Which part of s = (x, d) the adversary moves: the physical state x (12 entries), all of s (16), or the
+position p (3)."""
 GAMMA_MODES = ("per-state", "shared")
 ASCENT_OBJECTIVES = ("loss", "value")
 """What the ascent maximizes: the whole per-state TaSIL loss l(y), or its order-0 term e_0(y)."""
@@ -143,7 +146,7 @@ class WassersteinAdversary:
         shape = (n, L) if gamma_mode == "per-state" else (1, 1)
         self.log_gamma = torch.full(shape, math.log(gamma), dtype=data.s.dtype, device=data.s.device)
         mask = torch.zeros(dim, dtype=data.s.dtype, device=data.s.device)
-        mask[: 12 if perturb == "state" else dim] = 1.0
+        mask[: {"state": 12, "all": dim, "position": 3}[perturb]] = 1.0
         self.mask = mask
         self._compiled: Optional[Callable[..., tuple[torch.Tensor, torch.Tensor]]] = None
 

@@ -127,7 +127,7 @@ class TrainConfig(Config):
     gamma_mode: str = "per-state"
     """per-state (one gamma per expert state: each state's own ball of eq. 10) or shared (one gamma for all states)."""
     perturb: str = "state"
-    """What the adversary perturbs: state (x, DESIGN.md) or all (x and d)."""
+    """What the adversary perturbs: state (x, DESIGN.md), all (x and d), or position (p: rho_L's coordinates)."""
     ascent_objective: str = "loss"
     """What the ascent maximizes: loss (the per-state TaSIL loss, DESIGN.md) or value (its order-0 term)."""
     compile: bool = False

@@ -49,7 +49,7 @@ _FLAGS: tuple[tuple[str, str, Any, str], ...] = (
     ("--gamma", "gamma", float, "initial Lagrange multiplier gamma > 0 (default 1)"),
     ("--dual-rate", "dual_rate", float, "dual update rate of log gamma in [0, 1] (default 0.5; 0: fixed gamma)"),
     ("--gamma-mode", "gamma_mode", str, "per-state (default) or shared gamma"),
-    ("--perturb", "perturb", str, "the adversary perturbs the 'state' x (default) or 'all' of s"),
+    ("--perturb", "perturb", str, "the adversary perturbs the 'state' x (default), 'all' of s, or the 'position' p"),
     ("--ascent-objective", "ascent_objective", str, "ascent on the per-state 'loss' (default) or its 'value' term"),
 )
 
