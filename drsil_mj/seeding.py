@@ -20,7 +20,7 @@ __all__ = ["PURPOSES", "STREAMS", "BATCH_STREAMS", "check_seed", "check_purpose"
 
 #: What a seed is used for; different purposes never share draws.
 PURPOSES = {"demos": 1, "evaluate": 2, "calibrate": 3, "train": 4, "test": 5, "bench": 6,
-            "calibrate_nominal": 7, "calibrate_floor": 8}
+            "calibrate_nominal": 7, "calibrate_floor": 8, "calibrate_fixed": 9}
 #: Independent streams within one rollout.
 STREAMS = {"initial": 0, "epistemic": 1}
 #: Independent streams of a whole batch (the Brownian increments, drawn in large blocks).

@@ -47,3 +47,23 @@ def test_bad_config():
         RhoConfig(n_samples=1)
     with pytest.raises(ConfigError, match="coordinates"):
         RhoConfig(coordinates="positions")
+
+
+def test_fixed_realizations_estimate_the_papers_law_for_one_H_mu(model, expert, task):
+    """realizations = k: each true-system cloud holds one epistemic realization fixed (the paper's law, over the
+    noise alone), k of them per initial condition. Its phase then does not average out over the cloud, so the
+    distance is larger (measured with the expert: 0.102 against 0.046 over the mixture)."""
+    from drsil_mj.plant.uncertainty import UncertaintyConfig
+
+    sizes = dict(n_samples=60, n_initial=2, every=2, n_bootstrap=0)
+    mixture = estimate_rho(model, expert, task=task, seed=1, config=RhoConfig(**sizes))
+    fixed = estimate_rho(model, expert, task=task, seed=1, config=RhoConfig(**sizes, realizations=3))
+    assert fixed.curves.shape == (2 * 3, mixture.curves.shape[1]) and fixed.to_dict()["realizations"] == 3
+    assert fixed.rho > 1.5 * mixture.rho
+    assert fixed.rho < 0.75 * fixed.rho_without_l1  # L1-DRAC shrinks it as well
+    assert fixed.floor == mixture.floor  # the same nominal clouds
+    with pytest.raises(ConfigError, match="realizations"):
+        estimate_rho(model, expert, task=task, uncertainty=UncertaintyConfig.aleatoric_only(),
+                     config=RhoConfig(**sizes, realizations=2))
+    with pytest.raises(ConfigError, match="realizations"):
+        RhoConfig(realizations=-1)

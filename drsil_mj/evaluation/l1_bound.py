@@ -26,6 +26,8 @@ cloud is a sample of the law over the noise and the realization together: the la
 evaluations count violations. The paper's W2 is for one fixed (unknown) H_mu, a law over the noise
 alone; holding one realization fixed gives a larger distance (TaSIL policy: 0.06-0.13 m for six
 realizations against 0.04 m over the mixture, two initial conditions, n_samples = 100).
+``RhoConfig.realizations = k`` estimates that law instead: k realizations per initial condition, each
+the same in every rollout of its cloud, and rho the max over them as well.
 
 The estimate's 95 % interval is a basic (pivotal) bootstrap over rollouts (resampling
 both clouds) of the max over the ``bootstrap_times`` largest points of each curve: resamples
@@ -47,12 +49,12 @@ from typing import Any, Optional
 
 import numpy as np
 
-from ..config import Config, check_choice, check_int
+from ..config import Config, ConfigError, check_choice, check_int
 from ..control.l1_drac import L1Config
 from ..initial_conditions import EVAL_LAW, InitialConditionConfig, sample_initial_conditions
 from ..model import UAVModel
 from ..plant.uav import STATE_GROUPS
-from ..plant.uncertainty import UncertaintyConfig
+from ..plant.uncertainty import Uncertainty, UncertaintyConfig
 from ..rollout import rollout
 from ..seeding import generator
 from ..task import TaskConfig
@@ -77,6 +79,10 @@ class RhoConfig(Config):
     """Per initial condition, the number of largest curve points re-evaluated in each resample (>= 1)."""
     coordinates: str = "position"
     """State coordinates the laws are compared on: one of position, velocity, attitude, rates, full."""
+    realizations: int = 0
+    """0: each true-system rollout draws its own epistemic realization (the law over noise and realization);
+    k >= 1: the paper's law for one fixed H_mu, for k realizations in turn (each over n_samples noise paths;
+    rho is the max over them too, at k times the cost)."""
 
     def __post_init__(self) -> None:
         o = type(self).__name__
@@ -86,6 +92,7 @@ class RhoConfig(Config):
         check_int(o, "n_bootstrap", self.n_bootstrap, minimum=0)
         check_int(o, "bootstrap_times", self.bootstrap_times)
         check_choice(o, "coordinates", self.coordinates, STATE_GROUPS)
+        check_int(o, "realizations", self.realizations, minimum=0)
 
     @property
     def indices(self) -> tuple[int, ...]:
@@ -105,7 +112,8 @@ class RhoEstimate:
     t: np.ndarray
     """(T,) times of the curves."""
     curves: np.ndarray
-    """(n_initial, T) W2(true + L1, nominal) per initial condition."""
+    """(n_initial, T) W2(true + L1, nominal) per initial condition ((n_initial * realizations, T) with fixed
+    realizations: those of each initial condition in turn)."""
     rho_without_l1: float
     """The same max for the true system without L1-DRAC."""
     curves_without_l1: np.ndarray
@@ -115,10 +123,12 @@ class RhoEstimate:
     """Rollouts flagged diverged (excluded from the clouds, and counted here)."""
     coordinates: str = "position"
     """The state coordinates compared."""
+    realizations: int = 0
+    """RhoConfig.realizations: 0 for the law over realizations, else the fixed realizations per initial condition."""
 
     def to_dict(self) -> dict[str, Any]:
         return {"rho": self.rho, "ci95": list(self.ci95), "rho_bias_corrected": self.rho_bias_corrected,
-                "coordinates": self.coordinates,
+                "coordinates": self.coordinates, "realizations": self.realizations,
                 "rho_without_l1": self.rho_without_l1,
                 "floor": self.floor, "diverged": self.diverged,
                 "t": self.t.tolist(), "curve_max_over_initial": self.curves.max(0).tolist(),
@@ -155,6 +165,9 @@ def estimate_rho(
     cfg = config if config is not None else RhoConfig()
     unc = uncertainty if uncertainty is not None else UncertaintyConfig()
     l1 = l1 if l1 is not None else L1Config()
+    if cfg.realizations and not unc.epistemic:
+        raise ConfigError("RhoConfig.realizations holds epistemic realizations fixed, but the uncertainty has none "
+                          "(uncertainty.epistemic = false); use realizations = 0")
     xis, _ = sample_initial_conditions(law, task, cfg.n_initial, seed, "calibrate")
     curves, curves_plain, floors = [], [], []
     clouds: list[tuple[np.ndarray, np.ndarray]] = []
@@ -162,19 +175,21 @@ def estimate_rho(
     common = dict(plant=plant, every=cfg.every, plant_options=plant_options, indices=cfg.indices)
     for i, xi in enumerate(xis):
         s = seed * 1000 + i  # independent streams per initial condition
-        true_l1, d1, t = _clouds(model, planner, xi, cfg.n_samples, uncertainty=unc, l1=l1, seed=s,
-                                 purpose="calibrate", **common)
-        true_plain, d2, _ = _clouds(model, planner, xi, cfg.n_samples, uncertainty=unc, l1=None, seed=s,
-                                    purpose="calibrate", **common)
-        nominal, d3, _ = _clouds(model, planner, xi, cfg.n_samples, uncertainty=UncertaintyConfig.aleatoric_only(),
+        nominal, d3, t = _clouds(model, planner, xi, cfg.n_samples, uncertainty=UncertaintyConfig.aleatoric_only(),
                                  l1=None, seed=s, purpose="calibrate_nominal", **common)
         nominal_b, d4, _ = _clouds(model, planner, xi, cfg.n_samples, uncertainty=UncertaintyConfig.aleatoric_only(),
                                    l1=None, seed=s, purpose="calibrate_floor", **common)
-        diverged += d1 + d2 + d3 + d4
-        curves.append(w2_curve(true_l1, nominal))
-        curves_plain.append(w2_curve(true_plain, nominal))
+        diverged += d3 + d4
         floors.append(w2_curve(nominal_b, nominal).max())
-        clouds.append((true_l1, nominal))
+        for true in _true_systems(unc, cfg, s):
+            true_l1, d1, _ = _clouds(model, planner, xi, cfg.n_samples, uncertainty=true, l1=l1, seed=s,
+                                     purpose="calibrate", **common)
+            true_plain, d2, _ = _clouds(model, planner, xi, cfg.n_samples, uncertainty=true, l1=None, seed=s,
+                                        purpose="calibrate", **common)
+            diverged += d1 + d2
+            curves.append(w2_curve(true_l1, nominal))
+            curves_plain.append(w2_curve(true_plain, nominal))
+            clouds.append((true_l1, nominal))
     curves_a, plain_a = np.array(curves), np.array(curves_plain)
     rho = float(curves_a.max())
     ci, corrected = (rho, rho), rho
@@ -198,4 +213,14 @@ def estimate_rho(
     return RhoEstimate(rho=rho, ci95=ci, rho_bias_corrected=corrected, t=t, curves=curves_a,
                        rho_without_l1=float(plain_a.max()),
                        curves_without_l1=plain_a, floor=float(max(floors)), diverged=diverged,
-                       coordinates=cfg.coordinates)
+                       coordinates=cfg.coordinates, realizations=cfg.realizations)
+
+
+def _true_systems(unc: UncertaintyConfig, cfg: RhoConfig, seed: int) -> list["UncertaintyConfig | Uncertainty"]:
+    """The true systems compared with the nominal one: the law over realizations (each rollout draws its own),
+    or ``cfg.realizations`` fixed ones, each the same for every rollout."""
+    if not cfg.realizations:
+        return [unc]
+    drawn = unc.sample(seed, cfg.realizations, "calibrate_fixed")
+    return [Uncertainty(H_mu=drawn.H_mu.take(np.full(cfg.n_samples, r)), aleatoric=drawn.aleatoric)
+            for r in range(cfg.realizations)]
