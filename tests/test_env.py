@@ -61,8 +61,10 @@ def test_full_episode_with_random_actions_follows_the_dm_env_spec():
     for s in steps[1:]:
         env.reward_spec().validate(s.reward)
         env.discount_spec().validate(s.discount)
-    # The reference accumulates the actions; the body follows the circle's neighbourhood.
-    assert np.abs(steps[-1].observation["state"][0:3] - [0, 0, 1]).max() < 2.0
+    # The reference accumulates the actions, and the body follows it: position and yaw within 0.3 of the
+    # reference at every planner step (measured: at most 0.15, in z, where random reference steps outrun the lag).
+    lag = np.array([np.abs(s.observation["state"][[0, 1, 2, 8]] - s.observation["reference"]) for s in steps[1:]])
+    assert lag.max() < 0.3, lag.max(0)
     # After LAST, step() starts the next episode (another initial condition).
     nxt = env.step(np.zeros(4))
     assert nxt.first()

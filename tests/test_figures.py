@@ -1,5 +1,7 @@
 """Figures draw from summary rows, including metrics that are null (every rollout diverged)."""
 
+import imageio.v3 as iio3
+import numpy as np
 import pytest
 
 from drsil_mj.evaluation.metrics import METRIC_KEYS
@@ -29,7 +31,10 @@ def _rows():
 ])
 def test_figures_accept_null_metrics(tmp_path, draw):
     path = save(draw(_rows()), tmp_path / "f.png")
-    assert path.stat().st_size > 1000
+    image = iio3.imread(path)
+    # a real picture: several hundred pixels a side, and more than a blank canvas
+    colours = np.unique(image.reshape(-1, image.shape[-1]), axis=0)
+    assert image.ndim == 3 and min(image.shape[:2]) > 200 and len(colours) > 10
 
 
 def test_unknown_metric_is_an_error():
