@@ -172,7 +172,14 @@ class Config:
                 f"allowed: {', '.join(allowed)}"
             )
         hints = typing.get_type_hints(cls)
-        kwargs = {k: _coerce(hints.get(k, Any), v, f"{cls.__name__}.{k}") for k, v in data.items()}
+        defaults = {f.name: f.default for f in dataclasses.fields(cls)}
+        kwargs = {}
+        for k, v in data.items():
+            if isinstance(defaults.get(k), Config) and isinstance(v, Mapping):
+                # A nested config's table changes the fields it names; the others keep the field's default
+                # (e.g. ReproduceConfig.rho, whose sizes differ from RhoConfig's own defaults).
+                v = {**defaults[k].to_dict(), **v}
+            kwargs[k] = _coerce(hints.get(k, Any), v, f"{cls.__name__}.{k}")
         return cls(**kwargs)
 
     def to_dict(self) -> dict[str, Any]:

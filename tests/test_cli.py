@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from drsil_mj.config import ConfigError
 from drsil_mj.demos import Demonstrations
 from drsil_mj.presentation.cli import main
 
@@ -74,6 +75,9 @@ def test_output_paths_are_refused_before_any_work(tmp_path, capsys):
         (["bench", "paper", "--out", str(precious)], "without a summary.json"),
         (["reproduce", "--out", str(a_file)], "exists and is not a directory"),
         (["reproduce", "--out", str(tmp_path / "paper"), "--cache", str(a_file)], "--cache"),
+        (["reproduce", "--out", str(tmp_path / "paper"), "--cache", str(tmp_path / "paper" / "c")],
+         "lies inside --out"),
+        (["bench", "paper", "--out", str(tmp_path / "b"), "--cache", str(tmp_path / "b")], "lies inside --out"),
         (["evaluate", "--out", str(a_file)], "exists and is not a directory"),
         (["demos", "--out", str(tmp_path)], "is a directory; name the file"),
         (["calibrate", "--out", str(tmp_path)], "is a directory; name the file"),
@@ -155,6 +159,10 @@ def test_an_unknown_option_is_reported_with_its_verbs_usage(capsys):
     err = capsys.readouterr().err
     assert e.value.code == 2 and "drsil-mj model: error: unrecognized arguments: --bogus" in err
     assert "usage: drsil-mj model" in err
+    with pytest.raises(SystemExit):
+        main(["--bogus", "model"])  # before the verb: the top level's option, and its usage
+    err = capsys.readouterr().err
+    assert "drsil-mj: error: unrecognized arguments: --bogus" in err and "usage: drsil-mj [-h]" in err
 
 
 def test_demonstrations_made_under_other_settings_say_so(tmp_path, capsys):
@@ -165,3 +173,17 @@ def test_demonstrations_made_under_other_settings_say_so(tmp_path, capsys):
                  "--no-progress"]) == 0
     assert "the demonstrations were generated with expert.radial_gain = 0.3; this run uses 0.2" in \
         capsys.readouterr().err
+
+
+def test_a_nested_config_field_is_set_with_one_more_dot():
+    """--set reproduce.rho.realizations=2 changes that field alone: the others keep reproduce's own sizes (which
+    differ from RhoConfig's defaults), in a settings file's [reproduce.rho] table too."""
+    from drsil_mj.presentation.settings import build, merge, parse_overrides
+    from drsil_mj.reproduce import ReproduceConfig
+
+    layers = merge({"reproduce": {"rho": {"n_samples": 50}}}, parse_overrides(["reproduce.rho.realizations=2"]))
+    rho = build(layers)["reproduce"].rho
+    assert rho == ReproduceConfig().rho.replace(n_samples=50, realizations=2)
+    assert build(parse_overrides(["train.policy.dtype=float64"]))["train"].policy.dtype == "float64"
+    with pytest.raises(ConfigError, match="unknown option"):
+        build(parse_overrides(["reproduce.rho.colour=1"]))

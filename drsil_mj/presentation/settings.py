@@ -71,18 +71,28 @@ def load_settings(path: "str | Path | None") -> dict[str, dict[str, Any]]:
 
 
 def parse_overrides(items: Iterable[str]) -> dict[str, dict[str, Any]]:
-    """``section.field=value`` strings (value parsed as JSON where it parses) -> nested dict."""
+    """``section.field=value`` strings (value parsed as JSON where it parses) -> nested dict.
+
+    A field of a nested config takes one more dot: ``reproduce.rho.n_samples=50``, ``train.policy.dtype=float64``.
+    """
     out: dict[str, dict[str, Any]] = {}
     for item in items:
         if "=" not in item or "." not in item.split("=", 1)[0]:
             raise ConfigError(f"--set expects section.field=value, got {item!r}")
         key, raw = item.split("=", 1)
-        section, field = key.split(".", 1)
+        section, *path = key.split(".")
+        if not all(path):
+            raise ConfigError(f"--set expects section.field=value, got {item!r}")
         try:
             value = json.loads(raw)
         except json.JSONDecodeError:
             value = raw
-        out.setdefault(section, {})[field] = value
+        table = out.setdefault(section, {})
+        for name in path[:-1]:
+            table = table.setdefault(name, {})
+            if not isinstance(table, dict):
+                raise ConfigError(f"--set {item!r}: {key.rsplit('.', 1)[0]} was given a value, not a table")
+        table[path[-1]] = value
     return out
 
 
@@ -97,11 +107,20 @@ def build(settings: Mapping[str, Mapping[str, Any]]) -> dict[str, Config]:
 
 
 def merge(*layers: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
-    """Later layers override earlier ones field by field."""
+    """Later layers override earlier ones field by field (a nested config's table, e.g. reproduce.rho, too)."""
     out: dict[str, dict[str, Any]] = {}
     for layer in layers:
         for section, fields in layer.items():
             if not isinstance(fields, Mapping):
                 raise ConfigError(f"settings section {section!r} must be a table of fields")
-            out.setdefault(section, {}).update(fields)
+            _merge_into(out.setdefault(section, {}), fields)
     return out
+
+
+def _merge_into(into: dict[str, Any], fields: Mapping[str, Any]) -> None:
+    for key, value in fields.items():
+        if isinstance(value, Mapping) and isinstance(into.get(key), Mapping):
+            into[key] = dict(into[key])
+            _merge_into(into[key], value)
+        else:
+            into[key] = value
