@@ -3,8 +3,8 @@
 Every writer goes through :func:`atomic_path`, which yields a temporary path in the
 target's directory and renames it over the target only once the block finished.
 :func:`check_output_file` and :func:`check_output_directory` check an output path before any
-work starts, so that a run never fails at its end for want of a place to write, and never
-replaces a directory that is not an earlier result of its own kind.
+work starts, so that a run does not fail at its end for want of a place to write, and never
+replaces a directory that holds no ``summary.json`` (an earlier result of ``reproduce`` or ``bench``).
 """
 
 from __future__ import annotations
@@ -22,7 +22,8 @@ from .config import ConfigError
 #: later run may replace.
 RESULT_MARKER = "summary.json"
 
-__all__ = ["RESULT_MARKER", "atomic_path", "check_output_directory", "check_output_file", "write_json", "write_text"]
+__all__ = ["RESULT_MARKER", "atomic_path", "check_cache_directory", "check_output_directory", "check_output_file",
+           "write_json", "write_text"]
 
 
 @contextlib.contextmanager
@@ -93,12 +94,17 @@ def check_output_file(path: "str | os.PathLike[str]", flag: str = "--out") -> Pa
 def check_output_directory(path: "str | os.PathLike[str]", flag: str = "--out", *, replaces: bool = False) -> Path:
     """``path`` as a directory to write into (``replaces``: to replace as a whole).
 
-    A run that replaces its output directory (``reproduce``, ``bench``) refuses, before any work,
-    one that holds anything but an earlier result (no :data:`RESULT_MARKER` in it), and the current
-    directory or one above it: a mistyped ``--out`` must never delete someone's files.
+    A run that replaces its output directory (``reproduce``, ``bench``) refuses, before any work, a
+    non-empty one without a :data:`RESULT_MARKER` (not an earlier result of either; the marker does
+    not tell the two apart, and an earlier result's other files go with it, named in the log), and
+    the current directory or one above it: a mistyped ``--out`` must never delete someone's files.
+    Such a run gets the path back with ``.`` and ``..`` resolved (it renames the directory by name).
     """
     p = Path(path)
-    _check_name(p, flag, "directory")
+    if replaces:
+        if p.name in ("", ".", ".."):
+            p = Path(os.path.abspath(p))
+        _check_name(p, flag, "directory")
     if p.exists() and not p.is_dir():
         raise ConfigError(f"{flag} {p} exists and is not a directory")
     _check_parents(p, flag)
@@ -112,4 +118,14 @@ def check_output_directory(path: "str | os.PathLike[str]", flag: str = "--out", 
                               "result; the run replaces its whole output directory, so it leaves this one alone: "
                               "name another directory, or empty this one")
     return p
+
+
+def check_cache_directory(cache: "str | os.PathLike[str]", out: Path) -> Path:
+    """A stage cache for a run that replaces ``out``: a directory path, and not ``out`` or inside it (the
+    cache would go with the replaced directory, and its files would bar the replacement)."""
+    c = check_output_directory(cache, "--cache")
+    if c.resolve() == out.resolve() or out.resolve() in c.resolve().parents:
+        raise ConfigError(f"--cache {c} lies inside --out {out}, which the run replaces as a whole; put the cache "
+                          "elsewhere (default: <out>/../.cache/<out name>)")
+    return c
 

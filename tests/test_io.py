@@ -2,6 +2,7 @@
 
 import os
 import stat
+from pathlib import Path
 
 import pytest
 
@@ -94,8 +95,7 @@ def test_output_paths_are_checked_before_any_work(tmp_path, monkeypatch):
     assert check_output_directory(precious) == precious  # evaluate adds its files beside the others
     with pytest.raises(ConfigError, match="exists and is not a directory"):
         check_output_directory(a_file)
-    with pytest.raises(ConfigError, match="must name a directory"):
-        check_output_directory(".")
+    assert check_output_directory(".") == Path(".")  # evaluate may write into the working directory
     # directories replaced as a whole: an earlier result or an empty one only, never the working directory
     assert check_output_directory(earlier, replaces=True) == earlier
     (tmp_path / "empty").mkdir()
@@ -103,8 +103,10 @@ def test_output_paths_are_checked_before_any_work(tmp_path, monkeypatch):
     with pytest.raises(ConfigError, match="without a summary.json, so not an earlier result"):
         check_output_directory(precious, replaces=True)
     monkeypatch.chdir(earlier)
-    with pytest.raises(ConfigError, match="the current directory or above it"):
-        check_output_directory(earlier, replaces=True)
-    with pytest.raises(ConfigError, match="the current directory or above it"):
-        check_output_directory(tmp_path, replaces=True)
+    for here_or_above in (earlier, tmp_path, ".", "..", "sub/.."):
+        with pytest.raises(ConfigError, match="the current directory or above it"):
+            check_output_directory(here_or_above, replaces=True)
+    (earlier / "sub" / "deeper").mkdir(parents=True)
+    (earlier / "sub" / "summary.json").write_text("{}")
+    assert check_output_directory("sub/deeper/..", replaces=True) == earlier / "sub"  # named once resolved
     assert (precious / "notes.txt").read_text() == "my data"

@@ -225,8 +225,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
     args, unknown = parser.parse_known_args(argv)
-    if unknown:  # said by the verb's own parser: its usage, not the top-level one
-        parser.verb_parsers[args.verb].error(f"unrecognized arguments: {' '.join(unknown)}")
+    if unknown:  # after the verb: said by the verb's own parser, with its usage; before it: by the top level
+        before = argv[:argv.index(args.verb)] if args.verb in argv else argv
+        (parser if any(u in before for u in unknown) else parser.verb_parsers[args.verb]).error(
+            f"unrecognized arguments: {' '.join(unknown)}")
     args.argv = argv  # the exact command, for the provenance of results
     _, run, _ = VERBS[args.verb]
     try:
