@@ -14,7 +14,7 @@ import json
 import os
 import secrets
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterator, Optional
 
 from .config import ConfigError
 
@@ -91,13 +91,15 @@ def check_output_file(path: "str | os.PathLike[str]", flag: str = "--out") -> Pa
     return p
 
 
-def check_output_directory(path: "str | os.PathLike[str]", flag: str = "--out", *, replaces: bool = False) -> Path:
+def check_output_directory(path: "str | os.PathLike[str]", flag: str = "--out", *, replaces: bool = False,
+                           kind: Optional[str] = None) -> Path:
     """``path`` as a directory to write into (``replaces``: to replace as a whole).
 
-    A run that replaces its output directory (``reproduce``, ``bench``) refuses, before any work, a
-    non-empty one without a :data:`RESULT_MARKER` (not an earlier result of either; the marker does
-    not tell the two apart, and an earlier result's other files go with it, named in the log), and
-    the current directory or one above it: a mistyped ``--out`` must never delete someone's files.
+    A run that replaces its output directory (``reproduce``, ``bench``: its ``kind``) refuses, before
+    any work, a non-empty one without a :data:`RESULT_MARKER` (not an earlier result; an earlier
+    result's other files go with it, named in the log), one whose ``provenance.json`` says another
+    kind of run made it (``bench --out results/paper`` must not replace the reference), and the
+    current directory or one above it: a mistyped ``--out`` must never delete someone's files.
     Such a run gets the path back with ``.`` and ``..`` resolved (it renames the directory by name).
     """
     p = Path(path)
@@ -117,7 +119,22 @@ def check_output_directory(path: "str | os.PathLike[str]", flag: str = "--out", 
             raise ConfigError(f"{flag} {p} is a non-empty directory without a {RESULT_MARKER}, so not an earlier "
                               "result; the run replaces its whole output directory, so it leaves this one alone: "
                               "name another directory, or empty this one")
+        made_by = _made_by(p)
+        if kind is not None and made_by is not None and made_by != kind:
+            raise ConfigError(f"{flag} {p} holds the results of `drsil-mj {made_by}` (its provenance.json); this "
+                              f"`drsil-mj {kind}` run would replace them: name another directory")
     return p
+
+
+def _made_by(directory: Path) -> Optional[str]:
+    """The verb (reproduce, bench) whose command made a results directory, from its provenance.json."""
+    try:
+        command = json.loads((directory / "provenance.json").read_text())["command"].split()
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None
+    if len(command) >= 2 and Path(command[0]).name == "drsil-mj" and command[1] in ("reproduce", "bench"):
+        return command[1]
+    return None
 
 
 def check_cache_directory(cache: "str | os.PathLike[str]", out: Path) -> Path:

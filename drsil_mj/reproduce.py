@@ -92,7 +92,7 @@ def reproduce(
     base_train = settings["train"]
     if "mujoco" in cfg.plants:
         from .plant.mujoco import MujocoConfig  # noqa: F401  (fail early if MuJoCo is missing)
-    out = check_output_directory(out, replaces=True)
+    out = check_output_directory(out, replaces=True, kind="reproduce")
     if cache is not None:
         check_cache_directory(cache, out)
     stages = StageCache(Path(cache) if cache is not None else out.parent / ".cache" / out.name, log=log)
@@ -149,7 +149,7 @@ def reproduce(
         write_json(tmp / "timings.json", {"wall_s": stages.timings,
                                          "note": "seconds on the machine of provenance.json; 0 = reused"})
 
-    dropped = write_directory(out, report, log)
+    dropped = write_directory(out, report, log, kind="reproduce")
     if not cfg.video and any(name.startswith("mosaic.") for name in dropped):
         log("  (the mosaic video is made by `drsil-mj reproduce --video`)")
     log("\n" + markdown_table(summary))

@@ -78,14 +78,15 @@ class StageCache:
 
 
 def write_directory(out: "str | os.PathLike[str]", write: Callable[[Path], None],
-                    log: Callable[[str], None] = print) -> list[str]:
+                    log: Callable[[str], None] = print, kind: "str | None" = None) -> list[str]:
     """Build a results directory with ``write(tmp)`` aside, then move it onto ``out`` at once.
 
     An interruption leaves ``out`` as it was (the partial directory is removed). Returns (and
     logs, if any) what :func:`replace_directory` returns: the names an earlier ``out`` held that
-    this one does not.
+    this one does not. ``kind`` ("reproduce", "bench") is the run's, so that it does not replace
+    another kind's results (:func:`~drsil_mj.io.check_output_directory`).
     """
-    out = check_output_directory(out, replaces=True)  # checked at the start of the run too; again, before replacing
+    out = check_output_directory(out, replaces=True, kind=kind)  # as at the run's start: again before replacing
     with _scratch(out.with_name(f".{out.name}.tmp-{os.getpid()}")) as tmp:
         write(tmp)
         dropped = replace_directory(tmp, out)

@@ -256,7 +256,7 @@ def run_suite(
 
     overrides = {k: dict(v) for k, v in (overrides or {}).items()}
     check_overrides(suite, overrides)
-    out = check_output_directory(out, replaces=True)
+    out = check_output_directory(out, replaces=True, kind="bench")
     if cache is not None:
         check_cache_directory(cache, out)
     stages = StageCache(Path(cache) if cache is not None else out.parent / ".cache" / out.name, log=log)
@@ -300,7 +300,7 @@ def run_suite(
         write_json(tmp / "timings.json", {"wall_s": {**stages.timings, "total": time.perf_counter() - t0}})
         write_json(tmp / "provenance.json", provenance(command))
 
-    write_directory(out, report, log)
+    write_directory(out, report, log, kind="bench")
     log("\n" + table)
     log(f"wrote {out}")
     return summary

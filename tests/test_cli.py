@@ -1,6 +1,7 @@
 """The command line: verbs run on defaults, bad flags give clear errors before work starts."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -70,6 +71,10 @@ def test_output_paths_are_refused_before_any_work(tmp_path, capsys):
     (precious / "notes.txt").write_text("my data")
     a_file = tmp_path / "a.txt"
     a_file.write_text("x")
+    reference = tmp_path / "paper"  # what the committed results/paper holds to say what made it
+    reference.mkdir()
+    for name in ("summary.json", "provenance.json"):
+        (reference / name).write_bytes((Path(__file__).parents[1] / "results" / "paper" / name).read_bytes())
     for argv, fragment in (
         (["reproduce", "--out", str(precious)], "without a summary.json"),
         (["bench", "paper", "--out", str(precious)], "without a summary.json"),
@@ -78,6 +83,7 @@ def test_output_paths_are_refused_before_any_work(tmp_path, capsys):
         (["reproduce", "--out", str(tmp_path / "paper"), "--cache", str(tmp_path / "paper" / "c")],
          "lies inside --out"),
         (["bench", "paper", "--out", str(tmp_path / "b"), "--cache", str(tmp_path / "b")], "lies inside --out"),
+        (["bench", "paper", "--out", str(reference)], "holds the results of `drsil-mj reproduce`"),
         (["evaluate", "--out", str(a_file)], "exists and is not a directory"),
         (["demos", "--out", str(tmp_path)], "is a directory; name the file"),
         (["calibrate", "--out", str(tmp_path)], "is a directory; name the file"),
@@ -86,7 +92,8 @@ def test_output_paths_are_refused_before_any_work(tmp_path, capsys):
         assert main(argv) == 2, argv
         assert fragment in capsys.readouterr().err, argv
     assert (precious / "notes.txt").read_text() == "my data" and sorted(p.name for p in tmp_path.iterdir()) == [
-        "a.txt", "thesis"]  # nothing written, no stage cache started
+        "a.txt", "paper", "thesis"]  # nothing written, no stage cache started
+    assert sorted(p.name for p in reference.iterdir()) == ["provenance.json", "summary.json"]
 
 
 def test_a_settings_file_seed_is_kept_without_a_seed_flag(tmp_path):

@@ -110,3 +110,19 @@ def test_output_paths_are_checked_before_any_work(tmp_path, monkeypatch):
     (earlier / "sub" / "summary.json").write_text("{}")
     assert check_output_directory("sub/deeper/..", replaces=True) == earlier / "sub"  # named once resolved
     assert (precious / "notes.txt").read_text() == "my data"
+
+
+def test_a_run_does_not_replace_another_kind_of_runs_results(tmp_path):
+    from drsil_mj.config import ConfigError
+    from drsil_mj.io import check_output_directory
+
+    paper = tmp_path / "paper"
+    paper.mkdir()
+    (paper / "summary.json").write_text("{}")
+    (paper / "provenance.json").write_text('{"command": "drsil-mj reproduce --video", "versions": {}}')
+    assert check_output_directory(paper, replaces=True, kind="reproduce") == paper
+    with pytest.raises(ConfigError, match="holds the results of `drsil-mj reproduce`"):
+        check_output_directory(paper, replaces=True, kind="bench")
+    for unknown in ('{"command": "python my_script.py"}', "not json", '{"no": "command"}'):
+        (paper / "provenance.json").write_text(unknown)  # no verb to go by: an earlier result all the same
+        assert check_output_directory(paper, replaces=True, kind="bench") == paper
