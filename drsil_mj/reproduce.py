@@ -32,7 +32,7 @@ from .config import Config, ConfigError, check_bool, check_choice, check_int
 from .evaluation.cases import PAPER_CASES, PLANTS
 from .evaluation.l1_bound import RhoConfig
 from .evaluation.summary import markdown_table, summary_csv, validate_summary
-from .io import check_cache_directory, check_output_directory, write_json, write_text
+from .io import write_json, write_text
 from .stages import StageCache, provenance, write_directory
 
 __all__ = ["ReproduceConfig", "reproduce"]
@@ -92,10 +92,7 @@ def reproduce(
     base_train = settings["train"]
     if "mujoco" in cfg.plants:
         from .plant.mujoco import MujocoConfig  # noqa: F401  (fail early if MuJoCo is missing)
-    out = check_output_directory(out, replaces=True, kind="reproduce")
-    if cache is not None:
-        check_cache_directory(cache, out)
-    stages = StageCache(Path(cache) if cache is not None else out.parent / ".cache" / out.name, log=log)
+    out, stages = StageCache.for_results(out, cache, "reproduce", log)
     exp = Experiment(settings, stages, log=log)
     t_start = time.perf_counter()
 

@@ -24,7 +24,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-from .io import check_output_directory
+from .io import check_cache_directory, check_output_directory
 
 __all__ = ["StageCache", "code_version", "provenance", "replace_directory", "write_directory"]
 
@@ -49,6 +49,16 @@ class StageCache:
         self.root = Path(root)
         self.log = log
         self.timings: dict[str, float] = {}
+
+    @classmethod
+    def for_results(cls, out: "str | os.PathLike[str]", cache: "str | os.PathLike[str] | None", kind: str,
+                    log: Callable[[str], None] = print) -> tuple[Path, "StageCache"]:
+        """The checked output directory of a ``kind`` run that replaces it (reproduce, bench), and its stage
+        cache: ``cache``, or by default ``<out>/../.cache/<out name>``; both checked before any work."""
+        out = check_output_directory(out, replaces=True, kind=kind)
+        if cache is not None:
+            check_cache_directory(cache, out)
+        return out, cls(Path(cache) if cache is not None else out.parent / ".cache" / out.name, log=log)
 
     def key(self, name: str, inputs: dict[str, Any]) -> str:
         blob = json.dumps({"name": name, "inputs": inputs, "code": code_version()}, sort_keys=True, default=str)

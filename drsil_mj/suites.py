@@ -41,7 +41,7 @@ from .config import ConfigError
 from .evaluation.cases import CASES_BY_NAME, PLANTS, Case
 from .evaluation.metrics import METRIC_KEYS
 from .evaluation.summary import markdown_table, summary_csv, validate_summary
-from .io import check_cache_directory, check_output_directory, write_json, write_text
+from .io import write_json, write_text
 from .learning.methods import METHODS, ROBUST_METHODS
 from .stages import StageCache, provenance, write_directory
 
@@ -256,10 +256,7 @@ def run_suite(
 
     overrides = {k: dict(v) for k, v in (overrides or {}).items()}
     check_overrides(suite, overrides)
-    out = check_output_directory(out, replaces=True, kind="bench")
-    if cache is not None:
-        check_cache_directory(cache, out)
-    stages = StageCache(Path(cache) if cache is not None else out.parent / ".cache" / out.name, log=log)
+    out, stages = StageCache.for_results(out, cache, "bench", log)
     rows: list[dict[str, Any]] = []
     t0 = time.perf_counter()
     first_evals: dict[str, dict[str, Any]] = {}

@@ -23,7 +23,7 @@ def run(args: argparse.Namespace) -> int:
     import dataclasses
 
     from ..config import ConfigError
-    from ..suites import check_overrides, load_suite, run_suite
+    from ..suites import load_suite, run_suite
     from .cli import _seed
     from .settings import load_settings, merge, parse_overrides
 
@@ -34,8 +34,7 @@ def run(args: argparse.Namespace) -> int:
         suite = dataclasses.replace(suite, n=args.n)
     if args.seed is not None:
         suite = dataclasses.replace(suite, eval_seed=_seed(args.seed))
-    overrides = merge(load_settings(args.config), parse_overrides(args.set))
-    check_overrides(suite, overrides)  # at every point, before running anything
+    overrides = merge(load_settings(args.config), parse_overrides(args.set))  # run_suite checks them first
     run_suite(suite, out=args.out or f"results/bench/{suite.name}", cache=args.cache, overrides=overrides,
               command="drsil-mj " + " ".join(shlex.quote(a) for a in args.argv))
     return 0
