@@ -80,7 +80,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _train_layers(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
-    """File < flags < --set, with the network's table merged field by field."""
+    """File < flags < --set; the network's fields (``[train.policy]``, ``--hidden`` ..., ``--set train.policy.f=v``)
+    merge field by field like any nested table (:func:`~drsil_mj.presentation.settings.merge`)."""
     flags: dict[str, Any] = {field: getattr(args, field) for _, field, _, _ in _FLAGS
                              if getattr(args, field) is not None}
     if args.method is not None:
@@ -89,23 +90,9 @@ def _train_layers(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
         flags["compile"] = True
     policy_flags = {k: v for k, v in dict(hidden=args.hidden, activation=args.activation, dtype=args.dtype,
                                           normalize=False if args.no_normalize else None).items() if v is not None}
-    layers = [load_settings(args.config), {"train": flags}, parse_overrides(args.set)]
-    policy: dict[str, Any] = {}
-    for i, layer in enumerate(layers):
-        table = layer.get("train", {})
-        if not isinstance(table, dict):
-            raise ConfigError("settings section 'train' must be a table of fields")
-        nested = table.get("policy", {})
-        if not isinstance(nested, dict):
-            raise ConfigError(f"train.policy must be a table of PolicyConfig fields, got {nested!r}")
-        policy.update(nested)
-        for key in [k for k in table if k.startswith("policy.")]:  # --set train.policy.dtype=float64
-            policy[key.split(".", 1)[1]] = table.pop(key)
-        if i == 1:
-            policy.update(policy_flags)
-    merged = merge(*layers)
-    merged.setdefault("train", {})["policy"] = policy
-    return merged
+    if policy_flags:
+        flags["policy"] = policy_flags
+    return merge(load_settings(args.config), {"train": flags}, parse_overrides(args.set))
 
 
 def run(args: argparse.Namespace) -> int:
