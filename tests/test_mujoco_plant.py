@@ -327,6 +327,29 @@ def test_hover_holds_position(uav):
     assert sum(plant.info()["clip_counts"].values()) == 0
 
 
+@pytest.mark.parametrize("plant_cls", [MujocoPlant, LinearPlant])
+def test_the_reference_is_read_from_its_values_at_every_step(model, plant_cls):
+    """A caller that keeps one reference buffer and writes a new d into it (a step of 0.5 m in x at 0.1 s)
+    flies exactly as one that passes a new array: step(U) reads U's values each call, not its identity."""
+    d0 = np.array([[0.0, 0.0, 1.0, 0.0]])
+    results = []
+    for in_place in (True, False):
+        plant = plant_cls(model, 1)
+        plant.reset(_hover(1, d0))
+        U = d0.copy()
+        for k in range(100):
+            if k == 10:
+                if in_place:
+                    U[0, 0] += 0.5
+                else:
+                    U = U + [[0.5, 0, 0, 0]]
+            x = plant.step(U)[-1].copy()
+        plant.close()
+        results.append(x)
+    np.testing.assert_array_equal(results[0], results[1])
+    assert results[0][0, 0] > 0.4  # and it did follow the step (measured 0.476 m rigid, 0.477 m linear, 0.9 s after it)
+
+
 def test_small_reference_steps_give_the_same_response_on_both_plants(model):
     """2 cm steps in x, y, z and a 0.02 rad yaw step from hover, 5 s, compared every dt.
 

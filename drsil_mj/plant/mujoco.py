@@ -631,7 +631,6 @@ class MujocoPlant:
         self._w = np.empty((N, 4))
         self._uc = np.empty((N, 4))
         self._clipped = np.empty((N, 4), dtype=bool)
-        self._U_last: Optional[np.ndarray] = None
         self._xbuf = (np.zeros((N, 12)), np.zeros((N, 12)))
         self.x = self._xbuf[1]
         self.t = 0.0
@@ -685,7 +684,6 @@ class MujocoPlant:
             self._dist.reset()
         self.t = 0.0
         self._k = 0
-        self._U_last = None
         self._clip = np.zeros((self.n, 4), dtype=np.int64)
         self._clip_frozen = np.zeros((self.n, 4), dtype=np.int64)
         self._retired = np.zeros(self.n, dtype=bool)
@@ -714,10 +712,8 @@ class MujocoPlant:
             blk, r = dist.get(k // B, self._lane), self._rows
             self._blk = tuple(None if a is None else a[:, r] for a in (blk.wrench, blk.force, blk.increments))
         wrench_rows, force_rows, _ = self._blk
-        if U is not self._U_last:  # the reference is held for many control steps
-            np.matmul(U, self._LT, out=self._c)
-            self._c += self._hover
-            self._U_last = U
+        np.matmul(U, self._LT, out=self._c)  # L U + m g, from U's values now (a caller may reuse one buffer)
+        self._c += self._hover
         x_prev = self.x
         u, ctrl, RT3 = self._u, self._ctrl, self._RT3
         force_T, torque_T = self._xf_force.T, self._xf_torque.T
