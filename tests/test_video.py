@@ -365,6 +365,26 @@ def test_bad_cli_options_fail_before_any_work(tmp_path, capsys, monkeypatch, arg
     assert not out.exists()
 
 
+@pytest.mark.parametrize("fps", [30, 24, 25, 7])
+def test_gif_frames_start_at_their_times_whatever_the_fps(tmp_path, fps):
+    """GIF delays are whole 1/100 s: at 30 fps a fixed 30 ms delay played 10 % fast. Each frame i must start
+    within half a centisecond of i / fps, so the GIF lasts exactly n / fps (to the centisecond)."""
+    from PIL import Image
+
+    n = 2 * fps + 1  # distinct frames (Pillow merges identical ones and adds their delays)
+    frames = (np.full((8, 8, 3), (7 * i) % 256, np.uint8) for i in range(n))
+    V.write_video(frames, tmp_path / "t.gif", fps)
+    with Image.open(tmp_path / "t.gif") as im:
+        delays = []
+        for k in range(im.n_frames):
+            im.seek(k)
+            delays.append(im.info["duration"])
+    assert len(delays) == n
+    starts = np.concatenate([[0], np.cumsum(delays)[:-1]])
+    assert np.abs(starts - 1000.0 * np.arange(n) / fps).max() <= 5.0 + 1e-9
+    assert sum(delays) == 10 * round(100 * n / fps)
+
+
 def test_output_suffix_must_be_mp4_or_gif(tmp_path, capsys):
     assert main(["render", "--out", str(tmp_path / "v.avi")]) == 2
     assert "must end in .mp4 or .gif" in capsys.readouterr().err

@@ -24,8 +24,9 @@
 * **Several clips** are tiled in a grid with a caption bar above each panel
   (:func:`render_mosaic`: the paper's Fig. 1 cases, 2 x 2, captioned like its panels).
 * **Output** by suffix: ``.mp4`` (H.264, yuv420p, via imageio-ffmpeg; width and height
-  must be even) or ``.gif`` (imageio's Pillow plugin; GIF stores frame times in 1/100 s,
-  so an fps that does not divide 100 plays slightly off, and the whole GIF is held in
+  must be even) or ``.gif`` (imageio's Pillow plugin; GIF stores frame delays in whole 1/100 s,
+  so where fps does not divide 100 the delays alternate, e.g. 30, 30, 40 ms at 30 fps, and every
+  frame starts within 5 ms of its time; the whole GIF is held in
   memory until it is written: prefer MP4 for long or large videos). Written atomically:
   an interrupted render never leaves a half-written file.
 * **GL backend** (:func:`select_gl_backend`): ``MUJOCO_GL`` when set (``egl`` or
@@ -644,6 +645,24 @@ def render_frames(renderer: ReplayRenderer, clips: Sequence[Clip], n_frames: int
 
 
 # --- encoding ------------------------------------------------------------------------------------
+def gif_frame_durations(fps: int) -> Callable[[], list[int]]:
+    """A counter of GIF frame delays: each call adds the next frame's delay (ms) and returns them all.
+
+    GIF stores a frame's delay in whole 1/100 s, so a fixed delay of round(100 / fps) cs makes an fps that
+    does not divide 100 play at the wrong speed (30 fps: 3 cs per frame, 10 % fast). Frame i instead ends
+    at round(100 (i + 1) / fps) cs: the delays alternate (3, 3, 4 cs at 30 fps) and frame i starts within
+    5 ms of i / fps, so the whole GIF lasts its duration.
+    """
+    delays: list[int] = []
+
+    def add() -> list[int]:
+        i = len(delays)
+        delays.append(10 * (round(100 * (i + 1) / fps) - round(100 * i / fps)))
+        return delays
+
+    return add
+
+
 def write_video(frames: Iterable[np.ndarray], path: "str | os.PathLike[str]", fps: int, *,
                 progress: Optional[Any] = None,
                 timings: Optional[dict[str, float]] = None) -> tuple[Path, int, tuple[int, ...]]:
@@ -670,7 +689,12 @@ def write_video(frames: Iterable[np.ndarray], path: "str | os.PathLike[str]", fp
             append, finish = writer.append_data, writer.close
         else:
             writer = iio3.imopen(tmp, "w", plugin="pillow", extension=".gif")
-            append = lambda f: writer.write(f, duration=1000.0 / fps, loop=0)  # noqa: E731
+            durations = gif_frame_durations(fps)
+
+            def append(frame: np.ndarray) -> None:
+                # the plugin keeps the last call's keywords for the whole file: the list, one entry per frame
+                writer.write(frame, duration=durations(), loop=0)
+
             finish = writer.close
         try:
             for frame in frames:
