@@ -46,7 +46,7 @@ from .model import UAVModel
 from .plant.mujoco import MujocoConfig, MujocoPlant
 from .plant.uav import UAVConfig
 from .plant.uncertainty import SumOfSinusoids, Uncertainty, UncertaintyConfig
-from .rollout import RolloutConfig
+from .rollout import RolloutConfig, bad_states
 from .seeding import check_purpose, check_seed, generator
 from .task import TaskConfig
 from .timing import TimingConfig
@@ -121,12 +121,11 @@ class Physics(dm_mujoco.Physics):
             return
         for _ in range(nstep // sub):
             U = self._d if self.l1 is None else self._d + self.l1.input()
-            x = self.plant.step(U)[-1]
-            if not np.isfinite(x).all() or np.abs(x[0, 0:3]).max() > self._bounds.position_bound \
-                    or np.abs(x[0, 6:8]).max() > self._bounds.tilt_bound:
+            states = self.plant.step(U)  # every physics step is checked, as rollout() checks them
+            if bad_states(states, self._bounds).any():
                 self.diverged = True
                 break
-            self._x = x.copy()
+            self._x = states[-1].copy()
             if self.l1 is not None:
                 self.l1.update(self._x, self._d)
         self._sync()

@@ -34,7 +34,7 @@ from .plant.base import Plant
 from .plant.uncertainty import Uncertainty, UncertaintyConfig
 from .planner.base import Planner, as_planner
 
-__all__ = ["RolloutConfig", "Trajectory", "rollout", "register_plant", "PLANTS"]
+__all__ = ["RolloutConfig", "Trajectory", "rollout", "register_plant", "PLANTS", "bad_states"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -399,11 +399,11 @@ def _out_of_bounds(block: np.ndarray, cfg: RolloutConfig, W: Optional[np.ndarray
         inside = scaled.max() <= 1.0 and scaled.min() >= -1.0
     if inside:
         return np.zeros(block.shape[1], dtype=bool)
-    return _bad(block, cfg).any(0)
+    return bad_states(block, cfg).any(0)
 
 
-def _bad(block: np.ndarray, cfg: RolloutConfig) -> np.ndarray:
-    """(T, N) states that are non-finite or out of bounds."""
+def bad_states(block: np.ndarray, cfg: RolloutConfig) -> np.ndarray:
+    """(T, N) states of a (T, N, 12) block that are non-finite or out of cfg's bounds: what flags a divergence."""
     bad = ~np.isfinite(block).all(-1)
     with np.errstate(invalid="ignore"):
         bad |= (np.abs(block[..., 0:3]) > cfg.position_bound).any(-1)
@@ -413,4 +413,4 @@ def _bad(block: np.ndarray, cfg: RolloutConfig) -> np.ndarray:
 
 def _first_true(block: np.ndarray, cfg: RolloutConfig) -> np.ndarray:
     """(N,) index within the block of each rollout's first bad state."""
-    return _bad(block, cfg).argmax(0)
+    return bad_states(block, cfg).argmax(0)

@@ -17,7 +17,7 @@ from drsil_mj.model import UAVModel
 from drsil_mj.plant.mujoco import MujocoConfig
 from drsil_mj.plant.uncertainty import UncertaintyConfig
 from drsil_mj.planner.base import as_planner
-from drsil_mj.rollout import rollout
+from drsil_mj.rollout import RolloutConfig, rollout
 
 
 class EnvironmentContractTest(test_utils.EnvironmentTestMixin, absltest.TestCase):
@@ -109,6 +109,28 @@ def test_divergence_terminates_with_discount_zero_and_finite_observations():
     assert all(np.isfinite(v).all() for v in ts.observation.values())
     assert env.physics.diverged
     assert env.step(np.zeros(4)).first()  # a new episode, not stuck
+
+
+def test_every_physics_step_is_checked_for_divergence_as_in_rollout():
+    """A state out of bounds at a physics step inside a control step (here the 3rd of 5, then back in
+    bounds) ends the episode, as rollout() flags it: not only the control step's last state is checked."""
+    env = drsil_env.load(seed=0)
+    env.reset()
+    plant = env.physics.plant
+    step, calls = plant.step, []
+
+    def excursion(U, out=None):
+        states = step(U, out)
+        calls.append(len(calls))
+        if len(calls) == 3:
+            states = states.copy()
+            states[2, 0, 0] = 2 * RolloutConfig().position_bound
+        return states
+
+    plant.step = excursion
+    ts = env.step(np.zeros(4))
+    assert ts.last() and ts.discount == 0.0 and env.physics.diverged
+    assert len(calls) == 3  # it stopped at the control step of the excursion
 
 
 def test_bad_actions_and_configs_are_rejected_clearly():
