@@ -230,9 +230,9 @@ def rollout(
         rec.X[0] = x
         ticks = range(P)
         if progress:
-            from tqdm.auto import tqdm
+            from .progress import progress_bar
 
-            ticks = tqdm(ticks, desc=f"rollout ({sim.name})", unit="tick", leave=False)
+            ticks = progress_bar(ticks, desc=f"rollout ({sim.name})", unit="tick", leave=False)
         loops = [_Loop(lane, act, augmentations[i], x[r], d[r], x0[r], rec.rows(r), cfg, timing)
                  for i, (r, lane) in enumerate(lanes)]
         _run_loops(loops, ticks, stop=getattr(sim, "stop", None))

@@ -335,9 +335,9 @@ def train(
         iterations = range(1, config.iterations + 1)
         bar = None
         if progress:
-            from tqdm.auto import tqdm
+            from ..progress import progress_bar
 
-            iterations = bar = tqdm(iterations, desc=f"train {config.method}", unit="it", leave=False)
+            iterations = bar = progress_bar(iterations, desc=f"train {config.method}", unit="it", leave=False)
         for it in iterations:
             lr = optimizer.param_groups[0]["lr"]
             # imitation loss: TaSIL at the expert states (eq. 3), or at the worst case of the W2 balls (eq. 10)

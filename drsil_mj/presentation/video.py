@@ -785,9 +785,9 @@ def render_video(
     timings: dict[str, float] = {}
     bar = None
     if progress:
-        from tqdm.auto import tqdm
+        from ..progress import progress_bar
 
-        bar = tqdm(total=n_frames, desc="render", unit="frame", leave=False)
+        bar = progress_bar(total=n_frames, desc="render", unit="frame", leave=False)
     try:
         with ReplayRenderer(qm, task, config, backend) as renderer:
             frames = render_frames(renderer, clips, n_frames, columns=columns, timings=timings)

@@ -1,0 +1,38 @@
+"""Progress bars are drawn on a terminal, never into a redirected log."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+
+from drsil_mj import progress
+from drsil_mj.model import UAVModel
+from drsil_mj.planner.expert import ExpertPlanner
+from drsil_mj.rollout import rollout
+from drsil_mj.task import TaskConfig
+from drsil_mj.timing import TimingConfig
+
+
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def _rollout_stderr(monkeypatch, stream: io.StringIO) -> str:
+    monkeypatch.setattr("sys.stderr", stream)
+    model = UAVModel(timing=TimingConfig(horizon=1.0))
+    x0 = np.zeros((2, 12))
+    x0[:, 0], x0[:, 2] = -0.8, 1.0
+    rollout(model, ExpertPlanner(TaskConfig()), x0, progress=True)
+    return stream.getvalue()
+
+
+def test_a_bar_is_drawn_on_a_terminal(monkeypatch):
+    out = _rollout_stderr(monkeypatch, _Terminal())
+    assert "rollout (linear)" in out and "tick" in out
+
+
+def test_no_bar_goes_into_a_file_or_pipe(monkeypatch):
+    assert _rollout_stderr(monkeypatch, io.StringIO()) == ""
+    assert progress.progress_bar(range(3), disable=False).disable is False  # an explicit choice is kept
