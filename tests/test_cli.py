@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import drsil_mj
 from drsil_mj.config import ConfigError
 from drsil_mj.demos import Demonstrations
 from drsil_mj.presentation.cli import main
@@ -170,6 +171,13 @@ def test_an_unknown_option_is_reported_with_its_verbs_usage(capsys):
         main(["--bogus", "model"])  # before the verb: the top level's option, and its usage
     err = capsys.readouterr().err
     assert "drsil-mj: error: unrecognized arguments: --bogus" in err and "usage: drsil-mj [-h]" in err
+    with pytest.raises(SystemExit):
+        main(["--n", "4", "evaluate"])  # a verb's option before it (argparse took "4" for the verb)
+    err = capsys.readouterr().err
+    assert "--n is an option of the verb: write it after the verb, e.g. drsil-mj evaluate --n 4" in err
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0 and capsys.readouterr().out.strip() == f"drsil-mj {drsil_mj.__version__}"
 
 
 def test_demonstrations_made_under_other_settings_say_so(tmp_path, capsys):

@@ -23,6 +23,7 @@ from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 
+from .. import __version__
 from ..config import ConfigError
 from ..io import check_output_directory, check_output_file
 from . import cmd_bench, cmd_calibrate, cmd_render, cmd_reproduce, cmd_train
@@ -213,6 +214,7 @@ VERBS["bench"] = (cmd_bench.add_arguments, cmd_bench.run, "run a benchmark suite
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="drsil-mj", description="Distributionally robust and safe imitation "
                                      "learning on a quadrotor: the paper's linear model and a MuJoCo rigid body.")
+    parser.add_argument("--version", action="version", version=f"drsil-mj {__version__}")
     sub = parser.add_subparsers(dest="verb", metavar="VERB", required=True)
     parser.verb_parsers = {}  # type: ignore[attr-defined]  (main reports a verb's unknown option with its usage)
     for name, (add, _, help_text) in VERBS.items():
@@ -224,6 +226,13 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
+    verb_at = next((i for i, a in enumerate(argv) if a in VERBS), None)
+    if verb_at is not None:  # a verb's option before the verb: argparse would take its value for the verb
+        options = parser.verb_parsers[argv[verb_at]]._option_string_actions  # type: ignore[attr-defined]
+        misplaced = [a for a in argv[:verb_at] if a.split("=")[0] in options and a not in ("-h", "--help")]
+        if misplaced:
+            parser.error(f"{misplaced[0]} is an option of the verb: write it after the verb, e.g. "
+                         f"drsil-mj {argv[verb_at]} {' '.join(argv[:verb_at])} ...")
     args, unknown = parser.parse_known_args(argv)
     if unknown:  # after the verb: said by the verb's own parser, with its usage; before it: by the top level
         before = argv[:argv.index(args.verb)] if args.verb in argv else argv
