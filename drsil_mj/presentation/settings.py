@@ -57,7 +57,8 @@ def load_settings(path: "str | Path | None") -> dict[str, dict[str, Any]]:
         return {}
     p = Path(path)
     if not p.is_file():
-        raise ConfigError(f"settings file {p} does not exist")
+        what = "is a directory" if p.is_dir() else "is not a regular file" if p.exists() else "does not exist"
+        raise ConfigError(f"settings file (--config) {p} {what}; it must be a .toml or .json file")
     toml = p.suffix.lower() == ".toml"
     try:
         text = p.read_text(encoding="utf-8")
