@@ -13,6 +13,7 @@ import contextlib
 import json
 import os
 import secrets
+import tempfile
 from pathlib import Path
 from typing import Any, Iterator, Optional
 
@@ -69,11 +70,24 @@ def write_json(path: "str | os.PathLike[str]", data: Any) -> Path:
 
 
 def _check_parents(path: Path, flag: str) -> None:
+    """The nearest existing parent of ``path`` is a directory, and one this process can write in."""
     for parent in path.parents:
         if parent.exists():
             if not parent.is_dir():
                 raise ConfigError(f"{flag} {path}: {parent} is a file, not a directory")
+            _check_writable(parent, path, flag)
             return
+
+
+def _check_writable(directory: Path, path: Path, flag: str) -> None:
+    """A probe file in ``directory``, made as the run's own temporary files will be (so permissions and
+    read-only mounts are found before any work), then removed."""
+    try:
+        fd, probe = tempfile.mkstemp(dir=directory, prefix=".drsil-mj-write-probe-")
+    except OSError as e:
+        raise ConfigError(f"{flag} {path}: cannot write in {directory} ({e.strerror or e})") from None
+    os.close(fd)
+    os.unlink(probe)
 
 
 def _check_name(path: Path, flag: str, kind: str) -> None:
@@ -110,6 +124,8 @@ def check_output_directory(path: "str | os.PathLike[str]", flag: str = "--out", 
     if p.exists() and not p.is_dir():
         raise ConfigError(f"{flag} {p} exists and is not a directory")
     _check_parents(p, flag)
+    if not replaces and p.is_dir():  # written into: its own files go there
+        _check_writable(p, p, flag)
     if replaces and p.is_dir():
         here = Path.cwd().resolve()
         if p.resolve() == here or p.resolve() in here.parents:

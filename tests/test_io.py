@@ -110,6 +110,40 @@ def test_output_paths_are_checked_before_any_work(tmp_path, monkeypatch):
     (earlier / "sub" / "summary.json").write_text("{}")
     assert check_output_directory("sub/deeper/..", replaces=True) == earlier / "sub"  # named once resolved
     assert (precious / "notes.txt").read_text() == "my data"
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["a.txt", "empty", "paper", "thesis"]  # no probe left
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc (not writable, even by root)")
+def test_an_unwritable_output_is_refused_before_any_work():
+    from drsil_mj.config import ConfigError
+    from drsil_mj.io import check_output_directory, check_output_file
+
+    with pytest.raises(ConfigError, match=r"--out /proc/x.npz: cannot write in /proc"):
+        check_output_file("/proc/x.npz")
+    with pytest.raises(ConfigError, match=r"--out /proc/a/b: cannot write in /proc"):
+        check_output_directory("/proc/a/b", replaces=True)
+
+
+def test_a_directory_written_into_must_itself_be_writable(tmp_path, monkeypatch):
+    """evaluate adds files to an existing --out: that directory is probed, not only its parent."""
+    import tempfile
+
+    from drsil_mj.config import ConfigError
+    from drsil_mj.io import check_output_directory
+
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    mkstemp = tempfile.mkstemp
+
+    def refusing(*args, dir=None, **kw):  # what a read-only directory does (root ignores chmod)
+        if Path(dir) == locked:
+            raise PermissionError(13, "Permission denied")
+        return mkstemp(*args, dir=dir, **kw)
+
+    monkeypatch.setattr(tempfile, "mkstemp", refusing)
+    with pytest.raises(ConfigError, match=r"--out .*locked: cannot write in .*locked \(Permission denied\)"):
+        check_output_directory(locked)
+    assert check_output_directory(tmp_path / "elsewhere") == tmp_path / "elsewhere"
 
 
 def test_a_run_does_not_replace_another_kind_of_runs_results(tmp_path):
