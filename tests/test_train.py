@@ -310,3 +310,12 @@ def test_a_tightened_set_that_excludes_every_demonstration_is_warned_about(small
         warnings.simplefilter("error", TightenedSetWarning)  # the defaults leave the demonstrations room
         res = train(TrainConfig(method="drs-tasil", iterations=2, rho=0.01, rho_a=0.0), small_demos, progress=False)
     assert 0.0 < res.rho["expert_inside_tightened_set"] <= 1.0
+
+
+def test_the_command_line_says_the_warning_in_one_line(tmp_path, capsys):
+    assert main(["train", "--method", "drs-tasil", "--iterations", "2", "--rho", "1", "--rho-a", "0",
+                 "--set", "demos.n_rollouts=2", "--set", "demos.steps=15", "--out", str(tmp_path / "r"),
+                 "--no-progress"]) == 0
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if "warning" in ln.lower() or ".py" in ln]
+    assert len(lines) == 1 and lines[0].startswith("drsil-mj train: warning: rho_L = 1 tightens"), lines
+    assert lines[0].endswith("(TightenedSetWarning)")

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
 from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
@@ -241,7 +242,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args.argv = argv  # the exact command, for the provenance of results
     _, run, _ = VERBS[args.verb]
     try:
-        return run(args)
+        with warnings.catch_warnings():
+            # a library warning (e.g. TightenedSetWarning) reads as one line of the command, not a source line
+            warnings.showwarning = lambda message, category, *_, **__: print(
+                f"drsil-mj {args.verb}: warning: {message} ({category.__name__})", file=sys.stderr)
+            return run(args)
     except (ConfigError, FileNotFoundError, ValueError) as e:
         print(f"drsil-mj {args.verb}: error: {e}", file=sys.stderr)
         return 2
