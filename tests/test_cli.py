@@ -149,6 +149,28 @@ def test_an_unknown_mujoco_gl_is_a_message(tmp_path):
     assert r.returncode == 2 and "MUJOCO_GL" in r.stderr and "Traceback" not in r.stderr, r.stderr
 
 
+def test_calibrate_gives_the_rho_a_that_training_uses(tmp_path, capsys):
+    """The printed command trains with rho_L as reproduce does: rho under the given policy, rho_a under the
+    expert with [train]'s sizes and the seed, exactly train's own estimate; the policy's rho_a is beside it."""
+    small = ["--set", "demos.n_rollouts=2", "--set", "demos.steps=10", "--set", "train.rho_a_initial=3",
+             "--set", "train.rho_a_noise=4", "--seed", "2"]
+    run = tmp_path / "run"
+    assert main(["train", "--out", str(run), "--iterations", "2", "--no-progress", *small]) == 0
+    assert main(["calibrate", "--policy", str(run), "--out", str(tmp_path / "c.json"), "--set", "rho.n_initial=1",
+                 "--set", "rho.n_samples=20", "--set", "rho.n_bootstrap=5", "--set", "timing.horizon=2.0",
+                 *small]) == 0
+    c = json.loads((tmp_path / "c.json").read_text())
+    drs = tmp_path / "drs"
+    assert main(["train", "--method", "drs-tasil", "--out", str(drs), "--iterations", "1", "--no-progress",
+                 "--set", f"train.rho={c['rho']}", "--set", "timing.horizon=2.0", *small]) == 0
+    trained = json.loads((drs / "config.json").read_text())
+    rho = trained["rho"]
+    assert rho["rho_a_source"] == "Monte Carlo under the expert"
+    assert c["rho_a"] == rho["rho_a"] and c["rho_L"] == rho["rho_L"]
+    assert c["rho_a_policy"]["rho_a"] != c["rho_a"]  # the 2-iteration policy is not the expert
+    assert f"--set train.rho_a={c['rho_a']:.6g}" in capsys.readouterr().out
+
+
 def test_a_policy_evaluated_under_other_settings_than_its_training_says_so(tmp_path, capsys):
     run = tmp_path / "run"
     assert main(["train", "--out", str(run), "--iterations", "2", "--no-progress", "--set", "task.radius=1.2",

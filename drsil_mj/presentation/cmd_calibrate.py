@@ -2,9 +2,13 @@
 
 rho: the L1-DRAC bound, the max over time of W2(true system + L1-DRAC, nominal stochastic
 system) under the given policy (:mod:`drsil_mj.evaluation.l1_bound`); rho_a: Proposition 1,
-W2(nominal stochastic, nominal deterministic) under the same policy (:mod:`drsil_mj.learning.rho`).
-Both on the position by default (``[rho] coordinates``), in the W2-distance convention. The
-result feeds ``drsil-mj train --method drs-tasil --set train.rho=RHO --set train.rho_a=RHO_A``
+W2(nominal stochastic, nominal deterministic) (:mod:`drsil_mj.learning.rho`), estimated as
+``train`` estimates it when ``train.rho_a`` is unset: under the expert, with ``[train]``'s
+rho_a sizes and the training seed (here ``--seed``), so that the printed command trains with the
+rho_L that ``reproduce`` uses. Under a policy other than the expert, its own rho_a is reported
+beside (``rho_a_policy``), for comparison. Both on the position by default (``[rho] coordinates``),
+in the W2-distance convention. The result feeds
+``drsil-mj train --method drs-tasil --set train.rho=RHO --set train.rho_a=RHO_A``
 (``reproduce`` does this step itself, under its TaSIL policy).
 """
 
@@ -43,15 +47,21 @@ def run(args: argparse.Namespace) -> int:
     print(f"estimating rho ({rho_cfg.n_initial} initial conditions x {rho_cfg.n_samples} rollouts per system) ...")
     rho = estimate_rho(model, planner, task=cfg["task"], uncertainty=cfg["uncertainty"], l1=cfg["l1"],
                        config=rho_cfg, seed=seed, plant=args.plant, plant_options=plant_options)
-    print("estimating rho_a (Proposition 1) ...")
-    rho_a = estimate_rho_a(model, planner, task=cfg["task"], seed=seed,
-                           components="position" if rho_cfg.coordinates == "position" else "state")
+    train_cfg, components = cfg["train"], "position" if rho_cfg.coordinates == "position" else "state"
+    sizes = dict(task=cfg["task"], n_initial=train_cfg.rho_a_initial, n_noise=train_cfg.rho_a_noise, seed=seed,
+                 components=components)
+    print("estimating rho_a (Proposition 1) under the expert, as train does ...")
+    rho_a = estimate_rho_a(model, _load_planner("expert", cfg), **sizes)
+    extra = {}
+    if args.policy != "expert":
+        print(f"estimating rho_a under {args.policy}, for comparison ...")
+        extra["rho_a_policy"] = estimate_rho_a(model, planner, **sizes).to_dict()
     result = {"policy": args.policy, "plant": args.plant, "seed": seed, "coordinates": rho_cfg.coordinates,
               "rho": rho.rho, "rho_ci95": list(rho.ci95), "rho_bias_corrected": rho.rho_bias_corrected,
               "rho_without_l1": rho.rho_without_l1,
               "rho_floor": rho.floor, "rho_a": rho_a.value, "rho_L": rho.rho + rho_a.value,
-              "rho_estimate": rho.to_dict(), "rho_a_estimate": rho_a.to_dict(),
-              "config": {k: cfg[k].to_dict() for k in ("rho", "l1", "uncertainty", "uav", "timing", "task")}}
+              "rho_estimate": rho.to_dict(), "rho_a_estimate": rho_a.to_dict(), **extra,
+              "config": {k: cfg[k].to_dict() for k in ("rho", "l1", "uncertainty", "uav", "timing", "task", "train")}}
     write_json(args.out, result)
     print(json.dumps({k: result[k] for k in ("rho", "rho_ci95", "rho_bias_corrected", "rho_without_l1", "rho_floor",
                                              "rho_a", "rho_L")},
