@@ -184,3 +184,28 @@ def test_renders_through_physics_render(camera):
     frame = env.physics.render(48, 64, camera_id=camera)
     assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8
     assert frame.std() > 5  # not blank
+
+
+def test_the_readmes_snippet_runs_as_written(tmp_path):
+    """The README's environment example, verbatim, in a fresh interpreter (it sets MUJOCO_GL itself): a whole
+    episode under the paper's uncertainty, and a frame."""
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from drsil_mj.presentation.video import GLBackendError, select_gl_backend
+
+    try:
+        select_gl_backend(announce=None)
+    except GLBackendError as e:
+        if os.environ.get("DRSIL_MJ_REQUIRE_GL"):
+            pytest.fail(f"DRSIL_MJ_REQUIRE_GL is set but there is no offscreen GL backend: {e}")
+        pytest.skip(f"no offscreen GL backend: {e}")
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    (snippet,) = [b for b in re.findall(r"```python\n(.*?)```", readme, re.S) if "drsil_mj.env" in b]
+    check = "\nassert ts.last() and frame.shape == (240, 320, 3) and frame.std() > 5\nprint('episode', env.physics.time())\n"
+    r = subprocess.run([sys.executable, "-c", snippet + check], capture_output=True, text=True, timeout=300,
+                       cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "GLFW" not in r.stderr and r.stdout.startswith("episode")
