@@ -31,14 +31,17 @@ from drsil_mj.rollout import rollout
 from drsil_mj.task import TaskConfig
 
 
-def best_of(fns: dict, repeat: int) -> dict:
+def best_of(fns: dict, repeat: int, check=None) -> dict:
     """Best wall time of each function over ``repeat`` rounds, the functions interleaved in each round.
 
     Interleaving makes each ratio compare runs of the same moments: a slow spell of the machine
     (common on shared VMs) then slows every case alike instead of one case's whole series.
+    ``check(name, result)`` sees each function's warm-up result, so a broken path is never timed.
     """
-    for fn in fns.values():
-        fn()  # warm-up (first touches of memory are slow on some VMs)
+    for name, fn in fns.items():
+        result = fn()  # warm-up (first touches of memory are slow on some VMs)
+        if check is not None:
+            check(name, result)
     times = {name: [] for name in fns}
     for _ in range(repeat):
         for name, fn in fns.items():
@@ -63,6 +66,7 @@ def main() -> None:
         x, u = x0.copy(), d0.copy()
         for _ in range(steps):
             x = x @ A.T + u @ B.T
+        return x
 
     def run(unc, l1=None):
         return lambda: rollout(model, expert, x0, d0, uncertainty=unc, l1=l1, seed=0, purpose="bench")
@@ -76,7 +80,7 @@ def main() -> None:
     }
     fns = {"bare": bare, **{name: run(unc) for name, unc in cases.items()},
            "full + L1-DRAC": run(cases[full], L1Config())}
-    times = best_of(fns, args.repeat)
+    times = best_of(fns, args.repeat, check=verified)
     t_bare, t_full, t_l1 = times["bare"], times[full], times["full + L1-DRAC"]
     print(f"N = {args.n} rollouts x {model.timing.horizon:g} s ({steps} steps), best of {args.repeat} "
           "interleaved rounds")
@@ -86,6 +90,22 @@ def main() -> None:
     print(f"\nfull rollout / bare loop: {t_full / t_bare:.2f}x (target <= 3x)")
     print(f"full + L1-DRAC / full:    {t_l1 / t_full:.2f}x (target <= 1.5x)")
     breakdown(model, expert, x0, d0, args.n, args.repeat, bare)
+
+
+def verified(name: str, result) -> None:
+    """What a timed case computes is a real result: finite, no rollout diverged, and, with L1-DRAC on,
+    an adaptive input that acts (it cancels the matched uncertainty: not identically zero)."""
+    import numpy as np
+
+    if name == "bare":
+        ok = np.isfinite(result).all()
+    else:
+        ok = np.isfinite(result.x).all() and not result.diverged.any()
+        if "L1-DRAC" in name:
+            ok = ok and np.abs(result.u_l1).max() > 1e-3
+    if not ok:
+        raise SystemExit(f"benchmark case {name!r} did not produce a valid result (non-finite, diverged, or an "
+                         "L1-DRAC input that never acts): its time would mean nothing")
 
 
 def breakdown(model, expert, x0, d0, n: int, repeat: int, bare) -> None:

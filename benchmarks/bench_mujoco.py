@@ -53,6 +53,7 @@ from drsil_mj.timing import TimingConfig
 
 INPUTS = mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_XFRC_APPLIED
 CHUNK = 500  # physics steps per mujoco.rollout call of the open loop
+REPLAY_TOLERANCE = 1e-9  # the replay and the lanes agree with the captured run to rounding (measured 2.2e-16, 1.7e-14)
 
 
 def capture_inputs(run, n: int, nstep: int, nu: int):
@@ -170,6 +171,11 @@ def main() -> None:
         mujoco.mj_setState(qm.model, d, final[i], mujoco.mjtState.mjSTATE_FULLPHYSICS)
         x_end[i] = state_from_qpos_qvel(d.qpos, d.qvel, psi_ref=tr_one.x[i, -1:, 8])[0]
     replay_error = float(np.abs(x_end - tr_one.x[:, -1]).max())
+    if not (replay_error <= REPLAY_TOLERANCE and np.isfinite(tr_one.x).all() and not tr_one.diverged.any()):
+        raise SystemExit(f"the open-loop replay ends {replay_error:.3g} from the closed loop's final states (tolerance "
+                         f"{REPLAY_TOLERANCE:g}; {int(tr_one.diverged.sum())} diverged): the captured inputs are not "
+                         "the ones applied, so the two would not simulate the same motion")
+    x_one_end = tr_one.x[:, -1].copy()
     del tr_one
     # Warm-up: short runs (imports, thread pools, first touches of memory).
     short = UAVModel(timing=TimingConfig(horizon=model.timing.planner_period * 5))
@@ -183,6 +189,9 @@ def main() -> None:
         tr = closed()
         t_closed.append(time.perf_counter() - t)
         info = tr.info
+        lanes_error = float(np.abs(tr.x[:, -1] - x_one_end).max())  # the timed run (lanes) is the captured one
+        if not lanes_error <= REPLAY_TOLERANCE:
+            raise SystemExit(f"the timed closed loop ends {lanes_error:.3g} from the untimed one-lane run")
         del tr
         t = time.perf_counter()
         open_loop(qm, x0, nstep, nthread, inputs)

@@ -89,6 +89,9 @@ def main() -> None:
         report = render_video([Clip.from_trajectory(ev.trajectory, 0)], Path(tmp) / "bench.mp4", task=task,
                               config=VideoConfig(), announce=None)
         size = (Path(tmp) / "bench.mp4").stat().st_size
+    expected = VideoConfig().n_frames(model.timing.horizon)
+    if report.frames != expected:
+        raise SystemExit(f"the video has {report.frames} frames, not the {expected} of 15 s at 30 fps")
     s = report.seconds
     total = physics + s["total"]
     other = s["total"] - s["render"] - s["overlay"] - s["encode"]

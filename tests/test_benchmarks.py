@@ -4,6 +4,8 @@ import runpy
 import sys
 from pathlib import Path
 
+import numpy as np
+import pytest
 import torch
 
 from drsil_mj.plant.linear import LinearPlant
@@ -35,3 +37,44 @@ def test_training_benchmark_prints_every_method(capsys, monkeypatch):
     for method in ("| bc ", "| tasil (p=1) ", "| dr-tasil ", "| drs-tasil ", "| dr-tasil, value ascent "):
         assert method in out
     assert "dr-tasil <= (ascent steps + 3)x = 8x bc" in out
+
+
+def test_mujoco_benchmark_checks_that_its_replay_simulates_the_closed_loops_motion(capsys, monkeypatch):
+    monkeypatch.setattr(sys, "argv", ["bench_mujoco.py", "--n", "4", "--horizon", "0.5", "--repeat", "1"])
+    bench = runpy.run_path(str(BENCHMARKS / "bench_mujoco.py"), run_name="bench")  # its functions, not run yet
+    bench["main"]()
+    out = capsys.readouterr().out
+    error = float(out.split("(ends ")[1].split(" from the closed loop")[0])
+    assert error <= bench["REPLAY_TOLERANCE"]
+    assert "x of the replayed open loop (target >= 0.5x)" in out and "the linear plant's wall time" in out
+    # inputs that are not the ones the closed loop applied: the benchmark refuses to time anything
+    capture = bench["capture_inputs"]
+
+    def wrong(*args):
+        inputs, tr = capture(*args)
+        inputs[:, :, 0] *= 1.01  # 1 % more thrust than was applied
+        return inputs, tr
+
+    bench["main"].__globals__["capture_inputs"] = wrong  # (run_path returned a copy of the module's globals)
+    with pytest.raises(SystemExit, match="the captured inputs are not the ones applied"):
+        bench["main"]()
+
+
+def test_linear_benchmark_times_only_valid_results():
+    bench = runpy.run_path(str(BENCHMARKS / "bench_linear_rollout.py"), run_name="bench")
+    verified = bench["verified"]
+    verified("bare", np.zeros((2, 12)))
+    with pytest.raises(SystemExit, match="'bare' did not produce a valid result"):
+        verified("bare", np.full((2, 12), np.nan))
+
+    class Run:
+        x = np.zeros((2, 3, 12))
+        diverged = np.array([False, True])
+        u_l1 = np.zeros((2, 3, 4))
+
+    with pytest.raises(SystemExit, match="'full' did not produce"):
+        verified("full", Run())
+    Run.diverged = np.array([False, False])
+    verified("full", Run())
+    with pytest.raises(SystemExit, match="L1-DRAC input that never acts"):
+        verified("full + L1-DRAC", Run())
