@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 import warnings
 from typing import Any, Callable, Optional, Sequence
@@ -241,6 +242,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             f"unrecognized arguments: {' '.join(unknown)}")
     args.argv = argv  # the exact command, for the provenance of results
     _, run, _ = VERBS[args.verb]
+    previous = _terminate_like_ctrl_c()
     try:
         with warnings.catch_warnings():
             # a library warning (e.g. TightenedSetWarning) reads as one line of the command, not a source line
@@ -256,9 +258,32 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"drsil-mj {args.verb}: error: {e}; use MUJOCO_GL=egl or MUJOCO_GL=osmesa for offscreen rendering, "
               "or unset it", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"drsil-mj {args.verb}: interrupted; no partial result file was left behind", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:
+        print(f"drsil-mj {args.verb}: {'terminated' if isinstance(e, Terminated) else 'interrupted'}; no partial "
+              "result file was left behind", file=sys.stderr)
+        return 143 if isinstance(e, Terminated) else 130
+    finally:
+        if previous is not _NOT_SET:
+            signal.signal(signal.SIGTERM, previous)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the run is, so that it cleans up as after Ctrl-C (temporaries removed)."""
+
+
+def _terminate_like_ctrl_c() -> Any:
+    """Make SIGTERM (kill, a scheduler's time limit) unwind the run like Ctrl-C; return the handler it replaced
+    (_NOT_SET where it cannot be set: not the main thread)."""
+    def handler(signum: int, frame: Any) -> None:
+        raise Terminated()
+
+    try:
+        return signal.signal(signal.SIGTERM, handler)
+    except ValueError:
+        return _NOT_SET
+
+
+_NOT_SET = object()
 
 
 if __name__ == "__main__":  # pragma: no cover
