@@ -93,66 +93,67 @@ def reproduce(
     if "mujoco" in cfg.plants:
         from .plant.mujoco import MujocoConfig  # noqa: F401  (fail early if MuJoCo is missing)
     out, stages = StageCache.for_results(out, cache, "reproduce", log)
-    exp = Experiment(settings, stages, log=log)
-    t_start = time.perf_counter()
+    with stages.locked():  # one run at a time on this cache (and --out)
+        exp = Experiment(settings, stages, log=log)
+        t_start = time.perf_counter()
 
-    # 1. demonstrations; 2. TaSIL
-    demos = exp.demos(seed)
-    tasil_cfg = base_train.replace(method="tasil")
-    tasil, d_tasil = exp.train(tasil_cfg, demos, seed, name="train-tasil")
+        # 1. demonstrations; 2. TaSIL
+        demos = exp.demos(seed)
+        tasil_cfg = base_train.replace(method="tasil")
+        tasil, d_tasil = exp.train(tasil_cfg, demos, seed, name="train-tasil")
 
-    # 3. rho by Monte Carlo under the TaSIL policy (L1-DRAC on the true system vs the nominal one)
-    calibration: dict[str, Any] = {"rho": base_train.rho, "source": "train.rho (calibration off)"}
-    if cfg.calibrate:
-        calibration = exp.calibrate(tasil, d_tasil, demos, seed, rho_config=cfg.rho)
+        # 3. rho by Monte Carlo under the TaSIL policy (L1-DRAC on the true system vs the nominal one)
+        calibration: dict[str, Any] = {"rho": base_train.rho, "source": "train.rho (calibration off)"}
+        if cfg.calibrate:
+            calibration = exp.calibrate(tasil, d_tasil, demos, seed, rho_config=cfg.rho)
 
-    # 4. distributionally robust and safe TaSIL with rho_L = rho + rho_a
-    drs_cfg = base_train.replace(method="drs-tasil", rho=float(calibration["rho"]))
-    drs, d_drs = exp.train(drs_cfg, demos, seed, name="train-drs")
-    drs_run = load_run_config(d_drs)
-    policies = {"tasil": (tasil, d_tasil), "drs-tasil": (drs, d_drs)}
+        # 4. distributionally robust and safe TaSIL with rho_L = rho + rho_a
+        drs_cfg = base_train.replace(method="drs-tasil", rho=float(calibration["rho"]))
+        drs, d_drs = exp.train(drs_cfg, demos, seed, name="train-drs")
+        drs_run = load_run_config(d_drs)
+        policies = {"tasil": (tasil, d_tasil), "drs-tasil": (drs, d_drs)}
 
-    # 5. the four cases on each plant
-    evaluations: dict[str, dict[str, Any]] = {}
-    rows = []
-    for plant in cfg.plants:
-        for case in PAPER_CASES:
-            ev = exp.evaluate(*policies[case.method], case, plant=plant, n=cfg.n, seed=seed,
-                              n_bootstrap=cfg.n_bootstrap, name=f"evaluate-{plant}-{case.name}")
-            evaluations.setdefault(plant, {})[case.name] = ev
-            rows.append({"plant": plant, "case": case.name, "method": case.method, "uncertain": case.uncertain,
-                         "l1": case.l1, "metrics": ev.metrics})
+        # 5. the four cases on each plant
+        evaluations: dict[str, dict[str, Any]] = {}
+        rows = []
+        for plant in cfg.plants:
+            for case in PAPER_CASES:
+                ev = exp.evaluate(*policies[case.method], case, plant=plant, n=cfg.n, seed=seed,
+                                  n_bootstrap=cfg.n_bootstrap, name=f"evaluate-{plant}-{case.name}")
+                evaluations.setdefault(plant, {})[case.name] = ev
+                rows.append({"plant": plant, "case": case.name, "method": case.method, "uncertain": case.uncertain,
+                             "l1": case.l1, "metrics": ev.metrics})
 
-    summary = {
-        "cases": rows,
-        "config": {
-            "seed": seed, "reproduce": cfg.to_dict(),
-            **{k: v.to_dict() for k, v in settings.items() if k != "reproduce"},
-            "train_tasil": tasil_cfg.to_dict(), "train_drs_tasil": drs_cfg.to_dict(),
-            "calibration": {k: v for k, v in calibration.items()
-                            if k not in ("t", "curve_max_over_initial", "curve_without_l1_max_over_initial")},
-            "rho_L": drs_run.get("rho", {}),
-        },
-    }
-    validate_summary(summary)
+        summary = {
+            "cases": rows,
+            "config": {
+                "seed": seed, "reproduce": cfg.to_dict(),
+                **{k: v.to_dict() for k, v in settings.items() if k != "reproduce"},
+                "train_tasil": tasil_cfg.to_dict(), "train_drs_tasil": drs_cfg.to_dict(),
+                "calibration": {k: v for k, v in calibration.items()
+                                if k not in ("t", "curve_max_over_initial", "curve_without_l1_max_over_initial")},
+                "rho_L": drs_run.get("rho", {}),
+            },
+        }
+        validate_summary(summary)
 
-    # 6. the report, assembled aside and moved into place at once
-    t_report = time.perf_counter()
+        # 6. the report, assembled aside and moved into place at once
+        t_report = time.perf_counter()
 
-    def report(tmp: Path) -> None:
-        _write_report(tmp, summary, evaluations, exp.task, cfg, command, log)
-        stages.timings["report"] = time.perf_counter() - t_report
-        stages.timings["total"] = time.perf_counter() - t_start
-        write_json(tmp / "timings.json", {"wall_s": stages.timings,
-                                         "note": "seconds on the machine of provenance.json; 0 = reused"})
+        def report(tmp: Path) -> None:
+            _write_report(tmp, summary, evaluations, exp.task, cfg, command, log)
+            stages.timings["report"] = time.perf_counter() - t_report
+            stages.timings["total"] = time.perf_counter() - t_start
+            write_json(tmp / "timings.json", {"wall_s": stages.timings,
+                                             "note": "seconds on the machine of provenance.json; 0 = reused"})
 
-    dropped = write_directory(out, report, log, kind="reproduce")
-    if not cfg.video and any(name.startswith("mosaic.") for name in dropped):
-        log("  (the mosaic video is made by `drsil-mj reproduce --video`)")
-    log("\n" + markdown_table(summary))
-    log("\nstage wall times (s): " + ", ".join(f"{k} {v:.1f}" for k, v in stages.timings.items()))
-    log(f"wrote {out}")
-    return summary
+        dropped = write_directory(out, report, log, kind="reproduce")
+        if not cfg.video and any(name.startswith("mosaic.") for name in dropped):
+            log("  (the mosaic video is made by `drsil-mj reproduce --video`)")
+        log("\n" + markdown_table(summary))
+        log("\nstage wall times (s): " + ", ".join(f"{k} {v:.1f}" for k, v in stages.timings.items()))
+        log(f"wrote {out}")
+        return summary
 
 
 def _write_report(tmp: Path, summary: dict[str, Any], evaluations: dict[str, dict[str, Any]], task: Any,

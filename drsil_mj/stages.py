@@ -6,7 +6,14 @@ and a hash of its source files): a finished stage is reused whenever the same in
 again with the same code, so an interrupted run resumes where it stopped. A stage writes
 into a temporary sibling directory that is renamed into place only once the stage has
 finished, so an interruption never leaves a half-written stage behind; ``stage.json``
-records the inputs and the wall time.
+records the inputs, the wall time and a SHA-256 of every file the stage wrote. A stage is
+reused only when its files still have those digests: a damaged or edited one (a truncated
+file, a hand-edited metrics.json, an unreadable stage.json) is said so and computed again.
+
+One run at a time uses a cache: a second run on the same cache is refused while the first
+holds its lock (:meth:`StageCache.locked`). Temporaries left by a run that was killed
+(SIGKILL, a power cut) are removed by the next run; a results directory that such a run had
+moved aside is put back.
 """
 
 from __future__ import annotations
@@ -24,9 +31,73 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
+from .config import ConfigError
 from .io import check_cache_directory, check_output_directory
 
-__all__ = ["StageCache", "code_version", "provenance", "replace_directory", "write_directory"]
+__all__ = ["StageCache", "code_version", "file_digest", "provenance", "replace_directory", "write_directory"]
+
+
+def file_digest(path: "str | os.PathLike[str]") -> str:
+    """SHA-256 of a file's bytes (hex)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _digests(directory: Path) -> dict[str, str]:
+    """{relative path: SHA-256} of every file under ``directory`` but stage.json."""
+    return {str(f.relative_to(directory)): file_digest(f) for f in sorted(directory.rglob("*"))
+            if f.is_file() and f.name != "stage.json"}
+
+
+def _damage(final: Path) -> "str | None":
+    """Why a finished stage directory cannot be reused (None: it can)."""
+    try:
+        recorded = json.loads((final / "stage.json").read_text())["files"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        return f"its stage.json does not list its files' digests ({type(e).__name__})"
+    found = _digests(final)
+    for name in sorted(set(recorded) | set(found)):
+        if name not in found:
+            return f"{name} is missing"
+        if name not in recorded:
+            return f"{name} was not written by the stage"
+        if found[name] != recorded[name]:
+            return f"{name} differs from what the stage wrote"
+    return None
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def sweep_stale(directory: Path, prefix: str, log: Callable[[str], None] = print) -> None:
+    """Remove ``directory``'s temporaries ``<prefix>*.tmp-PID`` of processes that no longer run, and put back a
+    results directory ``.<name>.old-PID`` that such a process had moved aside (or remove it, if ``<name>`` is
+    there again)."""
+    if not directory.is_dir():
+        return
+    for p in directory.iterdir():
+        stem, sep, pid = p.name.rpartition("-")
+        if not (p.name.startswith(prefix) and sep and pid.isdigit()) or int(pid) == os.getpid() or _alive(int(pid)):
+            continue
+        if stem.endswith(".tmp"):
+            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+        elif stem.endswith(".old") and stem.startswith("."):
+            original = directory / stem[1:-len(".old")]
+            if original.exists():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                os.replace(p, original)
+                log(f"put back {original}, which an interrupted run (pid {pid}) had moved aside")
 
 
 @functools.lru_cache(maxsize=1)
@@ -58,7 +129,31 @@ class StageCache:
         out = check_output_directory(out, replaces=True, kind=kind)
         if cache is not None:
             check_cache_directory(cache, out)
+        sweep_stale(out.parent, f".{out.name}.", log)
         return out, cls(Path(cache) if cache is not None else out.parent / ".cache" / out.name, log=log)
+
+    @contextlib.contextmanager
+    def locked(self) -> Iterator["StageCache"]:
+        """Hold the cache for this run: another run on it (and so, by default, on the same --out) is refused
+        at once instead of racing for its stages and results. Also sweeps what killed runs left in it."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        with open(self.root / ".lock", "a+") as f:
+            try:
+                import fcntl
+            except ImportError:  # not POSIX: no lock
+                fcntl = None
+            if fcntl is not None:
+                try:
+                    fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    raise ConfigError(f"another drsil-mj run is using the stage cache {self.root} (and its --out); "
+                                      "wait for it to finish, or give this run another --out or --cache") from None
+            try:
+                sweep_stale(self.root, ".", self.log)
+                yield self
+            finally:
+                if fcntl is not None:
+                    fcntl.flock(f.fileno(), fcntl.LOCK_UN)
 
     def key(self, name: str, inputs: dict[str, Any]) -> str:
         blob = json.dumps({"name": name, "inputs": inputs, "code": code_version()}, sort_keys=True, default=str)
@@ -68,16 +163,21 @@ class StageCache:
         """Return the stage's directory, computing it with ``fn(tmp_dir)`` unless already done."""
         key = self.key(name, inputs)
         final = self.root / f"{name}-{key}"
-        if (final / "stage.json").is_file():
-            self.log(f"[{name}] reusing {final}")
-            self.timings[name] = 0.0
-            return final
+        if final.exists():
+            damage = _damage(final)
+            if damage is None:
+                self.log(f"[{name}] reusing {final}")
+                self.timings[name] = 0.0
+                return final
+            self.log(f"[{name}] not reusing {final}: {damage}; computing it again")
+            shutil.rmtree(final)
         t0 = time.perf_counter()
         with _scratch(self.root / f".{name}-{key}.tmp-{os.getpid()}") as tmp:
             fn(tmp)
             elapsed = time.perf_counter() - t0
             (tmp / "stage.json").write_text(json.dumps({"name": name, "key": key, "inputs": inputs,
-                                                        "wall_s": elapsed}, indent=2, default=str))
+                                                        "wall_s": elapsed, "files": _digests(tmp)},
+                                                       indent=2, default=str))
             if final.exists():  # a concurrent run finished it first
                 shutil.rmtree(tmp)
             else:
@@ -132,7 +232,12 @@ def replace_directory(src: Path, dst: Path) -> list[str]:
     dropped = sorted({p.name for p in dst.iterdir()} - {p.name for p in src.iterdir()}) if dst.is_dir() else []
     if dst.exists():
         os.replace(dst, backup)
-    os.replace(src, dst)
+    try:
+        os.replace(src, dst)
+    except BaseException:  # Ctrl-C between the renames, or dst made meanwhile: the old directory goes back
+        if backup.exists() and not dst.exists():
+            os.replace(backup, dst)
+        raise
     if backup.exists():
         shutil.rmtree(backup)
     return dropped

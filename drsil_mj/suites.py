@@ -257,50 +257,51 @@ def run_suite(
     overrides = {k: dict(v) for k, v in (overrides or {}).items()}
     check_overrides(suite, overrides)
     out, stages = StageCache.for_results(out, cache, "bench", log)
-    rows: list[dict[str, Any]] = []
-    t0 = time.perf_counter()
-    first_evals: dict[str, dict[str, Any]] = {}
-    robust = any(r.method in ROBUST_METHODS for r in suite.runs)
-    points = suite.points()
-    first_point = points[0]
-    for point in points:
-        exp = Experiment(build(merge(suite.settings_at(point), overrides)), stages, log=log)
-        for seed in suite.training_seeds:
-            demos = exp.demos(seed)
-            rho_changes: dict[str, Any] = {}
-            if suite.calibrate and robust and "train.rho" not in point:
-                tasil, d_tasil = exp.train(exp.cfg["train"].replace(method="tasil"), demos, seed)
-                rho_changes = {"rho": float(exp.calibrate(tasil, d_tasil, demos, seed)["rho"])}
-            for run in suite.runs:
-                changes = rho_changes if run.method in ROBUST_METHODS else {}
-                policy, d_run = exp.train(exp.cfg["train"].replace(method=run.method, **changes), demos, seed)
-                rho_L = load_run_config(d_run).get("rho", {}).get("rho_L")
-                for plant in suite.plants:
-                    ev = exp.evaluate(policy, d_run, run, plant=plant, n=suite.n, seed=suite.eval_seed)
-                    if seed == suite.training_seeds[0] and point == first_point:
-                        first_evals.setdefault(plant, {})[run.name] = ev
-                    rows.append({"plant": plant, "case": run.name, "method": run.method, "seed": seed,
-                                 "rho_L": rho_L, **point, "metrics": ev.metrics})
-    summary = {"cases": rows, "config": {"suite": suite.name, "description": suite.description,
-                                         "file": str(suite.path), "n": suite.n, "eval_seed": suite.eval_seed,
-                                         "training_seeds": list(suite.training_seeds), "sweep": suite.sweep,
-                                         "settings": suite.settings, "overrides": overrides}}
-    validate_summary(summary)
-    columns = ("seed", *suite.sweep)  # which training seed and sweep point each row is
-    table = markdown_table(summary, columns=columns)
+    with stages.locked():  # one run at a time on this cache (and --out)
+        rows: list[dict[str, Any]] = []
+        t0 = time.perf_counter()
+        first_evals: dict[str, dict[str, Any]] = {}
+        robust = any(r.method in ROBUST_METHODS for r in suite.runs)
+        points = suite.points()
+        first_point = points[0]
+        for point in points:
+            exp = Experiment(build(merge(suite.settings_at(point), overrides)), stages, log=log)
+            for seed in suite.training_seeds:
+                demos = exp.demos(seed)
+                rho_changes: dict[str, Any] = {}
+                if suite.calibrate and robust and "train.rho" not in point:
+                    tasil, d_tasil = exp.train(exp.cfg["train"].replace(method="tasil"), demos, seed)
+                    rho_changes = {"rho": float(exp.calibrate(tasil, d_tasil, demos, seed)["rho"])}
+                for run in suite.runs:
+                    changes = rho_changes if run.method in ROBUST_METHODS else {}
+                    policy, d_run = exp.train(exp.cfg["train"].replace(method=run.method, **changes), demos, seed)
+                    rho_L = load_run_config(d_run).get("rho", {}).get("rho_L")
+                    for plant in suite.plants:
+                        ev = exp.evaluate(policy, d_run, run, plant=plant, n=suite.n, seed=suite.eval_seed)
+                        if seed == suite.training_seeds[0] and point == first_point:
+                            first_evals.setdefault(plant, {})[run.name] = ev
+                        rows.append({"plant": plant, "case": run.name, "method": run.method, "seed": seed,
+                                     "rho_L": rho_L, **point, "metrics": ev.metrics})
+        summary = {"cases": rows, "config": {"suite": suite.name, "description": suite.description,
+                                             "file": str(suite.path), "n": suite.n, "eval_seed": suite.eval_seed,
+                                             "training_seeds": list(suite.training_seeds), "sweep": suite.sweep,
+                                             "settings": suite.settings, "overrides": overrides}}
+        validate_summary(summary)
+        columns = ("seed", *suite.sweep)  # which training seed and sweep point each row is
+        table = markdown_table(summary, columns=columns)
 
-    def report(tmp: Path) -> None:
-        write_json(tmp / "summary.json", summary)
-        write_text(tmp / "summary.csv", summary_csv(summary))
-        write_text(tmp / "summary.md", table + "\n")
-        _suite_figures(tmp, suite, rows, first_evals, build(suite.settings_at(first_point))["task"])
-        write_json(tmp / "timings.json", {"wall_s": {**stages.timings, "total": time.perf_counter() - t0}})
-        write_json(tmp / "provenance.json", provenance(command))
+        def report(tmp: Path) -> None:
+            write_json(tmp / "summary.json", summary)
+            write_text(tmp / "summary.csv", summary_csv(summary))
+            write_text(tmp / "summary.md", table + "\n")
+            _suite_figures(tmp, suite, rows, first_evals, build(suite.settings_at(first_point))["task"])
+            write_json(tmp / "timings.json", {"wall_s": {**stages.timings, "total": time.perf_counter() - t0}})
+            write_json(tmp / "provenance.json", provenance(command))
 
-    write_directory(out, report, log, kind="bench")
-    log("\n" + table)
-    log(f"wrote {out}")
-    return summary
+        write_directory(out, report, log, kind="bench")
+        log("\n" + table)
+        log(f"wrote {out}")
+        return summary
 
 
 def _suite_figures(tmp: Path, suite: Suite, rows: list[dict[str, Any]], first: dict[str, dict[str, Any]],

@@ -1,0 +1,152 @@
+"""The stage cache: reuse only of intact stages, one run at a time, and what killed runs leave is cleared."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from drsil_mj.config import ConfigError
+from drsil_mj.stages import StageCache, replace_directory, sweep_stale
+
+
+def _stage(cache: StageCache, calls: list, value: str = "1"):
+    def fn(tmp):
+        calls.append(1)
+        (tmp / "metrics.json").write_text(json.dumps({"value": value}))
+        (tmp / "sub").mkdir()
+        (tmp / "sub" / "data.bin").write_bytes(b"\0" * 100)
+
+    return cache.run("evaluate", {"n": 4}, fn)
+
+
+@pytest.mark.parametrize("damage", ["edit", "truncate", "delete", "add", "stage.json"])
+def test_a_damaged_stage_is_computed_again_not_reused(tmp_path, damage):
+    log, calls = [], []
+    cache = StageCache(tmp_path, log=log.append)
+    d = _stage(cache, calls)
+    assert _stage(cache, calls) == d and len(calls) == 1 and "reusing" in log[-1]  # intact: reused
+    if damage == "edit":  # valid JSON, another number: only the digest can tell
+        (d / "metrics.json").write_text(json.dumps({"value": "2"}))
+    elif damage == "truncate":
+        (d / "sub" / "data.bin").write_bytes(b"\0" * 10)
+    elif damage == "delete":
+        (d / "metrics.json").unlink()
+    elif damage == "add":
+        (d / "stray.txt").write_text("x")
+    else:
+        (d / "stage.json").write_text("garbage")
+    assert _stage(cache, calls) == d and len(calls) == 2
+    assert "not reusing" in log[-2] and "computing it again" in log[-2]
+    assert json.loads((d / "metrics.json").read_text()) == {"value": "1"} and not (d / "stray.txt").exists()
+    assert _stage(cache, calls) == d and len(calls) == 2  # and the recomputed one is reused
+
+
+def test_a_second_run_on_the_same_cache_is_refused_while_the_first_holds_it(tmp_path):
+    cache = StageCache(tmp_path / "c")
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import sys, time\nfrom drsil_mj.stages import StageCache\n"
+        f"with StageCache({str(tmp_path / 'c')!r}).locked():\n    print('held', flush=True)\n    time.sleep(30)\n")],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(ConfigError, match="another drsil-mj run is using the stage cache"):
+            with cache.locked():
+                pass
+    finally:
+        holder.kill()
+        holder.wait()
+    with cache.locked():  # free again once that run is gone
+        with pytest.raises(ConfigError):  # and one run holds it at a time, in this process too
+            with StageCache(tmp_path / "c").locked():
+                pass
+
+
+def _dead_pid() -> int:
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    return p.pid
+
+
+def test_what_a_killed_run_left_is_swept_and_a_moved_result_put_back(tmp_path):
+    dead, log = _dead_pid(), []
+    (tmp_path / f".paper.tmp-{dead}").mkdir()  # a half-built report
+    (tmp_path / f".paper.old-{dead}").mkdir()  # the earlier result, moved aside between the two renames
+    (tmp_path / f".paper.old-{dead}" / "summary.json").write_text("{}")
+    (tmp_path / f".paper.tmp-{os.getpid()}").mkdir()  # this process's own: kept
+    (tmp_path / ".other.tmp-1").mkdir()  # another output's: not this sweep's
+    sweep_stale(tmp_path, ".paper.", log.append)
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == [".other.tmp-1", f".paper.tmp-{os.getpid()}", "paper"], names
+    assert (tmp_path / "paper" / "summary.json").is_file() and "put back" in log[0]
+    (tmp_path / f".paper.old-{dead}").mkdir()  # with the result there again, a stale backup just goes
+    sweep_stale(tmp_path, ".paper.", log.append)
+    assert not (tmp_path / f".paper.old-{dead}").exists() and len(log) == 1
+
+
+def test_an_interrupt_between_the_two_renames_puts_the_old_directory_back(tmp_path, monkeypatch):
+    old, new = tmp_path / "paper", tmp_path / "new"
+    old.mkdir()
+    (old / "summary.json").write_text("old")
+    new.mkdir()
+    (new / "summary.json").write_text("new")
+    replace = os.replace
+
+    def interrupted_second(src, dst):
+        if src == new:
+            raise KeyboardInterrupt
+        replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", interrupted_second)
+    with pytest.raises(KeyboardInterrupt):
+        replace_directory(new, old)
+    monkeypatch.setattr(os, "replace", replace)
+    assert (old / "summary.json").read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["new", "paper"]
+
+
+def test_sigterm_unwinds_a_run_like_ctrl_c(tmp_path):
+    """kill (SIGTERM) during a stage: exit 143, no temporaries beside --out or in the cache, and the stages
+    already done kept (resuming from them is test_reproduce's)."""
+    argv = [sys.executable, "-u", "-m", "drsil_mj", "reproduce", "--n", "4", "--plants", "linear", "--out",
+            str(tmp_path / "p"), "--set", "train.iterations=400", "--set", "demos.n_rollouts=2"]
+    run = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for line in run.stdout:
+        if "[demos] done" in line:  # now training: a stage in progress
+            run.terminate()
+            break
+    _, err = run.communicate(timeout=120)
+    assert run.returncode == 143 and "terminated; no partial result file was left behind" in err, err
+    left = [p.name for p in tmp_path.iterdir()] + [p.name for p in (tmp_path / ".cache" / "p").iterdir()]
+    assert not [n for n in left if ".tmp-" in n or ".old-" in n], left
+    assert len(list((tmp_path / ".cache" / "p").glob("demos-*/stage.json"))) == 1  # kept for the rerun
+
+
+def test_a_rigid_body_stage_is_keyed_on_the_model_files_content(tmp_path):
+    """Editing the MJCF (same path, same settings) makes the MuJoCo evaluation a new stage, not a stale reuse."""
+    import shutil
+
+    from drsil_mj.evaluation.cases import PAPER_CASES
+    from drsil_mj.pipeline import Experiment
+    from drsil_mj.plant.quadrotor_model import DEFAULT_MODEL_PATH
+    from drsil_mj.presentation.settings import build
+
+    xml = tmp_path / "quadrotor.xml"
+    shutil.copy(DEFAULT_MODEL_PATH, xml)
+    log = []
+    exp = Experiment(build({"timing": {"horizon": 0.5}, "mujoco": {"model_path": str(xml)}}),
+                     StageCache(tmp_path / "cache", log=log.append), log=log.append)
+    run = tmp_path / "expert" / "run"  # the policy's run directory names the stage's input only
+    case = PAPER_CASES[0]
+
+    def evaluate():
+        exp.evaluate(exp.expert, run, case, plant="mujoco", n=2, seed=0, n_bootstrap=10)
+        return [ln for ln in log if ln.startswith("[evaluate]")][-1]
+
+    assert "done" in evaluate() and "reusing" in evaluate()
+    xml.write_text(xml.read_text().replace('<freejoint name="root"/>',
+                                           '<joint name="root" type="free" damping="0.5"/>'))
+    assert "done" in evaluate()
