@@ -150,3 +150,35 @@ def test_a_rigid_body_stage_is_keyed_on_the_model_files_content(tmp_path):
     xml.write_text(xml.read_text().replace('<freejoint name="root"/>',
                                            '<joint name="root" type="free" damping="0.5"/>'))
     assert "done" in evaluate()
+
+
+def test_an_interrupted_train_or_evaluate_never_pairs_new_files_with_old_ones(tmp_path, monkeypatch):
+    """The file that makes the directory a result (config.json of a run, metrics.json of an evaluation) is
+    removed first and written last: interrupted after the first new file, the directory is no result at all."""
+    import numpy as np
+    import torch
+
+    from drsil_mj.evaluation.monte_carlo import Evaluation
+    from drsil_mj.learning.checkpoint import load_policy
+    from drsil_mj.presentation.cli import main
+
+    run, ev = tmp_path / "run", tmp_path / "ev"
+    small = ["--set", "demos.n_rollouts=2", "--set", "demos.steps=10", "--set", "timing.horizon=1.0"]
+    assert main(["train", "--out", str(run), "--iterations", "2", "--no-progress", *small]) == 0
+    assert main(["evaluate", "--n", "2", "--out", str(ev), *small]) == 0
+
+    def interrupted(*args, **kw):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(np, "savez", interrupted)  # after policy.pt / once metrics.json is gone
+    assert main(["evaluate", "--n", "3", "--out", str(ev), *small]) == 130
+    assert not (ev / "metrics.json").exists() and (ev / "trajectories.npz").is_file()  # the old one, unpaired
+    with pytest.raises(FileNotFoundError, match="metrics.json"):
+        Evaluation.load(ev)
+    monkeypatch.undo()
+    monkeypatch.setattr("drsil_mj.learning.train.write_text", interrupted)  # log.csv, after the new policy.pt
+    assert main(["train", "--method", "bc", "--out", str(run), "--iterations", "2", "--no-progress", *small]) == 130
+    assert (run / "policy.pt").is_file() and not (run / "config.json").exists()
+    with pytest.raises((FileNotFoundError, ValueError), match="config.json"):
+        load_policy(run)
+    assert torch.load(run / "policy.pt", weights_only=True)  # (the new policy, complete on its own)

@@ -40,7 +40,8 @@ class Evaluation:
     expert: Trajectory
 
     def save(self, directory: "str | os.PathLike[str]") -> Path:
-        """metrics.json and trajectories.npz, enough to redraw every figure and video.
+        """metrics.json and trajectories.npz, enough to redraw every figure and video (each written atomically,
+        metrics.json removed first and written last, so that the two are always one evaluation's).
 
         trajectories.npz: ``t`` (K+1,) physics times and ``positions`` (N, K+1, 3) at every physics
         step; ``x`` (N, C+1, 12) full states and ``expert_x`` (N, C+1, 12) at the control steps; ``s``,
@@ -51,6 +52,8 @@ class Evaluation:
         """
         out = Path(directory)
         out.mkdir(parents=True, exist_ok=True)
+        # metrics.json goes first and comes last: an interrupted save never pairs new trajectories with old metrics
+        (out / "metrics.json").unlink(missing_ok=True)
         tr = self.trajectory
         arrays = dict(plant=np.array(tr.plant), t=tr.t, positions=np.ascontiguousarray(tr.positions),
                       x=np.ascontiguousarray(tr.control_states), expert_x=np.ascontiguousarray(

@@ -422,8 +422,11 @@ def _flush_denormals() -> Iterator[None]:
 
 def write_run(out: Path, result: TrainResult, *, seed: int, device: str, model: UAVModel, task: TaskConfig,
               demos: Demonstrations, demos_source: str) -> Path:
-    """policy.pt, config.json and log.csv, each written atomically."""
+    """policy.pt, log.csv and config.json, each written atomically; config.json, which makes the directory a
+    run, is removed first and written last, so an interrupted write never pairs a new policy with an old config
+    (the directory is then no run until the next train finishes)."""
     out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").unlink(missing_ok=True)
     state = {k: v.detach().to("cpu") for k, v in result.policy.state_dict().items()}
     with atomic_path(out / "policy.pt", suffix=".pt") as tmp:
         torch.save(state, tmp)
@@ -442,10 +445,10 @@ def write_run(out: Path, result: TrainResult, *, seed: int, device: str, model: 
         "final": result.log[-1],
         "versions": {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__},
     }
-    write_json(out / "config.json", meta)
     columns = list(result.log[0])
     lines = [",".join(columns)]
     for row in result.log:
         lines.append(",".join(str(row[c]) if c == "iteration" else f"{row[c]:.9g}" for c in columns))
     write_text(out / "log.csv", "\n".join(lines) + "\n")
+    write_json(out / "config.json", meta)
     return out
