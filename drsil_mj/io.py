@@ -69,13 +69,15 @@ def write_json(path: "str | os.PathLike[str]", data: Any) -> Path:
     return write_text(path, json.dumps(data, indent=2, sort_keys=False) + "\n")
 
 
-def _check_parents(path: Path, flag: str) -> None:
-    """The nearest existing parent of ``path`` is a directory, and one this process can write in."""
+def _check_parents(path: Path, flag: str, probe: bool = False) -> None:
+    """The nearest existing parent of ``path`` is a directory (``probe``: and one this process can write in,
+    for where the path's own writes, or the directories made on the way to it, go)."""
     for parent in path.parents:
         if parent.exists():
             if not parent.is_dir():
                 raise ConfigError(f"{flag} {path}: {parent} is a file, not a directory")
-            _check_writable(parent, path, flag)
+            if probe:
+                _check_writable(parent, path, flag)
             return
 
 
@@ -101,7 +103,7 @@ def check_output_file(path: "str | os.PathLike[str]", flag: str = "--out") -> Pa
     _check_name(p, flag, "file")
     if p.is_dir():
         raise ConfigError(f"{flag} {p} is a directory; name the file to write")
-    _check_parents(p, flag)
+    _check_parents(p, flag, probe=True)  # its temporary is made beside it (and missing folders on the way)
     return p
 
 
@@ -123,8 +125,10 @@ def check_output_directory(path: "str | os.PathLike[str]", flag: str = "--out", 
         _check_name(p, flag, "directory")
     if p.exists() and not p.is_dir():
         raise ConfigError(f"{flag} {p} exists and is not a directory")
-    _check_parents(p, flag)
-    if not replaces and p.is_dir():  # written into: its own files go there
+    # Probe where the writes go: into the directory itself (written into), beside it (replaced: the new one is
+    # built beside it and renamed), or the nearest existing folder (made on the way).
+    _check_parents(p, flag, probe=replaces or not p.is_dir())
+    if not replaces and p.is_dir():
         _check_writable(p, p, flag)
     if replaces and p.is_dir():
         here = Path.cwd().resolve()

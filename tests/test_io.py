@@ -144,6 +144,12 @@ def test_a_directory_written_into_must_itself_be_writable(tmp_path, monkeypatch)
     with pytest.raises(ConfigError, match=r"--out .*locked: cannot write in .*locked \(Permission denied\)"):
         check_output_directory(locked)
     assert check_output_directory(tmp_path / "elsewhere") == tmp_path / "elsewhere"
+    # and a writable directory is accepted whatever its parent allows (e.g. /scratch/$USER): only it is probed
+    mine = locked / "mine"
+    mine.mkdir()
+    assert check_output_directory(mine) == mine
+    with pytest.raises(ConfigError, match="cannot write in .*locked"):  # replaced: built beside it, in locked/
+        check_output_directory(mine, replaces=True)
 
 
 def test_a_run_does_not_replace_another_kind_of_runs_results(tmp_path):
