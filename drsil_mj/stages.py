@@ -24,6 +24,7 @@ import hashlib
 import json
 import os
 import platform
+import re
 import shutil
 import sys
 import time
@@ -71,7 +72,7 @@ def _damage(final: Path) -> "str | None":
 
 def _alive(pid: int) -> bool:
     try:
-        os.kill(pid, 0)
+        os.kill(pid, 0)  # (POSIX only: sweep_stale does nothing elsewhere)
     except ProcessLookupError:
         return False
     except PermissionError:  # another user's process
@@ -79,25 +80,27 @@ def _alive(pid: int) -> bool:
     return True
 
 
-def sweep_stale(directory: Path, prefix: str, log: Callable[[str], None] = print) -> None:
-    """Remove ``directory``'s temporaries ``<prefix>*.tmp-PID`` of processes that no longer run, and put back a
-    results directory ``.<name>.old-PID`` that such a process had moved aside (or remove it, if ``<name>`` is
-    there again)."""
-    if not directory.is_dir():
+def sweep_stale(directory: Path, pattern: str, log: Callable[[str], None] = print) -> None:
+    """Remove ``directory``'s temporaries whose names match ``pattern`` (a regular expression with groups
+    ``stem`` and ``pid``: ``<stem>.tmp-<pid>``) made by processes that no longer run, and put back a results
+    directory ``.<name>.old-<pid>`` that such a process had moved aside (or remove it, if ``<name>`` is there
+    again). Called under the cache's lock, before the run makes anything of its own: an entry with this
+    process's id is a leftover too (a container's run has the same pid every time)."""
+    if os.name != "posix" or not directory.is_dir():
         return
     for p in directory.iterdir():
-        stem, sep, pid = p.name.rpartition("-")
-        if not (p.name.startswith(prefix) and sep and pid.isdigit()) or int(pid) == os.getpid() or _alive(int(pid)):
+        m = re.fullmatch(pattern, p.name)
+        if m is None or (int(m["pid"]) != os.getpid() and _alive(int(m["pid"]))):
             continue
-        if stem.endswith(".tmp"):
+        if m["kind"] == "tmp":
             shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
-        elif stem.endswith(".old") and stem.startswith("."):
-            original = directory / stem[1:-len(".old")]
+        else:
+            original = directory / m["stem"][1:]
             if original.exists():
                 shutil.rmtree(p, ignore_errors=True)
             else:
                 os.replace(p, original)
-                log(f"put back {original}, which an interrupted run (pid {pid}) had moved aside")
+                log(f"put back {original}, which an interrupted run (pid {m['pid']}) had moved aside")
 
 
 @functools.lru_cache(maxsize=1)
@@ -120,6 +123,7 @@ class StageCache:
         self.root = Path(root)
         self.log = log
         self.timings: dict[str, float] = {}
+        self.out: "Path | None" = None  # the results directory of the run (for_results), swept under the lock
 
     @classmethod
     def for_results(cls, out: "str | os.PathLike[str]", cache: "str | os.PathLike[str] | None", kind: str,
@@ -129,8 +133,9 @@ class StageCache:
         out = check_output_directory(out, replaces=True, kind=kind)
         if cache is not None:
             check_cache_directory(cache, out)
-        sweep_stale(out.parent, f".{out.name}.", log)
-        return out, cls(Path(cache) if cache is not None else out.parent / ".cache" / out.name, log=log)
+        stages = cls(Path(cache) if cache is not None else out.parent / ".cache" / out.name, log=log)
+        stages.out = out
+        return out, stages
 
     @contextlib.contextmanager
     def locked(self) -> Iterator["StageCache"]:
@@ -148,8 +153,15 @@ class StageCache:
                 except BlockingIOError:
                     raise ConfigError(f"another drsil-mj run is using the stage cache {self.root} (and its --out); "
                                       "wait for it to finish, or give this run another --out or --cache") from None
+                except OSError as e:  # a filesystem without flock (NFS -o nolock, Lustre): run unlocked
+                    self.log(f"the stage cache {self.root} is not locked ({e.strerror or e}): do not start another "
+                             "run on it until this one ends")
+                    fcntl = None
             try:
-                sweep_stale(self.root, ".", self.log)
+                sweep_stale(self.root, r"(?P<stem>\..+-[0-9a-f]{16})\.(?P<kind>tmp)-(?P<pid>[0-9]+)", self.log)
+                if self.out is not None:
+                    name = re.escape(self.out.name)
+                    sweep_stale(self.out.parent, rf"(?P<stem>\.{name})\.(?P<kind>tmp|old)-(?P<pid>[0-9]+)", self.log)
                 yield self
             finally:
                 if fcntl is not None:
@@ -230,6 +242,8 @@ def replace_directory(src: Path, dst: Path) -> list[str]:
     dst, src = Path(dst), Path(src)
     backup = dst.with_name(f".{dst.name}.old-{os.getpid()}")
     dropped = sorted({p.name for p in dst.iterdir()} - {p.name for p in src.iterdir()}) if dst.is_dir() else []
+    if backup.exists():  # left by an earlier process with this pid (a container's run has the same one)
+        shutil.rmtree(backup)
     if dst.exists():
         os.replace(dst, backup)
     try:

@@ -10,7 +10,7 @@ import sys
 import pytest
 
 from drsil_mj.config import ConfigError
-from drsil_mj.stages import StageCache, replace_directory, sweep_stale
+from drsil_mj.stages import StageCache, replace_directory
 
 
 def _stage(cache: StageCache, calls: list, value: str = "1"):
@@ -72,19 +72,52 @@ def _dead_pid() -> int:
 
 
 def test_what_a_killed_run_left_is_swept_and_a_moved_result_put_back(tmp_path):
+    """Under the lock, before the run makes anything: temporaries of dead processes (and of this pid: a
+    container's runs all have the same) go, a result moved aside is put back; nothing else is touched."""
     dead, log = _dead_pid(), []
+    cache = tmp_path / "cache"
+    cache.mkdir()
     (tmp_path / f".paper.tmp-{dead}").mkdir()  # a half-built report
     (tmp_path / f".paper.old-{dead}").mkdir()  # the earlier result, moved aside between the two renames
     (tmp_path / f".paper.old-{dead}" / "summary.json").write_text("{}")
-    (tmp_path / f".paper.tmp-{os.getpid()}").mkdir()  # this process's own: kept
+    (tmp_path / f".paper.tmp-{os.getpid()}").mkdir()  # an earlier container's, same pid
     (tmp_path / ".other.tmp-1").mkdir()  # another output's: not this sweep's
-    sweep_stale(tmp_path, ".paper.", log.append)
-    names = sorted(p.name for p in tmp_path.iterdir())
-    assert names == [".other.tmp-1", f".paper.tmp-{os.getpid()}", "paper"], names
+    (cache / f".evaluate-0123456789abcdef.tmp-{dead}").mkdir()  # a stage being computed
+    (cache / f".notes.tmp-{dead}").write_text("not a stage's")  # a --cache ~/.cache holds others' files too
+    stages = StageCache(cache, log=log.append)
+    stages.out = tmp_path / "paper"
+    with stages.locked():
+        pass
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".other.tmp-1", "cache", "paper"]
+    assert sorted(p.name for p in cache.iterdir()) == [".lock", f".notes.tmp-{dead}"]
     assert (tmp_path / "paper" / "summary.json").is_file() and "put back" in log[0]
     (tmp_path / f".paper.old-{dead}").mkdir()  # with the result there again, a stale backup just goes
-    sweep_stale(tmp_path, ".paper.", log.append)
+    with stages.locked():
+        pass
     assert not (tmp_path / f".paper.old-{dead}").exists() and len(log) == 1
+
+
+def test_a_filesystem_without_flock_runs_unlocked_and_says_so(tmp_path, monkeypatch):
+    import errno
+    import fcntl
+
+    def no_flock(fd, op):
+        raise OSError(errno.ENOSYS, "Function not implemented")
+
+    monkeypatch.setattr(fcntl, "flock", no_flock)
+    log = []
+    with StageCache(tmp_path, log=log.append).locked():
+        pass
+    assert "is not locked (Function not implemented)" in log[0]
+
+
+def test_a_backup_left_under_this_pid_does_not_fail_the_replacement(tmp_path):
+    old, new = tmp_path / "paper", tmp_path / "new"
+    for d, text in ((old, "old"), (new, "new"), (tmp_path / f".paper.old-{os.getpid()}", "older")):
+        d.mkdir()
+        (d / "summary.json").write_text(text)
+    replace_directory(new, old)
+    assert (old / "summary.json").read_text() == "new" and sorted(p.name for p in tmp_path.iterdir()) == ["paper"]
 
 
 def test_an_interrupt_between_the_two_renames_puts_the_old_directory_back(tmp_path, monkeypatch):
