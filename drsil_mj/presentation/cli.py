@@ -278,9 +278,12 @@ def _terminate_like_ctrl_c() -> Any:
         raise Terminated()
 
     try:
-        return signal.signal(signal.SIGTERM, handler)
+        if signal.getsignal(signal.SIGTERM) is signal.SIG_IGN:  # started to ignore it (nohup-like): keep that
+            return _NOT_SET
+        previous = signal.signal(signal.SIGTERM, handler)
     except ValueError:
         return _NOT_SET
+    return signal.SIG_DFL if previous is None else previous  # (None: a handler set from outside Python)
 
 
 _NOT_SET = object()
