@@ -121,6 +121,8 @@ def test_more_bad_input_gets_a_message_not_a_traceback(tmp_path, capsys):
         (["reproduce", "--plants", "linear", "--video"], "plants must include 'mujoco'"),
         (["model", "--config", str(yaml)], "is read as JSON"),
         (["model", "--config", str(run)], f"settings file (--config) {run} is a directory"),
+        (["calibrate", "--set", "rho.coordinates=full", "--out", str(tmp_path / "c.json")],
+         "rho.coordinates = 'full' needs train.rho_a_components = 'state'"),
         (["model", "--config", str(tmp_path / "none.toml")], "does not exist; it must be a .toml or .json file"),
         (["train", "--demos", str(not_npz), "--out", str(tmp_path / "t")], "not a zip archive"),
         (["render", "--rollout", "-1"], "--rollout indices are 0 or more"),

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -41,17 +42,23 @@ def run(args: argparse.Namespace) -> int:
     if rho_cfg.coordinates not in ("position", "full"):
         raise ConfigError("calibrate combines rho with rho_a, which is defined on 'position' or 'full' coordinates; "
                           f"got rho.coordinates = {rho_cfg.coordinates!r}")
+    train_cfg = cfg["train"]
+    components = "position" if rho_cfg.coordinates == "position" else "state"
+    if train_cfg.rho_a_components != components:  # rho_L adds the two: the same coordinates, and train's
+        raise ConfigError(f"rho.coordinates = {rho_cfg.coordinates!r} needs train.rho_a_components = "
+                          f"{components!r} (rho_L = rho + rho_a adds the two), got {train_cfg.rho_a_components!r}")
     model = UAVModel(cfg["uav"], cfg["timing"])
     planner = _load_planner(args.policy, cfg)
     plant_options = {"config": cfg["mujoco"]} if args.plant == "mujoco" else None
     print(f"estimating rho ({rho_cfg.n_initial} initial conditions x {rho_cfg.n_samples} rollouts per system) ...")
     rho = estimate_rho(model, planner, task=cfg["task"], uncertainty=cfg["uncertainty"], l1=cfg["l1"],
                        config=rho_cfg, seed=seed, plant=args.plant, plant_options=plant_options)
-    train_cfg, components = cfg["train"], "position" if rho_cfg.coordinates == "position" else "state"
     sizes = dict(task=cfg["task"], n_initial=train_cfg.rho_a_initial, n_noise=train_cfg.rho_a_noise, seed=seed,
                  components=components)
     print("estimating rho_a (Proposition 1) under the expert, as train does ...")
     rho_a = estimate_rho_a(model, _load_planner("expert", cfg), **sizes)
+    if not math.isfinite(rho_a.value):
+        raise ConfigError(f"the rho_a Monte Carlo under the expert diverged ({rho_a.n_diverged} rollouts)")
     extra = {}
     if args.policy != "expert":
         print(f"estimating rho_a under {args.policy}, for comparison ...")
