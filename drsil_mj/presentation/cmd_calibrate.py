@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -32,6 +31,7 @@ def run(args: argparse.Namespace) -> int:
     from ..evaluation.l1_bound import estimate_rho
     from ..io import check_output_file, write_json
     from ..learning.rho import estimate_rho_a
+    from ..learning.train import resolve_rho
     from ..model import UAVModel
     from .cli import _load_planner, _seed, _settings
 
@@ -53,26 +53,25 @@ def run(args: argparse.Namespace) -> int:
     print(f"estimating rho ({rho_cfg.n_initial} initial conditions x {rho_cfg.n_samples} rollouts per system) ...")
     rho = estimate_rho(model, planner, task=cfg["task"], uncertainty=cfg["uncertainty"], l1=cfg["l1"],
                        config=rho_cfg, seed=seed, plant=args.plant, plant_options=plant_options)
-    sizes = dict(task=cfg["task"], n_initial=train_cfg.rho_a_initial, n_noise=train_cfg.rho_a_noise, seed=seed,
-                 components=components)
     print("estimating rho_a (Proposition 1) under the expert, as train does ...")
-    rho_a = estimate_rho_a(model, _load_planner("expert", cfg), **sizes)
-    if not math.isfinite(rho_a.value):
-        raise ConfigError(f"the rho_a Monte Carlo under the expert diverged ({rho_a.n_diverged} rollouts)")
+    rho_L = resolve_rho(train_cfg.replace(rho=rho.rho, rho_a=None), model, cfg["task"], _load_planner("expert", cfg),
+                        seed)  # train's own estimate (expert, [train] sizes, the seed; a diverged one refused)
     extra = {}
     if args.policy != "expert":
         print(f"estimating rho_a under {args.policy}, for comparison ...")
-        extra["rho_a_policy"] = estimate_rho_a(model, planner, **sizes).to_dict()
+        extra["rho_a_policy"] = estimate_rho_a(model, planner, task=cfg["task"], n_initial=train_cfg.rho_a_initial,
+                                               n_noise=train_cfg.rho_a_noise, seed=seed,
+                                               components=components).to_dict()
     result = {"policy": args.policy, "plant": args.plant, "seed": seed, "coordinates": rho_cfg.coordinates,
               "rho": rho.rho, "rho_ci95": list(rho.ci95), "rho_bias_corrected": rho.rho_bias_corrected,
               "rho_without_l1": rho.rho_without_l1,
-              "rho_floor": rho.floor, "rho_a": rho_a.value, "rho_L": rho.rho + rho_a.value,
-              "rho_estimate": rho.to_dict(), "rho_a_estimate": rho_a.to_dict(), **extra,
+              "rho_floor": rho.floor, "rho_a": rho_L["rho_a"], "rho_L": rho_L["rho_L"],
+              "rho_estimate": rho.to_dict(), "rho_a_estimate": rho_L["rho_a_estimate"], **extra,
               "config": {k: cfg[k].to_dict() for k in ("rho", "l1", "uncertainty", "uav", "timing", "task", "train")}}
     write_json(args.out, result)
     print(json.dumps({k: result[k] for k in ("rho", "rho_ci95", "rho_bias_corrected", "rho_without_l1", "rho_floor",
                                              "rho_a", "rho_L")},
                      indent=2))
     print(f"wrote {args.out}\nuse: drsil-mj train --method drs-tasil --set train.rho={rho.rho:.6g} "
-          f"--set train.rho_a={rho_a.value:.6g}")
+          f"--set train.rho_a={rho_L['rho_a']:.6g}")
     return 0
