@@ -40,11 +40,8 @@ __all__ = ["StageCache", "code_version", "file_digest", "provenance", "replace_d
 
 def file_digest(path: "str | os.PathLike[str]") -> str:
     """SHA-256 of a file's bytes (hex)."""
-    h = hashlib.sha256()
     with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def _digests(directory: Path) -> dict[str, str]:
@@ -82,10 +79,10 @@ def _alive(pid: int) -> bool:
 
 def sweep_stale(directory: Path, pattern: str, log: Callable[[str], None] = print) -> None:
     """Remove ``directory``'s temporaries whose names match ``pattern`` (a regular expression with groups
-    ``stem`` and ``pid``: ``<stem>.tmp-<pid>``) made by processes that no longer run, and put back a results
-    directory ``.<name>.old-<pid>`` that such a process had moved aside (or remove it, if ``<name>`` is there
-    again). Called under the cache's lock, before the run makes anything of its own: an entry with this
-    process's id is a leftover too (a container's run has the same pid every time)."""
+    ``stem``, ``kind`` and ``pid``: ``<stem>.<kind>-<pid>``, kind ``tmp`` or ``old``) made by processes that no
+    longer run, and put back a results directory ``.<name>.old-<pid>`` that such a process had moved aside (or
+    remove it, if ``<name>`` is there again). Called under the cache's lock, before the run makes anything of
+    its own: an entry with this process's id is a leftover too (a container's run has the same pid every time)."""
     if os.name != "posix" or not directory.is_dir():
         return
     for p in directory.iterdir():
@@ -142,21 +139,22 @@ class StageCache:
         """Hold the cache for this run: another run on it (and so, by default, on the same --out) is refused
         at once instead of racing for its stages and results. Also sweeps what killed runs left in it."""
         self.root.mkdir(parents=True, exist_ok=True)
+        try:
+            import fcntl
+        except ImportError:  # not POSIX: no lock
+            fcntl = None
         with open(self.root / ".lock", "a+") as f:
+            held = False
             try:
-                import fcntl
-            except ImportError:  # not POSIX: no lock
-                fcntl = None
-            if fcntl is not None:
-                try:
+                if fcntl is not None:
                     fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-                except BlockingIOError:
-                    raise ConfigError(f"another drsil-mj run is using the stage cache {self.root} (and its --out); "
-                                      "wait for it to finish, or give this run another --out or --cache") from None
-                except OSError as e:  # a filesystem without flock (NFS -o nolock, Lustre): run unlocked
-                    self.log(f"the stage cache {self.root} is not locked ({e.strerror or e}): do not start another "
-                             "run on it until this one ends")
-                    fcntl = None
+                    held = True
+            except BlockingIOError:
+                raise ConfigError(f"another drsil-mj run is using the stage cache {self.root} (and its --out); "
+                                  "wait for it to finish, or give this run another --out or --cache") from None
+            except OSError as e:  # a filesystem without flock (NFS -o nolock, Lustre): run unlocked
+                self.log(f"the stage cache {self.root} is not locked ({e.strerror or e}): do not start another "
+                         "run on it until this one ends")
             try:
                 sweep_stale(self.root, r"(?P<stem>\..+-[0-9a-f]{16})\.(?P<kind>tmp)-(?P<pid>[0-9]+)", self.log)
                 if self.out is not None:
@@ -164,7 +162,7 @@ class StageCache:
                     sweep_stale(self.out.parent, rf"(?P<stem>\.{name})\.(?P<kind>tmp|old)-(?P<pid>[0-9]+)", self.log)
                 yield self
             finally:
-                if fcntl is not None:
+                if held:
                     fcntl.flock(f.fileno(), fcntl.LOCK_UN)
 
     def key(self, name: str, inputs: dict[str, Any]) -> str:
@@ -190,7 +188,7 @@ class StageCache:
             (tmp / "stage.json").write_text(json.dumps({"name": name, "key": key, "inputs": inputs,
                                                         "wall_s": elapsed, "files": _digests(tmp)},
                                                        indent=2, default=str))
-            if final.exists():  # a concurrent run finished it first
+            if final.exists():  # a concurrent run finished it first (possible only where the cache is not locked)
                 shutil.rmtree(tmp)
             else:
                 os.replace(tmp, final)
