@@ -645,22 +645,14 @@ def render_frames(renderer: ReplayRenderer, clips: Sequence[Clip], n_frames: int
 
 
 # --- encoding ------------------------------------------------------------------------------------
-def gif_frame_durations(fps: int) -> Callable[[], list[int]]:
-    """A counter of GIF frame delays: each call adds the next frame's delay (ms) and returns them all.
+def gif_delay_ms(i: int, fps: int) -> int:
+    """Frame i's GIF delay (ms): it ends at round(100 (i + 1) / fps) centiseconds.
 
     GIF stores a frame's delay in whole 1/100 s, so a fixed delay of round(100 / fps) cs makes an fps that
-    does not divide 100 play at the wrong speed (30 fps: 3 cs per frame, 10 % fast). Frame i instead ends
-    at round(100 (i + 1) / fps) cs: the delays alternate (3, 3, 4 cs at 30 fps) and frame i starts within
-    5 ms of i / fps, so the whole GIF lasts its duration.
+    does not divide 100 play at the wrong speed (30 fps: 3 cs per frame, 10 % fast). These delays alternate
+    (3, 3, 4 cs at 30 fps), frame i starts within 5 ms of i / fps, and the whole GIF lasts its duration.
     """
-    delays: list[int] = []
-
-    def add() -> list[int]:
-        i = len(delays)
-        delays.append(10 * (round(100 * (i + 1) / fps) - round(100 * i / fps)))
-        return delays
-
-    return add
+    return 10 * (round(100 * (i + 1) / fps) - round(100 * i / fps))
 
 
 def write_video(frames: Iterable[np.ndarray], path: "str | os.PathLike[str]", fps: int, *,
@@ -689,11 +681,12 @@ def write_video(frames: Iterable[np.ndarray], path: "str | os.PathLike[str]", fp
             append, finish = writer.append_data, writer.close
         else:
             writer = iio3.imopen(tmp, "w", plugin="pillow", extension=".gif")
-            durations = gif_frame_durations(fps)
+            delays: list[int] = []
 
             def append(frame: np.ndarray) -> None:
+                delays.append(gif_delay_ms(len(delays), fps))
                 # the plugin keeps the last call's keywords for the whole file: the list, one entry per frame
-                writer.write(frame, duration=durations(), loop=0)
+                writer.write(frame, duration=delays, loop=0)
 
             finish = writer.close
         try:
