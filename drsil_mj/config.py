@@ -17,6 +17,8 @@ import typing
 from numbers import Integral, Real
 from typing import Any, Iterable, Mapping
 
+import numpy as np
+
 __all__ = [
     "Config",
     "ConfigError",
@@ -190,6 +192,8 @@ class Config:
                 return v.to_dict()
             if isinstance(v, (tuple, list)):
                 return [plain(x) for x in v]
+            if isinstance(v, np.generic):  # a numpy scalar (np.int64(2), np.float32(1e-3)): JSON needs Python's
+                return v.item()
             return v
 
         return {f.name: plain(getattr(self, f.name)) for f in dataclasses.fields(self) if f.init}

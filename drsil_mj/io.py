@@ -17,6 +17,8 @@ import tempfile
 from pathlib import Path
 from typing import Any, Iterator, Optional
 
+import numpy as np
+
 from .config import ConfigError
 
 #: The file every results directory of ``reproduce`` and ``bench`` holds: what marks it as one that a
@@ -66,7 +68,14 @@ def write_text(path: "str | os.PathLike[str]", text: str) -> Path:
 
 
 def write_json(path: "str | os.PathLike[str]", data: Any) -> Path:
-    return write_text(path, json.dumps(data, indent=2, sort_keys=False) + "\n")
+    """``data`` as indented JSON, written atomically; numpy scalars (np.int64, np.float32, ...) as plain numbers."""
+    return write_text(path, json.dumps(data, indent=2, sort_keys=False, default=_numpy_scalar) + "\n")
+
+
+def _numpy_scalar(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"Object of type {type(value).__name__} is not JSON serializable")
 
 
 def _check_parents(path: Path, flag: str, probe: bool = False) -> None:

@@ -108,7 +108,7 @@ def test_smooth_max_upper_bounds_the_papers_max():
 
 
 def test_bad_order_aggregation_and_missing_hessians(p2_policy, p2_data, p2_demos):
-    for p in (3, -1, 1.5, True):
+    for p in (3, -1, 1.5, 1.0, True):
         with pytest.raises(ConfigError, match="order p must be one of 0, 1, 2"):
             tasil_loss(p2_policy, p2_data, p)
     with pytest.raises(ConfigError, match="aggregation"):

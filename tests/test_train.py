@@ -50,6 +50,7 @@ def small_demos():
     (dict(method="gail"), "TrainConfig.method must be one of 'bc', 'tasil', 'dr-tasil', 'drs-tasil'"),
     (dict(p=3), "TrainConfig.p must be one of 0, 1, 2"),
     (dict(p=-1), "TrainConfig.p must be one of 0, 1, 2"),
+    (dict(p=1.0), "TrainConfig.p must be one of 0, 1, 2"),
     (dict(method="bc", p=1), "BC is TaSIL of order 0"),
     (dict(delta_s=0.0), r"TrainConfig.delta_s must lie in \(0.0, 1.0\)"),
     (dict(delta_s=1.0), r"TrainConfig.delta_s must lie in \(0.0, 1.0\)"),
@@ -60,12 +61,25 @@ def small_demos():
     (dict(aggregation="sum"), "TrainConfig.aggregation"),
     (dict(ascent_steps=0), "TrainConfig.ascent_steps"),
     (dict(dual_rate=2.0), "TrainConfig.dual_rate"),
+    (dict(gamma=1e12), r"TrainConfig.gamma must lie in \[1e-06, 1000000000.0\]"),
+    (dict(gamma=1e-7), r"TrainConfig.gamma must lie in \[1e-06, 1000000000.0\]"),
     (dict(compile="yes"), "TrainConfig.compile"),
     (dict(p=2, compile=True), r"TrainConfig.compile = true supports p = 0 and 1 only"),
 ])
 def test_bad_config_is_rejected_with_the_field_and_range(kw, message):
     with pytest.raises(ConfigError, match=message):
         TrainConfig(**kw)
+
+
+def test_numpy_scalars_in_a_config_are_written_as_plain_numbers(small_demos, tmp_path):
+    """A config built from numpy values (e.g. a sweep's np.arange) trains and writes its config.json: the run
+    is not lost at the last write because JSON has no int64."""
+    cfg = TrainConfig(method="tasil", p=np.int64(1), iterations=np.int64(2), lr=np.float32(1e-3), rho_a=0.01)
+    data = cfg.to_dict()
+    assert type(data["iterations"]) is int and type(data["p"]) is int and type(data["lr"]) is float
+    train(cfg, small_demos, seed=0, out=tmp_path / "run", progress=False)
+    meta = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert meta["train"]["iterations"] == 2 and meta["order"] == 1
 
 
 def test_bad_datasets_are_rejected_before_training(small_demos, tmp_path):

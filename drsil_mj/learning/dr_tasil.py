@@ -72,8 +72,8 @@ from ..config import ConfigError, check_choice, check_int, check_nonnegative, ch
 from .expert_data import ExpertData
 from .tasil import CompiledPolicy, aggregate, check_order, tasil_errors
 
-__all__ = ["ASCENT_OBJECTIVES", "GAMMA_MODES", "PERTURB", "AscentResult", "DRTerms", "WassersteinAdversary",
-           "dr_tasil_loss", "frozen_weights", "taylor_targets"]
+__all__ = ["ASCENT_OBJECTIVES", "GAMMA_BOUNDS", "GAMMA_MODES", "PERTURB", "AscentResult", "DRTerms",
+           "WassersteinAdversary", "dr_tasil_loss", "frozen_weights", "taylor_targets"]
 
 PERTURB = ("state", "all", "position")
 """Which part of s = (x, d) the adversary moves: the physical state x (12 entries), all of s (16), or the
@@ -82,6 +82,7 @@ GAMMA_MODES = ("per-state", "shared")
 ASCENT_OBJECTIVES = ("loss", "value")
 """What the ascent maximizes: the whole per-state TaSIL loss l(y), or its order-0 term e_0(y)."""
 _MAX_DUAL_FACTOR = 2.0  # largest change of gamma per dual update
+GAMMA_BOUNDS = (1e-6, 1e9)  # the range gamma is kept in (its initial value included)
 
 
 def taylor_targets(data: ExpertData, delta: torch.Tensor, order: int, surrogate_order: int) -> list[torch.Tensor]:
@@ -124,7 +125,7 @@ class WassersteinAdversary:
     def __init__(self, data: ExpertData, p: int, rho_L: float, *, steps: int = 5, step_size: float = 1.0,
                  gamma: float = 1.0, dual_rate: float = 0.5, gamma_mode: str = "per-state",
                  perturb: str = "state", objective: str = "loss",
-                 gamma_bounds: tuple[float, float] = (1e-6, 1e9)) -> None:
+                 gamma_bounds: tuple[float, float] = GAMMA_BOUNDS) -> None:
         o = type(self).__name__
         self.p = check_order(p)
         self.rho_L = check_nonnegative(o, "rho_L", rho_L)

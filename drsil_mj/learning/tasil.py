@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import warnings
+from numbers import Integral
 from typing import Callable, Sequence
 
 import torch
@@ -48,8 +49,8 @@ _ORDER_DIMS = ((-1,), (-2, -1), (-3, -2, -1))
 
 def check_order(p: object) -> int:
     """TaSIL's order p must be 0, 1 or 2."""
-    if isinstance(p, bool) or p not in (0, 1, 2):
-        raise ConfigError(f"TaSIL order p must be one of 0, 1, 2 (0 is BC); got {p!r}")
+    if isinstance(p, bool) or not isinstance(p, Integral) or p not in (0, 1, 2):
+        raise ConfigError(f"TaSIL order p must be one of 0, 1, 2 (an integer; 0 is BC); got {p!r}")
     return int(p)
 
 

@@ -42,6 +42,7 @@ import math
 import os
 import platform
 import warnings
+from numbers import Integral
 from pathlib import Path
 from typing import Any, Iterator, Optional
 
@@ -57,7 +58,8 @@ from ..planner.expert import ExpertPlanner
 from ..planner.policy import MLPPolicy, PolicyConfig
 from ..seeding import check_seed, torch_generator
 from ..task import TaskConfig
-from .dr_tasil import ASCENT_OBJECTIVES, GAMMA_MODES, PERTURB, WassersteinAdversary, dr_tasil_loss
+from .dr_tasil import (ASCENT_OBJECTIVES, GAMMA_BOUNDS, GAMMA_MODES, PERTURB, WassersteinAdversary,
+                       dr_tasil_loss)
 from .expert_data import ExpertData
 from .methods import METHODS, ROBUST_METHODS
 from .rho import COMPONENTS, estimate_rho_a
@@ -121,7 +123,8 @@ class TrainConfig(Config):
     ascent_step_size: float = 1.0
     """Ascent step as a fraction of 1 / (2 gamma), in (0, 1]."""
     gamma: float = 1.0
-    """Initial Lagrange multiplier gamma of the transport constraint (> 0)."""
+    """Initial Lagrange multiplier gamma of the transport constraint, in [1e-6, 1e9] (the range the dual update
+    keeps it in)."""
     dual_rate: float = 0.5
     """Dual update rate in [0, 1] of log gamma towards transport = rho_L (0: gamma fixed)."""
     gamma_mode: str = "per-state"
@@ -139,8 +142,9 @@ class TrainConfig(Config):
     def __post_init__(self) -> None:
         o = type(self).__name__
         check_choice(o, "method", self.method, METHODS)
-        if self.p is not None and (isinstance(self.p, bool) or self.p not in (0, 1, 2)):
-            raise ConfigError(f"{o}.p must be one of 0, 1, 2 (or unset); got {self.p!r}")
+        if self.p is not None and (isinstance(self.p, bool) or not isinstance(self.p, Integral)
+                                   or self.p not in (0, 1, 2)):
+            raise ConfigError(f"{o}.p must be one of 0, 1, 2 (an integer, or unset); got {self.p!r}")
         if self.method == "bc" and self.p not in (None, 0):
             raise ConfigError(f"{o}.p = {self.p} with method 'bc': BC is TaSIL of order 0; use method 'tasil'")
         if self.aggregation is not None:
@@ -165,7 +169,7 @@ class TrainConfig(Config):
         check_int(o, "safety_horizon", self.safety_horizon)
         check_int(o, "ascent_steps", self.ascent_steps)
         check_range(o, "ascent_step_size", self.ascent_step_size, 0.0, 1.0, lo_open=True)
-        check_positive(o, "gamma", self.gamma)
+        check_range(o, "gamma", self.gamma, *GAMMA_BOUNDS)
         check_range(o, "dual_rate", self.dual_rate, 0.0, 1.0)
         check_choice(o, "gamma_mode", self.gamma_mode, GAMMA_MODES)
         check_choice(o, "perturb", self.perturb, PERTURB)
@@ -193,7 +197,7 @@ class TrainConfig(Config):
     @property
     def order(self) -> int:
         """The TaSIL order p actually used."""
-        return self.p if self.p is not None else (0 if self.method == "bc" else 1)
+        return int(self.p) if self.p is not None else (0 if self.method == "bc" else 1)
 
     @property
     def robust(self) -> bool:
