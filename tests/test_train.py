@@ -82,6 +82,18 @@ def test_numpy_scalars_in_a_config_are_written_as_plain_numbers(small_demos, tmp
     assert meta["train"]["iterations"] == 2 and meta["order"] == 1
 
 
+@pytest.mark.parametrize("flushing", [True, False])
+def test_training_leaves_the_callers_flush_denormal_mode_as_it_was(small_demos, flushing):
+    subnormal = lambda: float(torch.tensor([1e-39]) * 1.0)  # noqa: E731  (0.0 while flushing)
+    if not torch.set_flush_denormal(flushing):
+        pytest.skip("this CPU has no flush-denormal mode")
+    try:
+        train(TrainConfig(method="bc", iterations=1, rho_a=0.01), small_demos, seed=0, progress=False)
+        assert (subnormal() == 0.0) is flushing
+    finally:
+        torch.set_flush_denormal(False)
+
+
 def test_bad_datasets_are_rejected_before_training(small_demos, tmp_path):
     with pytest.raises(ValueError, match="'a' must have shape"):
         Demonstrations(s=small_demos.s, a=small_demos.a[:, :3], jacobian=small_demos.jacobian, x=small_demos.x,

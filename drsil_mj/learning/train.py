@@ -408,18 +408,26 @@ def _check_compiler(dev: torch.device) -> None:
 
 @contextlib.contextmanager
 def _flush_denormals() -> Iterator[None]:
-    """Flush subnormal floats to zero while training (CPU), then restore the default.
+    """Flush subnormal floats to zero while training (CPU), then restore the caller's mode.
 
     The double backward through GELU produces float32 subnormals (values below 1.2e-38),
     on which x86 arithmetic is very slow: a TaSIL run measured several times slower
     without this. Changing values below 1e-38 to 0 has no effect on the loss.
+    ``torch.set_flush_denormal`` says whether the mode is supported, not what it was, so the
+    caller's mode is read first from what a subnormal product gives.
     """
-    changed = torch.set_flush_denormal(True)
+    was_flushing = _flushing_denormals()
+    supported = torch.set_flush_denormal(True)
     try:
         yield
     finally:
-        if changed:
-            torch.set_flush_denormal(False)
+        if supported:
+            torch.set_flush_denormal(was_flushing)
+
+
+def _flushing_denormals() -> bool:
+    """Whether CPU float arithmetic flushes subnormals to zero now."""
+    return float(torch.tensor([1e-39], dtype=torch.float32) * 1.0) == 0.0
 
 
 
