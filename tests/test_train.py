@@ -237,6 +237,15 @@ def test_corrupted_or_missing_checkpoints_are_clear_errors(run_dir, tmp_path):
     torch.save({"net.0.weight": torch.zeros(3, 3)}, bad / "policy.pt")  # wrong architecture
     with pytest.raises(ValueError, match="does not fit the architecture"):
         load_policy(bad)
+    # Right shapes, but the input normalization missing, or a key the architecture lacks: refused (a lenient
+    # load would fly the policy with default normalization).
+    state = torch.load(out / "policy.pt", weights_only=True)
+    assert {"input_mean", "input_std"} <= set(state)
+    for damaged in ({k: v for k, v in state.items() if k not in ("input_mean", "input_std")},
+                    {**state, "extra.weight": torch.zeros(1)}):
+        torch.save(damaged, bad / "policy.pt")
+        with pytest.raises(ValueError, match="does not fit the architecture"):
+            load_policy(bad)
     torch.save({"policy": Exploit()}, bad / "policy.pt")  # an arbitrary pickled object
     with pytest.raises(ValueError, match="not a readable policy checkpoint"):
         load_policy(bad)
