@@ -6,7 +6,7 @@ trained (per method and training seed) and evaluated (per condition and plant), 
 results written in reproduce's format (summary.json with extra keys per row, summary.csv,
 figures). Everything is validated before anything runs.
 
-    name = "uncertainty_sweep"                 # required
+    name = "uncertainty_sweep"                 # required; letters, digits, _ - . (names the figure file)
     description = "..."
     plants = ["linear", "mujoco"]              # default: both
     n = 100                                    # evaluation rollouts per point (> 0)
@@ -15,7 +15,8 @@ figures). Everything is validated before anything runs.
     policies = ["tasil", "drs-tasil"]          # methods: bc, tasil, dr-tasil, drs-tasil
     conditions = ["uncertain_l1"]              # nominal, uncertain, uncertain_l1
     cases = ["tasil_nominal", ...]             # or the paper's cases (each a method and a condition)
-    calibrate = true                           # rho by Monte Carlo under each seed's TaSIL policy
+    calibrate = true                           # rho by Monte Carlo under each seed's TaSIL policy (train.rho
+                                               # then set nowhere; false: the settings' or sweep's train.rho)
     [sweep]                                    # section.field = [values]; several give their grid
     "uncertainty.amplitude_scale" = [0.5, 1.0, 1.5, 2.0]
     [figure]
@@ -24,6 +25,10 @@ figures). Everything is validated before anything runs.
     kind = "lines"                             # "lines" (metric vs x) or "tradeoff" (metric[0] vs metric[1])
     [settings]                                 # overrides of any settings section for the whole suite
     train = { iterations = 1000 }
+
+Lists hold distinct entries (a repeated seed or sweep value would count twice in the means over seeds),
+and the method of every row is its policy's or case's: ``train.method`` is set by no sweep, settings or
+``--set``.
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import os
+import re
 import sysconfig
 import time
 import tomllib
@@ -63,6 +69,7 @@ SUITES_DIR = suites_dir()
 _TOP_KEYS = ("name", "description", "plants", "n", "eval_seed", "training_seeds", "policies", "conditions", "cases",
              "calibrate", "sweep", "figure", "settings")
 _FIGURE_KEYS = ("x", "metrics", "kind")
+_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]*")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,10 +128,29 @@ def _names(where: str, v: Any, what: str, allowed: Any) -> tuple[str, ...]:
     for x in v:
         if x not in allowed:
             raise _err(where, f"unknown {what} {x!r}; allowed: {', '.join(allowed)}")
-    repeated = sorted({x for x in v if v.count(x) > 1})
-    if repeated:
-        raise _err(where, f"names {', '.join(map(repr, repeated))} more than once")
+    _distinct(where, v, "names")
     return tuple(v)
+
+
+def _distinct(where: str, v: Any, verb: str = "lists") -> None:
+    """Refuse repeated entries: a repeated seed or sweep value would be trained twice and weigh twice in the means."""
+    repeated = [x for i, x in enumerate(v) if x in v[:i]]
+    if repeated:
+        raise _err(where, f"{verb} {', '.join(map(repr, dict.fromkeys(repeated)))} more than once")
+
+
+def _check_method_and_rho(where: str, calibrates: bool, sources: list[tuple[str, Mapping[str, Any]]]) -> None:
+    """The method comes from the suite's policies or cases, and a calibrating suite computes train.rho itself:
+    neither may be set by the sweep, the settings or the overrides (the rows would be labelled with values that
+    did not run)."""
+    for label, sections in sources:
+        train = sections.get("train", {}) if isinstance(sections, Mapping) else {}
+        if "method" in train:
+            raise ConfigError(f"suite {where}: {label} sets train.method; the methods are the suite's 'policies' "
+                              "(or 'cases')")
+        if calibrates and "rho" in train:
+            raise ConfigError(f"suite {where}: {label} sets train.rho, which calibrate = true computes by Monte Carlo "
+                              "for the robust methods; set calibrate = false to give rho yourself")
 
 
 def resolve_suite_path(spec: "str | os.PathLike[str]") -> Path:
@@ -156,6 +182,8 @@ def load_suite(spec: "str | os.PathLike[str]") -> Suite:
         raise _err(where, f"unknown key(s) {', '.join(map(repr, unknown))}; allowed: {', '.join(_TOP_KEYS)}")
     if not isinstance(data.get("name"), str) or not data["name"]:
         raise _err(where, "needs a 'name' (a non-empty string)")
+    if not _NAME.fullmatch(data["name"]):  # it names the suite's figure file inside --out
+        raise _err(f"{where}: name", f"must be letters, digits, '_', '-' and '.' (not first), got {data['name']!r}")
     plants = _names(f"{where}: plants", data.get("plants", list(PLANTS)), "plant", PLANTS)
     n = _positive_int(f"{where}: n", data.get("n", 100))
     eval_seed = _seed(f"{where}: eval_seed", data.get("eval_seed", 0))
@@ -163,6 +191,7 @@ def load_suite(spec: "str | os.PathLike[str]") -> Suite:
     if not isinstance(seeds, list) or not seeds:
         raise _err(f"{where}: training_seeds", f"must be a non-empty list of seeds, got {seeds!r}")
     seeds = tuple(_seed(f"{where}: training_seeds", s) for s in seeds)
+    _distinct(f"{where}: training_seeds", seeds)
     runs: list[Case] = []
     if "cases" in data:
         if "policies" in data or "conditions" in data:
@@ -186,6 +215,7 @@ def load_suite(spec: "str | os.PathLike[str]") -> Suite:
             raise _err(f"{where}: sweep", f"parameter {key!r} must be 'section.field'")
         if not isinstance(values, list) or not values:
             raise _err(f"{where}: sweep.{key}", f"must be a non-empty list of values, got {values!r}")
+        _distinct(f"{where}: sweep.{key}", values)
     figure = data.get("figure", {})
     if not isinstance(figure, dict):
         raise _err(f"{where}: figure", f"must be a table (x, metrics, kind), got {figure!r}")
@@ -211,6 +241,10 @@ def load_suite(spec: "str | os.PathLike[str]") -> Suite:
     settings = data.get("settings", {})
     if not isinstance(settings, dict) or not all(isinstance(v, dict) for v in settings.values()):
         raise _err(f"{where}: settings", "must be a table of sections, each a table of fields")
+    _check_method_and_rho(where, calibrate and any(r.method in ROBUST_METHODS for r in runs),
+                          [("[sweep]", {"train": {k.split(".", 1)[1]: v for k, v in sweep.items()
+                                                  if k.startswith("train.")}}),
+                           ("[settings]", settings)])
     suite = Suite(name=data["name"], description=str(data.get("description", "")), plants=plants, n=n,
                   eval_seed=eval_seed, training_seeds=seeds, runs=tuple(runs), calibrate=calibrate,
                   sweep={k: list(v) for k, v in sweep.items()}, figure=figure, settings=settings, path=path)
@@ -227,6 +261,8 @@ def check_overrides(suite: Suite, overrides: Mapping[str, Mapping[str, Any]]) ->
     replace every point's value, and mislabel the rows), and valid at every point."""
     from .presentation.settings import build, merge
 
+    _check_method_and_rho(repr(suite.name), suite.calibrate and any(r.method in ROBUST_METHODS for r in suite.runs),
+                          [("--set / --config", overrides)])
     swept = sorted(k for k in suite.sweep if k.split(".", 1)[1] in overrides.get(k.split(".", 1)[0], {}))
     if swept:
         raise ConfigError(f"the settings given on top of suite {suite.name!r} set {', '.join(swept)}, which the suite "
@@ -269,7 +305,7 @@ def run_suite(
             for seed in suite.training_seeds:
                 demos = exp.demos(seed)
                 rho_changes: dict[str, Any] = {}
-                if suite.calibrate and robust and "train.rho" not in point:
+                if suite.calibrate and robust:  # (train.rho is then set nowhere: load_suite, check_overrides)
                     tasil, d_tasil = exp.train(exp.cfg["train"].replace(method="tasil"), demos, seed)
                     rho_changes = {"rho": float(exp.calibrate(tasil, d_tasil, demos, seed)["rho"])}
                 for run in suite.runs:

@@ -47,6 +47,22 @@ def test_shipped_suites_validate(name):
         ('name = "x"\npolicies = ["tasil"]\n[figure]\nx = "train.lr"\n', "has no [sweep]"),
         ('name = "x"\npolicies = ["tasil"]\n[sweep]\n"train.lr" = [1e-3]\n[figure]\nkind = "tradeoff"\n'
          'metrics = ["violation_rate"]\n', "a tradeoff figure plots two metrics"),
+        # The suite's name names its figure file inside --out: no path.
+        ('name = "../../escaped"\npolicies = ["tasil"]\n', "name: must be letters, digits"),
+        ('name = "/tmp/escaped"\npolicies = ["tasil"]\n', "name: must be letters, digits"),
+        ('name = ".hidden"\npolicies = ["tasil"]\n', "name: must be letters, digits"),
+        # A repeated seed or sweep value would be trained twice and counted twice in the means over seeds.
+        ('name = "x"\npolicies = ["tasil"]\ntraining_seeds = [0, 0]\n', "training_seeds: lists 0 more than once"),
+        ('name = "x"\npolicies = ["tasil"]\n[sweep]\n"train.safety_weight" = [0.3, 0.3]\n',
+         "sweep.train.safety_weight: lists 0.3 more than once"),
+        # The method is the policies' (or cases'); a calibrating suite computes rho itself.
+        ('name = "x"\npolicies = ["tasil"]\n[sweep]\n"train.method" = ["bc", "drs-tasil"]\n',
+         "[sweep] sets train.method"),
+        ('name = "x"\npolicies = ["tasil"]\n[settings]\ntrain = { method = "bc" }\n', "[settings] sets train.method"),
+        ('name = "x"\npolicies = ["drs-tasil"]\n[settings]\ntrain = { rho = 0.05 }\n',
+         "[settings] sets train.rho, which calibrate = true computes"),
+        ('name = "x"\npolicies = ["drs-tasil"]\n[sweep]\n"train.safety_weight" = [0.5]\n"train.rho" = [0.0, 0.1]\n',
+         "[sweep] sets train.rho, which calibrate = true computes"),
     ],
 )
 def test_bad_suites_are_rejected_before_anything_runs(tmp_path, text, fragment):
@@ -72,6 +88,11 @@ def test_bench_cli_errors_before_work(tmp_path, capsys):
     assert main(["bench", "uncertainty_sweep", "--out", str(tmp_path / "out"),
                  "--set", "uncertainty.amplitude_scale=1.0"]) == 2
     assert "which the suite sweeps" in capsys.readouterr().err
+    # nor the method, nor the rho that the paper suite calibrates (the summary would record a value that did not run)
+    assert main(["bench", "paper", "--out", str(tmp_path / "out"), "--set", "train.rho=0.05"]) == 2
+    assert "sets train.rho, which calibrate = true computes" in capsys.readouterr().err
+    assert main(["bench", "paper", "--out", str(tmp_path / "out"), "--set", "train.method=bc"]) == 2
+    assert "sets train.method" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
 
 
