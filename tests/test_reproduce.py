@@ -122,6 +122,22 @@ def test_schema_rejects_what_it_should():
     bad["cases"][0]["metrics"]["tracking_rmse"]["ci95"] = [0.3, 0.1]
     with pytest.raises(ValueError, match="low > high"):
         validate_summary(bad)
+    # What validate_summary refuses, the published schema refuses too (but low > high, which JSON Schema
+    # cannot express): a half-null metric, an extra key in a metric, no cases.
+    for damage in (lambda d: d["cases"][0]["metrics"]["tracking_rmse"].update(value=None),
+                   lambda d: d["cases"][0]["metrics"]["tracking_rmse"].update(ci95=[None, 0.2]),
+                   lambda d: d["cases"][0]["metrics"]["tracking_rmse"].update(std=0.1),
+                   lambda d: d.update(cases=[])):
+        bad = json.loads(json.dumps(good))
+        damage(bad)
+        with pytest.raises(ValueError):
+            validate_summary(bad)
+        with pytest.raises(jsonschema.ValidationError):
+            jsonschema.validate(bad, SUMMARY_SCHEMA)
+    null = json.loads(json.dumps(good))
+    null["cases"][0]["metrics"]["tracking_rmse"] = {"value": None, "ci95": [None, None]}  # allowed by both
+    validate_summary(null)
+    jsonschema.validate(null, SUMMARY_SCHEMA)
 
 
 TINY = ["--n", "6", "--plants", "linear", "--set", "train.iterations=30", "--set", "reproduce.n_bootstrap=20",

@@ -19,15 +19,20 @@ from .metrics import METRIC_KEYS
 
 __all__ = ["SUMMARY_SCHEMA", "validate_summary", "summary_csv", "markdown_table"]
 
-_METRIC = {"type": "object", "required": ["value", "ci95"],  # all three null where no rollout has data
-           "properties": {"value": {"type": ["number", "null"]},
-                          "ci95": {"type": "array", "items": {"type": ["number", "null"]}, "minItems": 2,
-                                   "maxItems": 2}}}
+def _interval(kind: str) -> dict[str, Any]:
+    return {"type": "object", "required": ["value", "ci95"], "additionalProperties": False,
+            "properties": {"value": {"type": kind},
+                           "ci95": {"type": "array", "items": {"type": kind}, "minItems": 2, "maxItems": 2}}}
+
+
+# Numbers, or all three null where no rollout has data (low <= high is validate_summary's: JSON Schema
+# cannot compare two values).
+_METRIC = {"oneOf": [_interval("number"), _interval("null")]}
 SUMMARY_SCHEMA: dict[str, Any] = {
     "type": "object",
     "required": ["cases", "config"],
     "properties": {
-        "cases": {"type": "array", "items": {
+        "cases": {"type": "array", "minItems": 1, "items": {
             "type": "object", "required": ["plant", "case", "metrics"],
             "properties": {
                 "plant": {"enum": ["linear", "mujoco"]},
