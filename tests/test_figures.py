@@ -50,3 +50,64 @@ def test_a_sweep_into_divergence_shows_the_divergence():
     calm[0] = rows[0]
     fig = sweep_figure(calm, "train.rho", ["violation_rate"])
     assert [ax.get_title() for ax in fig.axes] == ["violation_rate", "diverged_rate"]
+
+
+# --- what the figures show ----------------------------------------------------------------------
+def _pixel(fig, ax, xy):
+    """The RGB (0..255) of data point ``xy`` of ``ax`` in the drawn figure."""
+    fig.canvas.draw()
+    image = np.asarray(fig.canvas.buffer_rgba())
+    px, py = ax.transData.transform(xy)
+    return image[int(round(image.shape[0] - py)), int(round(px)), :3].astype(int)
+
+
+def test_the_paper_figure_shows_each_case_in_its_panel_with_the_unsafe_region_shaded():
+    from types import SimpleNamespace
+
+    from drsil_mj.presentation.figures import PANEL_TITLES, paper_figure
+    from drsil_mj.task import TaskConfig
+
+    task = TaskConfig()
+    angle = np.linspace(np.pi, 1.5 * np.pi, 30)  # the bottom-left quarter of the circle, away from the unsafe set
+    metrics = {k: {"value": 0.1, "ci95": [0.05, 0.2]} for k in METRIC_KEYS}
+
+    def evaluation(radius):
+        x = np.zeros((3, angle.size, 12))
+        x[..., 0], x[..., 1] = radius * np.cos(angle), radius * np.sin(angle)
+        traj = SimpleNamespace(control_states=x)
+        expert = SimpleNamespace(control_states=x * (0.8 / radius))
+        return SimpleNamespace(trajectory=traj, expert=expert, metrics=metrics)
+
+    radii = dict(zip(PANEL_TITLES, (0.5, 0.6, 0.7, 0.9)))  # each case's rollouts at their own radius
+    fig = paper_figure({case: evaluation(r) for case, r in radii.items()}, task)
+    assert [ax.get_title() for ax in fig.axes] == list(PANEL_TITLES.values())  # the paper's panel order
+    for ax, radius in zip(fig.axes, radii.values()):
+        lines = [ln for ln in ax.get_lines() if len(ln.get_xdata()) == angle.size]
+        solid = [ln for ln in lines if ln.get_linestyle() == "-"]
+        dashed = [ln for ln in lines if ln.get_linestyle() == "--"]
+        assert len(solid) == 3 and len(dashed) == 3  # the rollouts thin and solid, the expert dashed
+        assert np.hypot(solid[0].get_xdata(), solid[0].get_ydata()) == pytest.approx(radius)
+        assert np.hypot(dashed[0].get_xdata(), dashed[0].get_ydata()) == pytest.approx(0.8)
+        # Shaded where x > 0.8 or y > 0.8 (the unsafe region), white where both are below.
+        for unsafe in ((1.05, -0.3), (-0.3, 1.05), (1.05, 1.1)):  # off the grid lines (at 0.5 steps)
+            r, g, b = _pixel(fig, ax, unsafe)
+            assert r > g + 20 and r > b + 20, (unsafe, (r, g, b))
+        for safe in ((0.6, -0.3), (-0.3, 0.6), (0.3, 0.3)):
+            assert (_pixel(fig, ax, safe) > 240).all(), safe
+
+
+def test_the_plant_figure_draws_each_stored_interval():
+    cases = [{"plant": plant, "case": case,
+              "metrics": {k: {"value": v, "ci95": [v - 0.01 * (1 + i), v + 0.02 * (1 + i)]} for k in METRIC_KEYS}}
+             for i, (plant, case, v) in enumerate([("linear", "a", 0.1), ("linear", "b", 0.3),
+                                                   ("mujoco", "a", 0.2), ("mujoco", "b", 0.4)])]
+    fig = plant_comparison_figure(cases, metrics=("imitation_gap_mean",))
+    ax = fig.axes[0]
+    bars = [c for c in ax.containers if hasattr(c, "errorbar")]
+    assert [c.get_label() for c in bars] == ["linear", "mujoco"]
+    for container, plant in zip(bars, ("linear", "mujoco")):
+        stored = [c["metrics"]["imitation_gap_mean"] for c in cases if c["plant"] == plant]
+        heights = [rect.get_height() for rect in container.patches]
+        assert heights == pytest.approx([m["value"] for m in stored])
+        segments = container.errorbar.lines[2][0].get_segments()
+        assert [sorted(s[:, 1]) for s in segments] == [pytest.approx(m["ci95"]) for m in stored]

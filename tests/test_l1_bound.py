@@ -17,6 +17,9 @@ def test_l1_shrinks_the_wasserstein_bound(estimate):
           f"floor {estimate.floor:.4f}")
     assert estimate.rho < 0.75 * estimate.rho_without_l1
     assert estimate.floor < estimate.rho  # the estimate stands above the estimator's floor
+    # The floor compares two independent 120-sample clouds of the nominal law: never zero (measured 0.0098,
+    # 23 % of rho; a floor computed from one cloud against itself would be 0).
+    assert estimate.floor > 0.1 * estimate.rho
     lo, hi = estimate.ci95
     # Consistency of the basic bootstrap (by its construction: the bias-corrected estimate lies inside its
     # interval, which does not lie above the upward-biased estimate); its statistics are checked below.

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from drsil_mj.evaluation.metrics import METRIC_KEYS, evaluate_metrics
+from drsil_mj.evaluation.metrics import METRIC_KEYS, PerRollout, evaluate_metrics, summarize
 from drsil_mj.rollout import Trajectory
 
 K, DT = 100, 0.05  # physics steps 0..100 over 5 s; the tracking window (t > 2 s) is steps 41..100
@@ -67,3 +67,22 @@ def test_intervals_bracket_the_values(cases):
         lo, hi = cases[key]["ci95"]
         assert lo <= cases[key]["value"] <= hi, key
     assert cases["violation_rate"]["ci95"][0] < 0.75 < cases["violation_rate"]["ci95"][1]  # 4 rollouts: wide
+
+
+def test_the_interval_is_a_95_percent_interval_of_the_mean():
+    """For a mean over n = 400 rollouts the percentile bootstrap is the normal-theory interval, mean +- 1.96 SE:
+    width and centre agree within 15 % of the width (the bootstrap's own sampling error with 2000 resamples is
+    ~3 %, so 15 % is several times that, while resampling the wrong thing or taking the wrong percentiles
+    misses by a factor of 1.8 or more)."""
+    rng = np.random.default_rng(0)
+    n = 400
+    gap, violated, zero = rng.normal(1.0, 0.2, n), (rng.random(n) < 0.3).astype(float), np.zeros(n)
+    stats = PerRollout(imitation_gap=gap, violated=violated, violation_time_fraction=zero, max_violation=zero,
+                       tracking_mse=gap**2, diverged=zero.astype(bool), tracking_mse_far=gap**2,
+                       imitation_gap_far=gap)
+    m = summarize(stats, seed=0, n_bootstrap=2000)
+    for key, v in (("imitation_gap_mean", gap), ("violation_rate", violated)):
+        lo, hi = m[key]["ci95"]
+        half = 1.96 * v.std(ddof=1) / math.sqrt(n)
+        assert (hi - lo) / (2 * half) == pytest.approx(1.0, abs=0.15), key
+        assert abs((lo + hi) / 2 - v.mean()) < 0.15 * half, key
