@@ -47,6 +47,16 @@ def test_bad_settings_fail_before_work(tmp_path, capsys):
     assert "unknown option" in capsys.readouterr().err
     assert main(["demos", "--out", str(tmp_path / "x.npz"), "--seed", "-1"]) == 2
     assert not (tmp_path / "x.npz").exists()
+    # Constraints between sections are checked with the settings too, not by the first rollout that meets them
+    # (reproduce used to train for minutes before refusing an l1.T_s that is no multiple of dt).
+    for setting, message in (("l1.T_s=0.015", "l1.T_s = 0.015 must be a positive integer multiple of the control "
+                                               "step timing.dt = 0.01"),
+                             ("mujoco.timestep=0.003", "timing.dt = 0.01 must be a positive integer multiple of "
+                                                       "the physics step mujoco.timestep = 0.003")):
+        capsys.readouterr()
+        assert main(["reproduce", "--out", str(tmp_path / "r"), "--cache", str(tmp_path / "c"), "--set", setting]) == 2
+        assert message in capsys.readouterr().err
+        assert not (tmp_path / "r").exists() and not (tmp_path / "c").exists()
 
 
 def test_train_help_states_the_true_defaults():

@@ -728,5 +728,5 @@ def test_cli_evaluates_on_the_rigid_body_with_its_settings_section(tmp_path, cap
     assert m["plant_info"]["ctrl_range"]["yaw"] == [-0.9, 0.9] and m["n_rollouts"] == 3
     assert main(["evaluate", "--plant", "mujoco", "--n", "2", "--out", str(tmp_path / "bad"),
                  "--set", "mujoco.timestep=0.003"]) == 2
-    assert "multiple of MujocoConfig.timestep" in capsys.readouterr().err
+    assert "multiple of the physics step mujoco.timestep" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()

@@ -89,7 +89,8 @@ class MujocoConfig(Config):
     model_path: Optional[str] = None
     """MJCF file of the quadrotor (None: the repository's ``assets/quadrotor.xml``); must exist."""
     timestep: float = 0.002
-    """Physics timestep h in s, in (0, 0.01]; must divide the control interval dt exactly (checked by the plant)."""
+    """Physics timestep h in s, in (0, 0.01]; must divide the control interval dt exactly (checked with the timing
+    section when the settings are built, and by the plant)."""
     integrator: str = "euler"
     """MuJoCo integrator: "euler" (semi-implicit, MuJoCo's default), "implicitfast", "implicit" or "rk4"."""
     nthread: int = 0

@@ -25,7 +25,7 @@ import tomllib
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
-from ..config import Config, ConfigError
+from ..config import Config, ConfigError, periods_ratio
 
 __all__ = ["load_settings", "parse_overrides", "build", "merge"]
 
@@ -104,7 +104,18 @@ def build(settings: Mapping[str, Mapping[str, Any]]) -> dict[str, Config]:
     if unknown:
         raise ConfigError(f"unknown settings section(s) {', '.join(map(repr, unknown))}; "
                           f"allowed: {', '.join(sections)}")
-    return {name: cls.from_dict(dict(settings.get(name, {}))) for name, cls in sections.items()}
+    cfg = {name: cls.from_dict(dict(settings.get(name, {}))) for name, cls in sections.items()}
+    _check_across(cfg)
+    return cfg
+
+
+def _check_across(cfg: Mapping[str, Config]) -> None:
+    """The constraints between sections, which no section can check alone: the L1-DRAC period and the rigid
+    body's physics step against the control step (otherwise refused only by the first rollout that uses them,
+    after demonstrations and training)."""
+    dt = cfg["timing"].dt
+    periods_ratio("the control step timing.dt", dt, "l1.T_s", cfg["l1"].T_s)
+    periods_ratio("the physics step mujoco.timestep", cfg["mujoco"].timestep, "the control step timing.dt", dt)
 
 
 def merge(*layers: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
