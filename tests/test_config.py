@@ -28,6 +28,11 @@ from drsil_mj.timing import TimingConfig
         (lambda: UAVConfig(J_z=-0.02), ["J_z", "> 0"]),
         (lambda: UAVConfig(R=(1.0, 0.1, 0.1)), ["R", "4 entries"]),
         (lambda: UAVConfig(R=(1.0, 0.0, 0.1, 0.1)), ["R[1]", "> 0"]),
+        # No weight on p_y (or all weights zero): no LQR gain stabilizes the UAV (python-control failed with an
+        # error naming no field, or, for Q = 0, returned K = 0 and a B_c without rank).
+        (lambda: UAVConfig(Q=(10.0, 0.0, 100.0) + (0.0,) * 5 + (10.0,) + (0.0,) * 3), ["Q[1]", "p_y", "> 0"]),
+        (lambda: UAVConfig(Q=(0.0,) * 12), ["Q[0]", "p_x", "> 0"]),
+        (lambda: UAVConfig(Q=(1.0,) * 8 + (0.0,) + (1.0,) * 3), ["Q[8]", "psi", "> 0"]),
         (lambda: ExpertConfig(radial_gain=1.5), ["radial_gain", "(0.0, 1.0]"]),
         (lambda: TaskConfig(safe_halfplanes=((0.0, 0.0, 1.0),)), ["safe_halfplanes[0]", "non-zero"]),
         (lambda: InitialConditionConfig(angle_range=(1.0, 0.5)), ["angle_range", "low < high"]),

@@ -45,6 +45,8 @@ STATE_GROUPS = {
 }
 #: Rows of the state driven by the Brownian motion: v (3) and omega (3).
 NOISE_STATE_INDEX = (3, 4, 5, 9, 10, 11)
+#: The LQR weights that must be positive (the ends of the integrator chains): index -> state name.
+_DETECTABLE = {i: STATE_NAMES[i] for i in REFERENCE_STATE_INDEX}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,7 +70,8 @@ class UAVConfig(Config):
     sigma_eta: float = 0.1
     """Diffusion on the body-rate rows of A_sigma (>= 0); the paper names it sigma_eta."""
     Q: tuple[float, ...] = (10.0, 10.0, 100.0, 0.0, 0.0, 0.0, 0.0, 0.0, 10.0, 0.0, 0.0, 0.0)
-    """Diagonal of the LQR state weight Q (12 entries, each >= 0)."""
+    """Diagonal of the LQR state weight Q (12 entries, each >= 0; > 0 on the positions and the yaw, Q[0], Q[1], Q[2]
+    and Q[8], the ends of the integrator chains, without which no LQR gain stabilizes them)."""
     R: tuple[float, ...] = (1.0, 0.1, 0.1, 0.1)
     """Diagonal of the LQR input weight R (4 entries, each > 0)."""
 
@@ -85,6 +88,11 @@ class UAVConfig(Config):
             raise _len_error(o, "R", 4, self.R)
         for i, q in enumerate(self.Q):
             check_nonnegative(o, f"Q[{i}]", q)
+        for i, name in _DETECTABLE.items():
+            if not self.Q[i] > 0:
+                raise ConfigError(f"{o}.Q[{i}] (the weight of {name}) must be > 0: with a diagonal Q the LQR needs "
+                                  f"weight on {', '.join(_DETECTABLE.values())} (Q[0], Q[1], Q[2], Q[8]) to stabilize "
+                                  f"the UAV; got {self.Q[i]!r}")
         for i, r in enumerate(self.R):
             check_positive(o, f"R[{i}]", r)
         # Store as plain float tuples so configs compare and serialize predictably.
