@@ -396,7 +396,8 @@ def _out_of_bounds(block: np.ndarray, cfg: RolloutConfig, W: Optional[np.ndarray
     W = _bounds_matrix(cfg) if W is None else W
     with np.errstate(invalid="ignore"):  # inf * 0 = NaN: still caught below
         scaled = np.matmul(block.reshape(-1, 12), W, out=out)
-        inside = scaled.max() <= 1.0 and scaled.min() >= -1.0
+        # Strict: x (1 / b) can round to exactly 1 for an |x| one float step above b; the exact check decides those.
+        inside = scaled.max() < 1.0 and scaled.min() > -1.0
     if inside:
         return np.zeros(block.shape[1], dtype=bool)
     return bad_states(block, cfg).any(0)

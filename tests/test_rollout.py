@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from drsil_mj.plant.uncertainty import UncertaintyConfig
-from drsil_mj.rollout import rollout
+from drsil_mj.rollout import RolloutConfig, _out_of_bounds, bad_states, rollout
 
 
 class Constant:
@@ -55,6 +55,7 @@ def test_diverging_rollouts_are_flagged_not_dropped(model):
     k = tr.diverged_step[0]
     assert k > 0 and np.isnan(tr.x[0, k:]).all() and np.isfinite(tr.x[0, :k]).all()
     assert np.abs(tr.x[0, k - 1, 0]) <= 10.0
+    assert not bad_states(tr.x[0, :k][:, None], RolloutConfig()).any()  # k is the first bad step: none before it
     assert np.isfinite(tr.x[1:]).all()
 
 
@@ -137,3 +138,16 @@ def test_metrics_skip_empty_windows_but_count_the_divergence(model, task):
     m = summarize(stats, seed=0, n_bootstrap=50)
     assert m["diverged_rate"]["value"] == 0.25 and m["n_diverged"] == 1
     assert np.isfinite(m["tracking_rmse"]["value"])
+
+
+@pytest.mark.parametrize("bound", [3.0, 0.7, 9.9, 1.2])
+def test_a_state_one_float_step_past_a_bound_is_flagged(bound):
+    """The fast whole-block check agrees with the exact one at the bound itself (x / b rounds to 1 there)."""
+    cfg = RolloutConfig(position_bound=bound, tilt_bound=bound)
+    for col in (0, 1, 2, 6, 7):
+        for sign in (1.0, -1.0):
+            block = np.zeros((2, 3, 12))
+            block[1, 1, col] = sign * bound  # on the bound: inside
+            assert not _out_of_bounds(block, cfg).any() and not bad_states(block, cfg).any()
+            block[1, 1, col] = sign * np.nextafter(bound, np.inf)  # one step past it: out
+            assert _out_of_bounds(block, cfg).tolist() == [False, True, False] == bad_states(block, cfg).any(0).tolist()
