@@ -55,6 +55,13 @@ def test_euler_maruyama_one_step_covariance(model):
     np.testing.assert_allclose(x1.mean(0), 0.0, atol=5 * sd.max() / np.sqrt(n))
 
 
+def _ks_uniform(u: np.ndarray) -> float:
+    """Kolmogorov-Smirnov distance between the samples u and the uniform law on [0, 1]."""
+    u = np.sort(u.ravel())
+    k = np.arange(1, u.size + 1) / u.size
+    return float(max(np.abs(k - u).max(), np.abs(k - 1 / u.size - u).max()))
+
+
 def test_sum_of_sinusoids_law_and_per_rollout_streams():
     cfg = UncertaintyConfig(n_sinusoids=3)
     h = SumOfSinusoids.sample(cfg, seed=5, n=40)
@@ -63,6 +70,15 @@ def test_sum_of_sinusoids_law_and_per_rollout_streams():
     for c, (lo, hi) in enumerate(cfg.amplitude_ranges):
         assert ((h.amplitude[:, c] >= lo) & (h.amplitude[:, c] <= hi)).all()
     assert ((h.phase >= 0) & (h.phase < 2 * np.pi)).all()
+    # ... and uniform over them: Kolmogorov-Smirnov distance to U[0, 1] of 400 rollouts' draws (4800 per
+    # law, 1200 per channel's amplitudes). 0.05 and 0.08 are ~3.5 and ~2.8 / sqrt(samples), i.e. p < 1e-5 for a
+    # correct law; a constant frequency or phases squeezed into a corner give distances near 1.
+    many = SumOfSinusoids.sample(cfg, seed=5, n=400)
+    f_lo, f_hi = cfg.frequency_range
+    assert _ks_uniform((many.frequency - f_lo) / (f_hi - f_lo)) < 0.05
+    assert _ks_uniform(many.phase / (2 * np.pi)) < 0.05
+    for c, (lo, hi) in enumerate(cfg.amplitude_ranges):
+        assert _ks_uniform((many.amplitude[:, c] - lo) / (hi - lo)) < 0.08, c
     # Rollout i's realization does not depend on how many rollouts are drawn.
     h5 = SumOfSinusoids.sample(cfg, seed=5, n=5)
     np.testing.assert_array_equal(h5.amplitude, h.amplitude[:5])
