@@ -19,7 +19,7 @@ from drsil_mj.demos import DemoConfig, Demonstrations, generate_demonstrations
 from drsil_mj.evaluation.monte_carlo import evaluate
 from drsil_mj.learning.checkpoint import load_policy
 from drsil_mj.learning.safety import SafetyConstraints
-from drsil_mj.learning.train import TightenedSetWarning, TrainConfig, _check_compiler, train
+from drsil_mj.learning.train import TightenedSetWarning, TrainConfig, TrainingDiverged, _check_compiler, train
 from drsil_mj.planner.policy import PolicyConfig
 from drsil_mj.presentation.cli import main
 
@@ -92,6 +92,18 @@ def test_training_leaves_the_callers_flush_denormal_mode_as_it_was(small_demos, 
         assert (subnormal() == 0.0) is flushing
     finally:
         torch.set_flush_denormal(False)
+
+
+def test_a_diverging_training_says_where_and_what_to_change(small_demos, tmp_path, capsys):
+    cfg = TrainConfig(method="bc", iterations=50, lr=1e3, schedule="constant", rho_a=0.01)
+    with pytest.raises(TrainingDiverged, match=r"training diverged at iteration \d+: loss = (inf|nan) \(loss at "
+                                               r"iterations .*\); try a smaller learning rate than train.lr = 1000"):
+        train(cfg, small_demos, seed=0, out=tmp_path / "run", progress=False)
+    assert not (tmp_path / "run").exists()
+    code = main(["train", "--method", "bc", "--lr", "1e3", "--schedule", "constant", "--iterations", "50",
+                 "--rho-a", "0.01", "--set", "demos.n_rollouts=2", "--set", "demos.steps=15", "--no-progress",
+                 "--out", str(tmp_path / "cli")])
+    assert code == 2 and "drsil-mj train: error: training diverged" in capsys.readouterr().err  # one line
 
 
 def test_bad_datasets_are_rejected_before_training(small_demos, tmp_path):

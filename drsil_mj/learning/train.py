@@ -66,8 +66,8 @@ from .rho import COMPONENTS, estimate_rho_a
 from .safety import PENALTIES, SafetyConstraints, safe_loss, safety_penalty
 from .tasil import AGGREGATIONS, CompiledPolicy, tasil_loss
 
-__all__ = ["METHODS", "RUN_FORMAT", "TightenedSetWarning", "TrainConfig", "TrainResult", "resolve_device",
-           "resolve_rho", "train"]
+__all__ = ["METHODS", "RUN_FORMAT", "TightenedSetWarning", "TrainConfig", "TrainingDiverged", "TrainResult",
+           "resolve_device", "resolve_rho", "train"]
 
 RUN_FORMAT = "drsil-mj/train-run/v1"
 SCHEDULES = ("cosine", "constant")
@@ -377,7 +377,7 @@ def train(
             row["violation_fraction"] = safety.violation_fraction
             log.append(row)
             if not math.isfinite(row["loss"]):
-                raise FloatingPointError(f"training diverged at iteration {it}: loss = {row['loss']}")
+                raise TrainingDiverged(it, log, config)
             if bar is not None and (it % 10 == 0 or it == config.iterations):
                 bar.set_postfix({k: f"{v:.3g}" for k, v in row.items() if k not in ("iteration", "lr")}, refresh=False)
     policy.eval()
@@ -404,6 +404,18 @@ def _check_compiler(dev: torch.device) -> None:
     except Exception as e:  # inductor raises its own error types when no compiler is found
         raise ConfigError(f"train.compile = true needs a C++ compiler for torch.compile on CPU ({e}); install "
                           "one (e.g. g++, or set CXX) or set train.compile = false") from e
+
+
+class TrainingDiverged(FloatingPointError, ValueError):
+    """The loss turned non-finite: what the last iterations logged and what to change (a ValueError, so that the
+    command line says it in one line)."""
+
+    def __init__(self, iteration: int, log: list[dict[str, Any]], config: "TrainConfig") -> None:
+        last = [f"{r['iteration']}: {r['loss']:.4g}" for r in log[-4:]]
+        super().__init__(
+            f"training diverged at iteration {iteration}: loss = {log[-1]['loss']} (loss at iterations "
+            f"{', '.join(last)}); try a smaller learning rate than train.lr = {config.lr:g} (--lr)")
+        self.iteration, self.log = iteration, log
 
 
 @contextlib.contextmanager
