@@ -1,9 +1,10 @@
 """The Monte Carlo estimate of the L1-DRAC bound rho."""
 
+import numpy as np
 import pytest
 
 from drsil_mj.config import ConfigError
-from drsil_mj.evaluation.l1_bound import RhoConfig, estimate_rho
+from drsil_mj.evaluation.l1_bound import RhoConfig, RhoDiverged, RhoDivergenceWarning, estimate_rho
 
 
 @pytest.fixture(scope="module")
@@ -70,3 +71,33 @@ def test_fixed_realizations_estimate_the_papers_law_for_one_H_mu(model, expert, 
                      config=RhoConfig(**sizes, realizations=2))
     with pytest.raises(ConfigError, match="realizations"):
         RhoConfig(realizations=-1)
+
+
+class _RunawayRollout0:
+    """Rollout 0's reference runs away (diverges within a few seconds); the others hover."""
+
+    def act(self, s):
+        a = np.zeros((s.shape[0], 4))
+        a[0, 0] = 5.0
+        return a
+
+
+def test_diverged_rollouts_are_warned_about_and_a_cloud_with_none_left_is_refused(model, task):
+    """Rollouts that leave the bounds cannot enter an empirical W2: the estimate is over the bounded ones, and says
+    so (it was silent: only calibration.json's "diverged" count told); with fewer than two left it is refused
+    with the count and the system (it was a shape error from the W2 solver)."""
+    cfg = RhoConfig(n_samples=4, n_initial=1, every=2, n_bootstrap=0)
+    with pytest.warns(RhoDivergenceWarning, match=r"rollouts of the rho Monte Carlo diverged \(2 of 8 of the "
+                                                  r"nominal system, 1 of 4 of the true system under L1-DRAC, 1 of 4 "
+                                                  r"of the true system without L1-DRAC, plant linear\)"):
+        est = estimate_rho(model, _RunawayRollout0(), task=task, seed=0, config=cfg)
+    assert est.diverged == 4 and np.isfinite(est.rho)
+
+    class RunawayAll:
+        def act(self, s):
+            a = np.zeros((s.shape[0], 4))
+            a[:, 0] = 5.0
+            return a
+
+    with pytest.raises(RhoDiverged, match=r"4 of 4 rollouts of the nominal system diverged \(plant linear"):
+        estimate_rho(model, RunawayAll(), task=task, seed=0, config=cfg)

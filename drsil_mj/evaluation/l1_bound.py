@@ -45,6 +45,7 @@ convention (DESIGN.md).
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from typing import Any, Optional
 
 import numpy as np
@@ -60,7 +61,7 @@ from ..seeding import generator
 from ..task import TaskConfig
 from .wasserstein import empirical_w2
 
-__all__ = ["RhoConfig", "RhoEstimate", "estimate_rho", "w2_curve"]
+__all__ = ["RhoDivergenceWarning", "RhoDiverged", "RhoConfig", "RhoEstimate", "estimate_rho", "w2_curve"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,7 +121,8 @@ class RhoEstimate:
     floor: float
     """max over t of W2 between two independent samples of the nominal law (estimator floor)."""
     diverged: int
-    """Rollouts flagged diverged (excluded from the clouds, and counted here)."""
+    """Rollouts flagged diverged, in all clouds: excluded from the clouds, counted here and warned about
+    (:class:`RhoDivergenceWarning`)."""
     coordinates: str = "position"
     """The state coordinates compared."""
     realizations: int = 0
@@ -140,12 +142,29 @@ def w2_curve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.array([empirical_w2(a[:, j], b[:, j]) for j in range(a.shape[1])])
 
 
-def _clouds(model, planner, xi, n, *, plant, uncertainty, l1, seed, purpose, every, plant_options, indices):
+class RhoDivergenceWarning(UserWarning):
+    """Rollouts of the rho Monte Carlo diverged: the distances are over the rollouts that stayed bounded."""
+
+
+class RhoDiverged(ValueError):
+    """Fewer than two rollouts of a cloud stayed bounded: no empirical W2 can be formed."""
+
+
+def _clouds(model, planner, xi, n, *, plant, uncertainty, l1, seed, purpose, every, plant_options, indices, what):
+    """The states of the bounded rollouts from xi at the compared ticks, how many diverged, the ticks' times.
+
+    ``what`` names the cloud for the messages. A cloud with fewer than two bounded rollouts is refused
+    (RhoDiverged); the caller warns about any divergence (RhoDivergenceWarning)."""
     x0 = np.repeat(xi[None], n, axis=0)
     tr = rollout(model, planner, x0, plant=plant, uncertainty=uncertainty, l1=l1, seed=seed, purpose=purpose,
                  plant_options=plant_options)
     states = tr.s[:, ::every][..., list(indices)]
-    return states[~tr.diverged], int(tr.diverged.sum()), tr.t_planner[::every]
+    k = int(tr.diverged.sum())
+    if n - k < 2:
+        raise RhoDiverged(f"{k} of {n} rollouts of {what} diverged (plant {plant}, initial condition "
+                          f"{np.round(xi[:3], 3).tolist()}): no Wasserstein distance can be estimated; a smaller "
+                          "uncertainty (uncertainty.amplitude_scale), another policy or another plant")
+    return states[~tr.diverged], k, tr.t_planner[::every]
 
 
 def estimate_rho(
@@ -171,25 +190,39 @@ def estimate_rho(
     xis, _ = sample_initial_conditions(law, task, cfg.n_initial, seed, "calibrate")
     curves, curves_plain, floors = [], [], []
     clouds: list[tuple[np.ndarray, np.ndarray]] = []
-    diverged = 0
+    counts = {"the nominal system": 0, "the true system under L1-DRAC": 0, "the true system without L1-DRAC": 0}
+    total = dict.fromkeys(counts, 0)
     common = dict(plant=plant, every=cfg.every, plant_options=plant_options, indices=cfg.indices)
+
+    def clouds_of(what: str, **kw: Any) -> tuple[np.ndarray, np.ndarray]:
+        states, k, t = _clouds(model, planner, xi, cfg.n_samples, what=what, **kw, **common)
+        counts[what] += k
+        total[what] += cfg.n_samples
+        return states, t
+
     for i, xi in enumerate(xis):
         s = seed * 1000 + i  # independent streams per initial condition
-        nominal, d3, t = _clouds(model, planner, xi, cfg.n_samples, uncertainty=UncertaintyConfig.aleatoric_only(),
-                                 l1=None, seed=s, purpose="calibrate_nominal", **common)
-        nominal_b, d4, _ = _clouds(model, planner, xi, cfg.n_samples, uncertainty=UncertaintyConfig.aleatoric_only(),
-                                   l1=None, seed=s, purpose="calibrate_floor", **common)
-        diverged += d3 + d4
+        nominal_law = UncertaintyConfig.aleatoric_only()
+        nominal, t = clouds_of("the nominal system", uncertainty=nominal_law, l1=None, seed=s,
+                               purpose="calibrate_nominal")
+        nominal_b, _ = clouds_of("the nominal system", uncertainty=nominal_law, l1=None, seed=s,
+                                 purpose="calibrate_floor")
         floors.append(w2_curve(nominal_b, nominal).max())
         for true in _true_systems(unc, cfg, s):
-            true_l1, d1, _ = _clouds(model, planner, xi, cfg.n_samples, uncertainty=true, l1=l1, seed=s,
-                                     purpose="calibrate", **common)
-            true_plain, d2, _ = _clouds(model, planner, xi, cfg.n_samples, uncertainty=true, l1=None, seed=s,
-                                        purpose="calibrate", **common)
-            diverged += d1 + d2
+            true_l1, _ = clouds_of("the true system under L1-DRAC", uncertainty=true, l1=l1, seed=s,
+                                   purpose="calibrate")
+            true_plain, _ = clouds_of("the true system without L1-DRAC", uncertainty=true, l1=None, seed=s,
+                                      purpose="calibrate")
             curves.append(w2_curve(true_l1, nominal))
             curves_plain.append(w2_curve(true_plain, nominal))
             clouds.append((true_l1, nominal))
+    diverged = sum(counts.values())
+    if diverged:
+        warnings.warn(RhoDivergenceWarning(
+            "rollouts of the rho Monte Carlo diverged (" + ", ".join(f"{k} of {total[w]} of {w}" for w, k in
+                                                                   counts.items() if k)
+            + f", plant {plant}): the distances are over the rollouts that stayed bounded, which understates "
+              "them (a law with mass beyond every bound is at infinite W2 distance)"), stacklevel=2)
     curves_a, plain_a = np.array(curves), np.array(curves_plain)
     rho = float(curves_a.max())
     ci, corrected = (rho, rho), rho
