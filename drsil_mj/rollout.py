@@ -188,6 +188,9 @@ def rollout(
         raise ValueError("x0 and d0 must be finite")
     planner_obj = as_planner(planner)
     act = planner_obj.act
+    reset = getattr(planner_obj, "reset", None)
+    if callable(reset):  # a stateful planner starts every rollout afresh (planner.base)
+        reset(n)
 
     if uncertainty is None:
         realization = Uncertainty(aleatoric=False)
@@ -292,7 +295,7 @@ class _Loop:
         s = rec.S[p]
         s[:, :12] = self.x
         s[:, 12:] = self.d
-        a = np.asarray(self.act(s), dtype=float)
+        a = np.asarray(self.act(s.copy()), dtype=float)  # its own copy: an in-place change cannot reach the record
         if a.shape != (n, 4):
             raise ValueError(f"the planner returned shape {a.shape}, expected ({n}, 4)")
         rec.A[p] = a

@@ -151,3 +151,59 @@ def test_a_state_one_float_step_past_a_bound_is_flagged(bound):
             assert not _out_of_bounds(block, cfg).any() and not bad_states(block, cfg).any()
             block[1, 1, col] = sign * np.nextafter(bound, np.inf)  # one step past it: out
             assert _out_of_bounds(block, cfg).tolist() == [False, True, False] == bad_states(block, cfg).any(0).tolist()
+
+
+def test_a_stateful_planner_is_reset_before_every_rollout(model, expert, task):
+    """A planner that integrates its error (state across calls) gives the same rollout twice: the loop calls its
+    reset(n) first (without it the second run started from the first run's integral)."""
+
+    class Integrating:
+        def __init__(self):
+            self.resets = []
+
+        def reset(self, n):
+            self.resets.append(n)
+            self.integral = np.zeros((n, 4))
+
+        def act(self, s):
+            a = expert.act(s)
+            self.integral += 0.01 * (s[:, [0, 1, 2, 8]] - s[:, 12:16])
+            return a - 0.1 * self.integral
+
+    planner = Integrating()
+    x0 = np.zeros((3, 12))
+    x0[:, 0], x0[:, 2] = [0.7, -0.6, 0.2], task.altitude
+    first, second = rollout(model, planner, x0), rollout(model, planner, x0)
+    assert planner.resets == [3, 3]
+    np.testing.assert_array_equal(first.x, second.x)
+
+
+def test_a_planner_that_changes_its_input_in_place_cannot_change_the_record(model, expert):
+    class Centering:
+        def act(self, s):
+            a = expert.act(s)
+            s -= 1.0  # e.g. a normalization written in place
+            return a
+
+    x0 = np.zeros((2, 12))
+    x0[:, 2] = 1.0
+    tr = rollout(model, Centering(), x0)
+    np.testing.assert_array_equal(tr.s[..., :12], tr.x[:, :-1:10])  # the recorded inputs are the states
+    np.testing.assert_array_equal(tr.x, rollout(model, expert, x0).x)
+
+
+def test_a_torch_policy_with_a_reset_is_reset_too(model):
+    import torch
+
+    class Zero(torch.nn.Module):
+        resets: list = []
+
+        def reset(self, n):
+            self.resets.append(n)
+
+        def forward(self, s):
+            return torch.zeros(s.shape[0], 4, dtype=s.dtype)
+
+    module = Zero()
+    rollout(model, module, np.zeros((2, 12)))
+    assert module.resets == [2]

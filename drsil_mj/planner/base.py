@@ -10,7 +10,10 @@ tensors for its derivatives and on arrays in the loop) is used as it is.
 A planner may declare ``rowwise = True``: each row of its action depends on that row of s
 alone, and it keeps no state between calls. The closed loop may then run groups of rows
 concurrently (the MuJoCo plant's lanes, ``MujocoConfig.lanes``); any other planner sees the
-whole batch at once.
+whole batch at once. A planner that keeps state between calls (an integrator, a recurrent
+policy) defines ``reset(n)``: the closed loop calls it with the number of rollouts before the
+first tick of every rollout, so that one planner object gives the same numbers in every run.
+The s a planner gets is its own copy: changing it in place does not change the record.
 """
 
 from __future__ import annotations
@@ -43,6 +46,12 @@ class TorchPlanner:
             buffers = list(module.buffers())
             self.dtype = buffers[0].dtype if buffers else torch.float64
             self.device = buffers[0].device if buffers else torch.device("cpu")
+
+    def reset(self, n: int) -> None:
+        """The module's own ``reset(n)``, if it has one (a stateful policy)."""
+        reset = getattr(self.module, "reset", None)
+        if callable(reset):
+            reset(n)
 
     def act(self, s: np.ndarray) -> np.ndarray:
         with torch.inference_mode():
