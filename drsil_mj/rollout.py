@@ -138,7 +138,7 @@ def _make_plant(plant: "str | Plant", model: UAVModel, n: int, uncertainty: Unce
         if plant == "mujoco" and "mujoco" not in PLANTS:
             from .plant import mujoco as _  # noqa: F401  (registers itself)
         if plant not in PLANTS:
-            raise ConfigError(f"plant must be one of {', '.join(sorted(PLANTS) + ['mujoco'])}; got {plant!r}")
+            raise ConfigError(f"plant must be one of {', '.join(sorted({*PLANTS, 'mujoco'}))}; got {plant!r}")
         return PLANTS[plant](model, n, uncertainty, seed=seed, purpose=purpose, **options)
     if options:
         raise ConfigError("plant options are only accepted with a plant name, not a Plant instance")

@@ -82,7 +82,9 @@ def test_bad_inputs_are_rejected(model, expert):
         rollout(model, expert, np.zeros((3, 11)))
     with pytest.raises(ValueError, match="finite"):
         rollout(model, expert, np.full((2, 12), np.nan))
-    with pytest.raises(Exception, match="plant must be one of"):
+    import drsil_mj.plant.mujoco  # noqa: F401  (registered: the list must still name it once)
+
+    with pytest.raises(Exception, match="plant must be one of linear, mujoco; got 'nonesuch'"):
         rollout(model, expert, np.zeros((2, 12)), plant="nonesuch")
 
 
