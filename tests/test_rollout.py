@@ -209,3 +209,22 @@ def test_a_torch_policy_with_a_reset_is_reset_too(model):
     module = Zero()
     rollout(model, module, np.zeros((2, 12)))
     assert module.resets == [2]
+
+
+def test_the_readmes_planner_example_runs_as_written(tmp_path):
+    """The README's own-planner example, verbatim, in a fresh interpreter: both plants, metrics printed."""
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    (snippet,) = [b for b in re.findall(r"```python\n(.*?)```", readme, re.S) if "class Margin" in b]
+    r = subprocess.run([sys.executable, "-c", snippet], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert [ln.split()[0] for ln in lines] == ["linear", "mujoco"] and all(ln.endswith(" 0") for ln in lines), lines
+    assert all("'ci95'" in ln for ln in lines)
+    # The baseline keeps its reference 0.1 m inside the safe set: no rollout violates on either plant (measured
+    # 0.0 on both, imitation gap ~0.17 m), while the expert itself violates in every rollout.
+    assert [float(ln.split()[-2]) for ln in lines] == [0.0, 0.0]
