@@ -86,10 +86,13 @@ def reproduce(
 ) -> dict[str, Any]:
     """Run every stage; write the report to ``out``; return summary.json's content."""
     from .learning.checkpoint import load_run_config
+    from .learning.train import check_rho_coordinates
     from .pipeline import Experiment
 
     cfg: ReproduceConfig = settings["reproduce"]  # type: ignore[assignment]
     base_train = settings["train"]
+    if cfg.calibrate:  # stage 4 adds the calibrated rho to train's rho_a: refused before any work if they differ
+        check_rho_coordinates("reproduce.rho.coordinates", cfg.rho.coordinates, base_train.rho_a_components)
     if "mujoco" in cfg.plants:
         from .plant.mujoco import MujocoConfig  # noqa: F401  (fail early if MuJoCo is missing)
     out, stages = StageCache.for_results(out, cache, "reproduce", log)

@@ -259,10 +259,11 @@ def load_suite(spec: "str | os.PathLike[str]") -> Suite:
 def check_overrides(suite: Suite, overrides: Mapping[str, Mapping[str, Any]]) -> None:
     """Settings given on top of a suite (``--set``, ``--config``): none of them a swept parameter (it would
     replace every point's value, and mislabel the rows), and valid at every point."""
+    from .learning.train import check_rho_coordinates
     from .presentation.settings import build, merge
 
-    _check_method_and_rho(repr(suite.name), suite.calibrate and any(r.method in ROBUST_METHODS for r in suite.runs),
-                          [("--set / --config", overrides)])
+    calibrates = suite.calibrate and any(r.method in ROBUST_METHODS for r in suite.runs)
+    _check_method_and_rho(repr(suite.name), calibrates, [("--set / --config", overrides)])
     swept = sorted(k for k in suite.sweep if k.split(".", 1)[1] in overrides.get(k.split(".", 1)[0], {}))
     if swept:
         raise ConfigError(f"the settings given on top of suite {suite.name!r} set {', '.join(swept)}, which the suite "
@@ -270,7 +271,9 @@ def check_overrides(suite: Suite, overrides: Mapping[str, Mapping[str, Any]]) ->
                           "the suite's [sweep]")
     for point in suite.points():
         try:
-            build(merge(suite.settings_at(point), overrides))
+            cfg = build(merge(suite.settings_at(point), overrides))
+            if calibrates:  # the calibrated rho is added to train's rho_a (run_suite)
+                check_rho_coordinates("rho.coordinates", cfg["rho"].coordinates, cfg["train"].rho_a_components)
         except ConfigError as e:
             raise ConfigError(f"suite {suite.name!r}, point {point or '(no sweep)'}: {e}") from e
 

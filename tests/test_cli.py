@@ -150,6 +150,31 @@ def test_more_bad_input_gets_a_message_not_a_traceback(tmp_path, capsys):
         load_policy(run)
 
 
+def test_reproduce_and_bench_refuse_a_rho_on_other_coordinates_than_rho_a(tmp_path, capsys):
+    """rho_L = rho + rho_a adds two W2 distances, so the calibrated rho must be on rho_a's coordinates, as
+    calibrate requires; reproduce and bench accepted a velocity rho (added to a position rho_a) and trained with
+    it. Both now refuse before any work: nothing is written, no stage cache is started."""
+    for argv, fragment in (
+        (["reproduce", "--set", "reproduce.rho.coordinates=velocity"],
+         "reproduce.rho.coordinates must be one of 'position', 'full' where rho is added to rho_a"),
+        (["reproduce", "--set", "reproduce.rho.coordinates=full"],
+         "reproduce.rho.coordinates = 'full' needs train.rho_a_components = 'state'"),
+        (["reproduce", "--set", "train.rho_a_components=state"],
+         "reproduce.rho.coordinates = 'position' needs train.rho_a_components = 'position'"),
+        (["bench", "paper", "--set", "rho.coordinates=full"],
+         "point (no sweep): rho.coordinates = 'full' needs train.rho_a_components = 'state'"),
+        (["bench", "uncertainty_sweep", "--set", "rho.coordinates=attitude"], "rho.coordinates must be one of"),
+    ):
+        out = tmp_path / "out"
+        assert main([*argv, "--out", str(out), "--cache", str(tmp_path / "cache")]) == 2, argv
+        assert fragment in capsys.readouterr().err, argv
+        assert sorted(tmp_path.iterdir()) == [], argv
+    # a suite that does not calibrate (rho_sweep sets train.rho) adds no estimated rho: nothing to match
+    from drsil_mj.suites import check_overrides, load_suite
+
+    check_overrides(load_suite("rho_sweep"), {"rho": {"coordinates": "attitude"}})
+
+
 def test_an_unknown_mujoco_gl_is_a_message(tmp_path):
     import os
     import subprocess

@@ -259,6 +259,22 @@ def resolve_rho(config: TrainConfig, model: UAVModel, task: TaskConfig, expert: 
     return out
 
 
+RHO_A_COMPONENTS_FOR = {"position": "position", "full": "state"}
+"""The rho_a components that measure the same coordinates as a rho estimated on each of these."""
+
+
+def check_rho_coordinates(field: str, coordinates: str, rho_a_components: str) -> None:
+    """A rho to be added to rho_a (rho_L = rho + rho_a, the triangle inequality) must be a W2 distance on the
+    same coordinates: ``field`` = ``coordinates`` ('position' or 'full') against ``train.rho_a_components``."""
+    if coordinates not in RHO_A_COMPONENTS_FOR:
+        raise ConfigError(f"{field} must be one of {', '.join(map(repr, RHO_A_COMPONENTS_FOR))} where rho is added "
+                          f"to rho_a (rho_L = rho + rho_a, which is defined on those), got {coordinates!r}")
+    components = RHO_A_COMPONENTS_FOR[coordinates]
+    if rho_a_components != components:
+        raise ConfigError(f"{field} = {coordinates!r} needs train.rho_a_components = {components!r} "
+                          f"(rho_L = rho + rho_a adds the two), got {rho_a_components!r}")
+
+
 def _check_model_matches(demos: Demonstrations, model: UAVModel) -> None:
     """The demonstrations must come from the model the safety term and rho_a use."""
     gen = demos.config or {}

@@ -27,11 +27,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..config import ConfigError
     from ..evaluation.l1_bound import estimate_rho
     from ..io import check_output_file, write_json
     from ..learning.rho import estimate_rho_a
-    from ..learning.train import resolve_rho
+    from ..learning.train import check_rho_coordinates, resolve_rho
     from ..model import UAVModel
     from .cli import _load_planner, _seed, _settings
 
@@ -39,14 +38,8 @@ def run(args: argparse.Namespace) -> int:
     check_output_file(args.out)
     cfg = _settings(args)
     rho_cfg = cfg["rho"]
-    if rho_cfg.coordinates not in ("position", "full"):
-        raise ConfigError("calibrate combines rho with rho_a, which is defined on 'position' or 'full' coordinates; "
-                          f"got rho.coordinates = {rho_cfg.coordinates!r}")
     train_cfg = cfg["train"]
-    components = "position" if rho_cfg.coordinates == "position" else "state"
-    if train_cfg.rho_a_components != components:  # rho_L adds the two: the same coordinates, and train's
-        raise ConfigError(f"rho.coordinates = {rho_cfg.coordinates!r} needs train.rho_a_components = "
-                          f"{components!r} (rho_L = rho + rho_a adds the two), got {train_cfg.rho_a_components!r}")
+    check_rho_coordinates("rho.coordinates", rho_cfg.coordinates, train_cfg.rho_a_components)
     model = UAVModel(cfg["uav"], cfg["timing"])
     planner = _load_planner(args.policy, cfg)
     plant_options = {"config": cfg["mujoco"]} if args.plant == "mujoco" else None
@@ -61,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"estimating rho_a under {args.policy}, for comparison ...")
         extra["rho_a_policy"] = estimate_rho_a(model, planner, task=cfg["task"], n_initial=train_cfg.rho_a_initial,
                                                n_noise=train_cfg.rho_a_noise, seed=seed,
-                                               components=components).to_dict()
+                                               components=train_cfg.rho_a_components).to_dict()
     result = {"policy": args.policy, "plant": args.plant, "seed": seed, "coordinates": rho_cfg.coordinates,
               "rho": rho.rho, "rho_ci95": list(rho.ci95), "rho_bias_corrected": rho.rho_bias_corrected,
               "rho_without_l1": rho.rho_without_l1,
