@@ -15,7 +15,7 @@ from typing import Any, Callable, Mapping, Optional
 from .config import Config
 from .evaluation.cases import Case
 from .io import write_json
-from .stages import StageCache, file_digest
+from .stages import StageCache
 
 __all__ = ["Experiment"]
 
@@ -91,8 +91,6 @@ class Experiment:
                  n_bootstrap: int = 1000, name: Optional[str] = None) -> Any:
         """The :class:`~drsil_mj.evaluation.monte_carlo.Evaluation` of ``policy`` in ``case`` on ``plant``."""
         from .evaluation.monte_carlo import Evaluation, evaluate
-        from .plant.quadrotor_model import DEFAULT_MODEL_PATH
-
         cfg = self.cfg
         unc = cfg["uncertainty"] if case.uncertain else None
         l1 = cfg["l1"] if case.l1 else None
@@ -101,8 +99,8 @@ class Experiment:
                   "case": {"name": case.name, "method": case.method, "uncertain": case.uncertain, "l1": case.l1},
                   "n": n, "seed": seed, "n_bootstrap": n_bootstrap,
                   "uncertainty": None if unc is None else unc.to_dict(), "l1": None if l1 is None else l1.to_dict(),
-                  "mujoco": None if mujoco is None else {**mujoco.to_dict(), "model_file_sha256": file_digest(
-                      mujoco.model_path or DEFAULT_MODEL_PATH)}}  # an edited model file is a new stage
+                  "mujoco": None if mujoco is None else {**mujoco.to_dict(), "model_sha256": mujoco.model_digest(
+                      cfg["uav"])}}  # an edited model (the MJCF or a file it includes) is a new stage
 
         def fn(tmp: Path) -> None:
             self.log(f"  evaluating {case.name} on {plant} ({n} rollouts)")

@@ -183,6 +183,45 @@ def test_a_rigid_body_stage_is_keyed_on_the_model_files_content(tmp_path):
     xml.write_text(xml.read_text().replace('<freejoint name="root"/>',
                                            '<joint name="root" type="free" damping="0.5"/>'))
     assert "done" in evaluate()
+    xml.write_text("<!-- a comment changes no physics -->\n" + xml.read_text())
+    assert "reusing" in evaluate()
+
+
+def test_a_rigid_body_stage_is_keyed_on_the_files_the_model_includes(tmp_path):
+    """The key is the compiled model, so an edit in an <include>d file is a new stage although the MJCF's own
+    bytes are unchanged; the same model from another directory compiles to the same key."""
+    import shutil
+
+    from drsil_mj.evaluation.cases import PAPER_CASES
+    from drsil_mj.pipeline import Experiment
+    from drsil_mj.plant.mujoco import MujocoConfig
+    from drsil_mj.plant.quadrotor_model import DEFAULT_MODEL_PATH
+    from drsil_mj.plant.uav import UAVConfig
+    from drsil_mj.presentation.settings import build
+
+    part = tmp_path / "a" / "floor.xml"
+    part.parent.mkdir()
+    part.write_text('<mujoco><worldbody><geom name="bump" type="box" size="0.1 0.1 0.05" pos="1 1 0"/>'
+                    '</worldbody></mujoco>')
+    xml = tmp_path / "a" / "q.xml"
+    xml.write_text(DEFAULT_MODEL_PATH.read_text().replace("</worldbody>", '</worldbody>\n<include file="floor.xml"/>'))
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    uav = UAVConfig()
+    digests = [MujocoConfig(model_path=str(tmp_path / d / "q.xml")).model_digest(uav) for d in ("a", "b")]
+    assert digests[0] == digests[1] != MujocoConfig().model_digest(uav)
+
+    log = []
+    exp = Experiment(build({"timing": {"horizon": 0.5}, "mujoco": {"model_path": str(xml)}}),
+                     StageCache(tmp_path / "cache", log=log.append), log=log.append)
+
+    def evaluate():
+        exp.evaluate(exp.expert, tmp_path / "expert" / "run", PAPER_CASES[0], plant="mujoco", n=2, seed=0,
+                     n_bootstrap=10)
+        return [ln for ln in log if ln.startswith("[evaluate]")][-1]
+
+    assert "done" in evaluate() and "reusing" in evaluate()
+    part.write_text(part.read_text().replace("0.05", "0.08"))
+    assert "done" in evaluate()
 
 
 def test_an_interrupted_train_or_evaluate_never_pairs_new_files_with_old_ones(tmp_path, monkeypatch):

@@ -56,6 +56,7 @@ held: it is not simulated any further); the warnings are counted in
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 import os
 import threading
@@ -166,6 +167,16 @@ class MujocoConfig(Config):
             thrust_to_weight=self.thrust_to_weight, max_roll_pitch_moment=self.max_roll_pitch_moment,
             max_yaw_moment=self.max_yaw_moment, air_density=self.air_density, task=task,
             visuals=self.simulate_visuals if visuals is None else visuals)
+
+    def model_digest(self, uav) -> str:
+        """SHA-256 of the compiled model that this config simulates for ``uav`` (its MJB bytes): what the MJCF
+        and every file it includes or loads (meshes, textures) compile to, so any edit that changes the physics
+        changes it, and a comment or a moved checkout does not. Also changes with the MuJoCo version's
+        compiler. Keys the rigid-body stages of the stage cache."""
+        m = self.build(uav).model
+        buf = np.empty(mujoco.mj_sizeModel(m), dtype=np.uint8)
+        mujoco.mj_saveModel(m, None, buf)
+        return hashlib.sha256(buf.tobytes()).hexdigest()
 
 
 # --- state conversions -----------------------------------------------------------------------
