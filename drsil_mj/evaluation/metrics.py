@@ -31,7 +31,10 @@ finite record (they may well have left the safe set before diverging). The
 imitation gap and the tracking error, whose value over a cut-short record would
 flatter the policy, are taken over the rollouts that did not diverge (null when
 none did). Intervals are percentile
-bootstraps over rollouts from a Generator derived from the evaluation's seed.
+bootstraps over rollouts from a Generator derived from the evaluation's seed. A
+rate that every rollout shares (0 or 1) gets the interval [0, 0] or [1, 1]: no
+resample can differ, so it does not measure the sampling error then (for 0 of N
+the exact 95 % upper bound is 1 - 0.05^(1/N), about 3/N; README, Results).
 """
 
 from __future__ import annotations
