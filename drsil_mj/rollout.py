@@ -17,13 +17,16 @@ A failure or Ctrl-C in one loop stops the others and is raised by ``rollout``.
 
 A rollout whose state turns non-finite or leaves ``RolloutConfig``'s bounds at any
 physics step is flagged ``diverged`` (its recorded states are NaN from then on); it is never
-dropped, and every metric reports the diverged rate.
+dropped, and every metric reports the diverged rate. Where the planner itself returned a
+non-finite action, a :class:`PlannerOutputWarning` says so (how many rollouts, the first tick),
+so that a planner's NaN is not taken for the plant's instability.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import threading
+import warnings
 from typing import Any, Callable, Optional
 
 import numpy as np
@@ -34,7 +37,12 @@ from .plant.base import Plant
 from .plant.uncertainty import Uncertainty, UncertaintyConfig
 from .planner.base import Planner, as_planner
 
-__all__ = ["RolloutConfig", "Trajectory", "rollout", "register_plant", "PLANTS", "bad_states"]
+__all__ = ["PlannerOutputWarning", "RolloutConfig", "Trajectory", "rollout", "register_plant", "PLANTS",
+           "bad_states"]
+
+
+class PlannerOutputWarning(UserWarning):
+    """The planner returned non-finite actions (NaN or inf): those rollouts diverge because of the planner."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -242,6 +250,7 @@ def rollout(
     finally:
         if hasattr(sim, "close"):
             sim.close()
+    _warn_non_finite_actions(rec.A, timing.planner_period)
     X, diverged, diverged_step = rec.X, rec.diverged, rec.diverged_step
     for i in np.flatnonzero(diverged):
         X[diverged_step[i]:, i] = np.nan
@@ -252,6 +261,17 @@ def rollout(
         steps_per_planner=spp, substeps=sub, diverged=diverged, diverged_step=diverged_step,
         u_l1=tr(rec.U_l1), predictor_error=tr(rec.X_err), info=getattr(sim, "info", lambda: {})(),
     )
+
+
+def _warn_non_finite_actions(A: np.ndarray, planner_period: float) -> None:
+    """A PlannerOutputWarning if any action of ``A`` (ticks, N, 4) is not finite."""
+    bad = ~np.isfinite(A).all(axis=2)
+    if bad.any():
+        rows = np.flatnonzero(bad.any(axis=0))
+        tick, row = np.unravel_index(int(np.argmax(bad.ravel())), bad.shape)
+        warnings.warn(f"the planner returned non-finite actions in {rows.size} of {bad.shape[1]} rollouts (first at "
+                      f"t = {tick * planner_period:.4g} s, rollout {row}); they are flagged diverged because of it",
+                      PlannerOutputWarning, stacklevel=3)
 
 
 @dataclasses.dataclass

@@ -59,6 +59,41 @@ def test_diverging_rollouts_are_flagged_not_dropped(model):
     assert np.isfinite(tr.x[1:]).all()
 
 
+@pytest.mark.parametrize("plant", ["linear", "mujoco"])
+def test_a_planners_non_finite_action_is_flagged_and_named(plant):
+    """A NaN from the planner diverges that rollout on either plant, from the first physics step it reaches,
+    and a PlannerOutputWarning names the planner as the cause, with the rollout and the tick."""
+    import warnings
+
+    from drsil_mj.model import UAVModel
+    from drsil_mj.plant.uav import UAVConfig
+    from drsil_mj.rollout import PlannerOutputWarning
+    from drsil_mj.timing import TimingConfig
+
+    class NaNAtThirdTick:
+        def reset(self, n):
+            self.k = 0
+
+        def act(self, s):
+            self.k += 1
+            a = np.zeros((s.shape[0], 4))
+            if self.k == 3:
+                a[1, 0] = np.nan
+            return a
+
+    model = UAVModel(UAVConfig(), TimingConfig(horizon=1.0))
+    x0 = np.zeros((3, 12))
+    x0[:, 2] = 1.0
+    with pytest.warns(PlannerOutputWarning, match=r"in 1 of 3 rollouts \(first at t = 0.2 s, rollout 1\)"):
+        tr = rollout(model, NaNAtThirdTick(), x0, plant=plant)
+    assert tr.diverged.tolist() == [False, True, False]
+    first = 1 + 2 * model.timing.steps_per_planner * tr.substeps  # the first physics step of tick 2's period
+    assert tr.diverged_step[1] == first and np.isfinite(tr.x[1, :first]).all()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", PlannerOutputWarning)
+        rollout(model, Constant(np.zeros(4)), x0, plant=plant)  # finite actions: no warning
+
+
 def test_same_seed_same_numbers_and_plants_paired(model, expert, task):
     x0 = np.zeros((5, 12))
     x0[:, 0] = -0.8
