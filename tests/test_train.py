@@ -258,6 +258,10 @@ def test_corrupted_or_missing_checkpoints_are_clear_errors(run_dir, tmp_path):
         torch.save(damaged, bad / "policy.pt")
         with pytest.raises(ValueError, match="does not fit the architecture"):
             load_policy(bad)
+    torch.save({k: v.double() for k, v in state.items()}, bad / "policy.pt")  # float64 for a float32 policy
+    with pytest.raises(ValueError, match=r"another dtype than config.json's train.policy.dtype = 'float32': "
+                                         r"input_mean \(float64\)"):
+        load_policy(bad)
     torch.save({"policy": Exploit()}, bad / "policy.pt")  # an arbitrary pickled object
     with pytest.raises(ValueError, match="not a readable policy checkpoint"):
         load_policy(bad)

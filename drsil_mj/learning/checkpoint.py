@@ -65,4 +65,9 @@ def load_policy(run_dir: "str | os.PathLike[str]", device: "str | torch.device" 
         policy.load_state_dict(state, strict=True)
     except RuntimeError as e:
         raise ValueError(f"{weights} does not fit the architecture recorded in config.json: {e}") from e
+    own = policy.state_dict()  # load_state_dict casts: a float64 checkpoint would fly as float32, unsaid
+    cast = sorted(f"{k} ({str(v.dtype).removeprefix('torch.')})" for k, v in state.items() if v.dtype != own[k].dtype)
+    if cast:
+        raise ValueError(f"{weights} holds tensors of another dtype than config.json's train.policy.dtype = "
+                         f"{config.dtype!r}: {', '.join(cast)}")
     return policy.to(device).eval()
