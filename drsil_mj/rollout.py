@@ -250,7 +250,7 @@ def rollout(
     finally:
         if hasattr(sim, "close"):
             sim.close()
-    _warn_non_finite_actions(rec.A, timing.planner_period)
+    _warn_non_finite_actions(rec.A, rec.diverged_step, spp * sub, timing.planner_period)
     X, diverged, diverged_step = rec.X, rec.diverged, rec.diverged_step
     for i in np.flatnonzero(diverged):
         X[diverged_step[i]:, i] = np.nan
@@ -263,9 +263,14 @@ def rollout(
     )
 
 
-def _warn_non_finite_actions(A: np.ndarray, planner_period: float) -> None:
-    """A PlannerOutputWarning if any action of ``A`` (ticks, N, 4) is not finite."""
+def _warn_non_finite_actions(A: np.ndarray, diverged_step: np.ndarray, steps_per_tick: int,
+                             planner_period: float) -> None:
+    """A PlannerOutputWarning if an action of ``A`` (ticks, N, 4) is not finite while its rollout had not yet
+    diverged: after the flag a rollout's reference keeps integrating the actions unchecked (its state is parked
+    at x0), so a planner that reads it may overflow there, but the plant had diverged first."""
     bad = ~np.isfinite(A).all(axis=2)
+    start = 1 + np.arange(A.shape[0])[:, None] * steps_per_tick  # each tick's first physics step
+    bad &= (diverged_step[None, :] < 0) | (diverged_step[None, :] >= start)
     if bad.any():
         rows = np.flatnonzero(bad.any(axis=0))
         tick, row = np.unravel_index(int(np.argmax(bad.ravel())), bad.shape)

@@ -65,6 +65,8 @@ def test_a_planners_non_finite_action_is_flagged_and_named(plant):
     and a PlannerOutputWarning names the planner as the cause, with the rollout and the tick."""
     import warnings
 
+    import torch
+
     from drsil_mj.model import UAVModel
     from drsil_mj.plant.uav import UAVConfig
     from drsil_mj.rollout import PlannerOutputWarning
@@ -92,6 +94,14 @@ def test_a_planners_non_finite_action_is_flagged_and_named(plant):
     with warnings.catch_warnings():
         warnings.simplefilter("error", PlannerOutputWarning)
         rollout(model, Constant(np.zeros(4)), x0, plant=plant)  # finite actions: no warning
+        # An unstable planner diverges the plant first (tick 0 or 1); the reference of a flagged rollout keeps
+        # integrating its actions until they overflow (tick ~25): the plant's divergence, not the planner's NaN.
+        net = torch.nn.Linear(16, 4)
+        with torch.no_grad():
+            net.weight.fill_(3.0)
+            net.bias.zero_()
+        tr = rollout(UAVModel(UAVConfig(), TimingConfig(horizon=4.0)), net, x0, plant=plant)
+    assert tr.diverged.all() and not np.isfinite(tr.a).all()
 
 
 def test_same_seed_same_numbers_and_plants_paired(model, expert, task):
