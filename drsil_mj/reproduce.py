@@ -93,8 +93,10 @@ def reproduce(
     base_train = settings["train"]
     if cfg.calibrate:  # stage 4 adds the calibrated rho to train's rho_a: refused before any work if they differ
         check_rho_coordinates("reproduce.rho.coordinates", cfg.rho.coordinates, base_train.rho_a_components)
-    if "mujoco" in cfg.plants:
-        from .plant.mujoco import MujocoConfig  # noqa: F401  (fail early if MuJoCo is missing)
+    if "mujoco" in cfg.plants:  # fail early if MuJoCo is missing or too old for the backend
+        from .plant.mujoco import check_backend
+
+        check_backend(settings["mujoco"])
     out, stages = StageCache.for_results(out, cache, "reproduce", log)
     with stages.locked():  # one run at a time on this cache (and --out)
         exp = Experiment(settings, stages, log=log)

@@ -260,6 +260,7 @@ def check_overrides(suite: Suite, overrides: Mapping[str, Mapping[str, Any]]) ->
     """Settings given on top of a suite (``--set``, ``--config``): none of them a swept parameter (it would
     replace every point's value, and mislabel the rows), and valid at every point."""
     from .learning.train import check_rho_coordinates
+    from .plant.mujoco import check_backend
     from .presentation.settings import build, merge
 
     calibrates = suite.calibrate and any(r.method in ROBUST_METHODS for r in suite.runs)
@@ -274,6 +275,8 @@ def check_overrides(suite: Suite, overrides: Mapping[str, Mapping[str, Any]]) ->
             cfg = build(merge(suite.settings_at(point), overrides))
             if calibrates:  # the calibrated rho is added to train's rho_a (run_suite)
                 check_rho_coordinates("rho.coordinates", cfg["rho"].coordinates, cfg["train"].rho_a_components)
+            if "mujoco" in suite.plants:
+                check_backend(cfg["mujoco"])
         except ConfigError as e:
             raise ConfigError(f"suite {suite.name!r}, point {point or '(no sweep)'}: {e}") from e
 

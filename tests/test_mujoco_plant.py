@@ -177,6 +177,28 @@ def test_config_is_validated_naming_the_field_and_range(model):
         rollout(model, Hold(), _hover(1, [[0, 0, 1, 0]]), plant="mujoco", plant_options={"nthread": 1})
 
 
+def test_a_mujoco_without_batch_is_refused_for_the_batch_backend(model, monkeypatch, tmp_path, capsys):
+    """mujoco.batch arrived in MuJoCo 3.17. On an older one the batch backend (the default) is a ConfigError
+    naming the field, the version needed and the serial alternative, where the plant is made and up front in
+    reproduce and bench (which train first); the serial backend and the linear plant's verbs still work."""
+    from drsil_mj.plant import mujoco as mj_plant
+    from drsil_mj.presentation.cli import main
+
+    assert mj_plant.has_mujoco_batch()  # the installed one (pyproject asks for >= 3.17)
+    monkeypatch.setattr(mj_plant, "has_mujoco_batch", lambda: False)
+    message = r"mujoco.backend = 'batch' needs mujoco >= 3.17 .*or set mujoco.backend = 'serial'"
+    with pytest.raises(ConfigError, match=message):
+        rollout(model, Hold(), _hover(1, [[0, 0, 1, 0]]), plant="mujoco")
+    serial = rollout(model, Hold(), _hover(1, [[0, 0, 1, 0]]), plant="mujoco",
+                     plant_options={"config": MujocoConfig(backend="serial")})
+    assert not serial.diverged.any()
+    for verb in (["reproduce"], ["bench", "paper"]):
+        assert main([*verb, "--out", str(tmp_path / "out"), "--cache", str(tmp_path / "cache")]) == 2
+        assert "needs mujoco >= 3.17" in capsys.readouterr().err
+        assert not any(tmp_path.iterdir())  # refused before any work
+    assert main(["model"]) == 0
+
+
 def test_physics_timestep_must_divide_the_control_interval(model):
     with pytest.raises(ConfigError, match=r"TimingConfig.dt \(the control interval\) = 0.01 must be a positive "
                                           r"integer multiple of MujocoConfig.timestep \(the physics step\) = 0.003"):

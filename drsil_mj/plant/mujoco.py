@@ -57,6 +57,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import importlib.util
 import math
 import os
 import threading
@@ -74,10 +75,25 @@ from .noise import BrownianIncrements
 from .quadrotor_model import INTEGRATORS, QuadrotorModel, build_quadrotor
 from .uncertainty import SinusoidGrid, SumOfSinusoids, Uncertainty
 
-__all__ = ["MujocoConfig", "MujocoPlant", "MujocoLanes", "DisturbanceStream", "lane_count", "euler_to_quat",
+__all__ = ["MujocoConfig", "MujocoPlant", "MujocoLanes", "DisturbanceStream", "check_backend", "has_mujoco_batch",
+           "lane_count", "euler_to_quat",
            "quat_to_euler", "state_from_qpos_qvel", "qpos_qvel_from_state", "refine_increments", "WARNING_NAMES"]
 
 BACKENDS = ("batch", "serial")
+
+
+def has_mujoco_batch() -> bool:
+    """Whether the installed MuJoCo has ``mujoco.batch`` (3.17 and later; pyproject.toml asks for it)."""
+    return importlib.util.find_spec("mujoco.batch") is not None
+
+
+def check_backend(config: "MujocoConfig") -> None:
+    """The installed MuJoCo can run ``config.backend``: a ConfigError if not, before any simulation. Checked
+    where a rigid-body plant is made, and up front by ``reproduce`` and ``bench`` (which train first); the
+    config itself stays valid without it, so the linear plant's verbs work on any MuJoCo."""
+    if config.backend == "batch" and not has_mujoco_batch():
+        raise ConfigError(f"mujoco.backend = 'batch' needs mujoco >= 3.17 (mujoco.batch), found mujoco "
+                          f"{mujoco.__version__}: pip install -U 'mujoco>=3.17', or set mujoco.backend = 'serial'")
 WARNING_NAMES = tuple(n for n in mujoco.mjtWarning.__members__ if n != "mjNWARNING")
 ACTUATOR_NAMES = ("thrust", "roll", "pitch", "yaw")  # the model's actuator order (checked at construction)
 _TWO_PI = 2.0 * math.pi
@@ -600,6 +616,7 @@ class MujocoPlant:
         elif cfg.backend == "serial":
             self._sim = _SerialBackend(qm, self.n)
         else:
+            check_backend(cfg)
             self._sim = _BatchBackend(qm, self.n, cfg.nthread if nthread is None else nthread)
         sim, a, b = self._sim, qm.qpos_adr, qm.qvel_adr
         self._pos, self._quat = sim.qpos[:, a:a + 3], sim.qpos[:, a + 3:a + 7]
