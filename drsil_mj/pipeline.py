@@ -91,6 +91,7 @@ class Experiment:
                  n_bootstrap: int = 1000, name: Optional[str] = None) -> Any:
         """The :class:`~drsil_mj.evaluation.monte_carlo.Evaluation` of ``policy`` in ``case`` on ``plant``."""
         from .evaluation.monte_carlo import Evaluation, evaluate
+
         cfg = self.cfg
         unc = cfg["uncertainty"] if case.uncertain else None
         l1 = cfg["l1"] if case.l1 else None

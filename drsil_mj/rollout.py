@@ -272,11 +272,10 @@ def _warn_non_finite_actions(A: np.ndarray, diverged_step: np.ndarray, steps_per
     start = 1 + np.arange(A.shape[0])[:, None] * steps_per_tick  # each tick's first physics step
     bad &= (diverged_step[None, :] < 0) | (diverged_step[None, :] >= start)
     if bad.any():
-        rows = np.flatnonzero(bad.any(axis=0))
-        tick, row = np.unravel_index(int(np.argmax(bad.ravel())), bad.shape)
-        warnings.warn(f"the planner returned non-finite actions in {rows.size} of {bad.shape[1]} rollouts (first at "
-                      f"t = {tick * planner_period:.4g} s, rollout {row}); they are flagged diverged because of it",
-                      PlannerOutputWarning, stacklevel=3)
+        tick, row = np.unravel_index(int(np.argmax(bad)), bad.shape)  # the first bad tick, its first rollout
+        warnings.warn(f"the planner returned non-finite actions in {int(bad.any(axis=0).sum())} of {bad.shape[1]} "
+                      f"rollouts (first at t = {tick * planner_period:.4g} s, rollout {row}); they are flagged "
+                      "diverged because of it", PlannerOutputWarning, stacklevel=3)
 
 
 @dataclasses.dataclass

@@ -56,6 +56,7 @@ from ..io import atomic_path, write_json, write_text
 from ..model import UAVModel
 from ..planner.expert import ExpertPlanner
 from ..planner.policy import MLPPolicy, PolicyConfig
+from ..plant.uav import STATE_GROUPS
 from ..seeding import check_seed, torch_generator
 from ..task import TaskConfig
 from .dr_tasil import (ASCENT_OBJECTIVES, GAMMA_BOUNDS, GAMMA_MODES, PERTURB, WassersteinAdversary,
@@ -259,8 +260,10 @@ def resolve_rho(config: TrainConfig, model: UAVModel, task: TaskConfig, expert: 
     return out
 
 
-RHO_A_COMPONENTS_FOR = {"position": "position", "full": "state"}
-"""The rho_a components that measure the same coordinates as a rho estimated on each of these."""
+RHO_A_COMPONENTS_FOR = {group: name for group, index in STATE_GROUPS.items() for name, sl in COMPONENTS.items()
+                        if tuple(range(12)[sl]) == index}
+"""The rho_a components (``COMPONENTS``) on the same state entries as a rho on each group of ``STATE_GROUPS``
+(``RhoConfig.coordinates``): position -> position, full -> state."""
 
 
 def check_rho_coordinates(field: str, coordinates: str, rho_a_components: str) -> None:

@@ -76,10 +76,13 @@ from .quadrotor_model import INTEGRATORS, QuadrotorModel, build_quadrotor
 from .uncertainty import SinusoidGrid, SumOfSinusoids, Uncertainty
 
 __all__ = ["MujocoConfig", "MujocoPlant", "MujocoLanes", "DisturbanceStream", "check_backend", "has_mujoco_batch",
-           "lane_count", "euler_to_quat",
-           "quat_to_euler", "state_from_qpos_qvel", "qpos_qvel_from_state", "refine_increments", "WARNING_NAMES"]
+           "lane_count", "euler_to_quat", "quat_to_euler", "state_from_qpos_qvel", "qpos_qvel_from_state",
+           "refine_increments", "WARNING_NAMES"]
 
 BACKENDS = ("batch", "serial")
+WARNING_NAMES = tuple(n for n in mujoco.mjtWarning.__members__ if n != "mjNWARNING")
+ACTUATOR_NAMES = ("thrust", "roll", "pitch", "yaw")  # the model's actuator order (checked at construction)
+_TWO_PI = 2.0 * math.pi
 
 
 def has_mujoco_batch() -> bool:
@@ -94,9 +97,6 @@ def check_backend(config: "MujocoConfig") -> None:
     if config.backend == "batch" and not has_mujoco_batch():
         raise ConfigError(f"mujoco.backend = 'batch' needs mujoco >= 3.17 (mujoco.batch), found mujoco "
                           f"{mujoco.__version__}: pip install -U 'mujoco>=3.17', or set mujoco.backend = 'serial'")
-WARNING_NAMES = tuple(n for n in mujoco.mjtWarning.__members__ if n != "mjNWARNING")
-ACTUATOR_NAMES = ("thrust", "roll", "pitch", "yaw")  # the model's actuator order (checked at construction)
-_TWO_PI = 2.0 * math.pi
 
 
 @dataclasses.dataclass(frozen=True)
