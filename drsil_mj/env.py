@@ -20,8 +20,10 @@
 dm_env semantics: ``reset()`` starts episode e = 0, 1, 2, ... and returns a FIRST step
 (reward and discount None); a step returns MID with discount 1, and LAST either at the
 horizon (truncation, discount 1) or when the rollout diverges (non-finite state, a MuJoCo
-warning, or the RolloutConfig bounds: termination, discount 0, and the observation is the
-last finite state). A step after LAST starts a new episode. Episode e has rollout e's
+warning, or the RolloutConfig bounds: termination, discount 0 even on the horizon's step, and
+the observation is the last finite state). A step after LAST starts a new episode. The
+Physics cannot be snapshotted (``set_state`` and ``copy`` raise): the loop's state is not all
+in MjData; episodes are deterministic for a seed, so replay the actions to branch. Episode e has rollout e's
 initial condition and epistemic realization of an evaluation with the same seed and purpose
 (so it is paired with ``evaluate(..., plant="mujoco")``); its Brownian path comes from a seed
 derived from (seed, purpose, e). Rendering needs an OpenGL backend (``MUJOCO_GL=egl`` or
@@ -33,6 +35,7 @@ from __future__ import annotations
 import collections
 from typing import Any, Optional
 
+import dm_env
 import mujoco
 import numpy as np
 from dm_control import mujoco as dm_mujoco
@@ -45,15 +48,19 @@ from .initial_conditions import EVAL_LAW, InitialConditionConfig, sample_initial
 from .model import UAVModel
 from .plant.mujoco import MujocoConfig, MujocoPlant
 from .plant.uav import UAVConfig
-from .plant.uncertainty import SumOfSinusoids, Uncertainty, UncertaintyConfig
+from .plant.uncertainty import Uncertainty, UncertaintyConfig
 from .rollout import RolloutConfig, bad_states
 from .seeding import check_purpose, check_seed, generator
 from .task import TaskConfig
 from .timing import TimingConfig
 
-__all__ = ["Physics", "CircleTracking", "load"]
+__all__ = ["Physics", "CircleTracking", "Environment", "load"]
 
 _EPISODE_NOISE_KEY = 3_000_000
+_NO_SNAPSHOT = ("this Physics cannot be snapshotted: the low-level loop's state (held reference, clock, "
+                "measured state, noise stream, L1-DRAC's estimates) is not in MjData, so set_state/copy "
+                "would continue a different rollout; episodes are deterministic for a seed, so build a "
+                "second environment with the same arguments and replay the actions instead")
 
 
 class Physics(dm_mujoco.Physics):
@@ -109,13 +116,30 @@ class Physics(dm_mujoco.Physics):
     def set_reference(self, d: np.ndarray) -> None:
         self._d = np.asarray(d, dtype=float).reshape(1, 4).copy()
 
+    # --- state -------------------------------------------------------------------------------
+    def set_state(self, physics_state: np.ndarray) -> None:
+        """Not supported: the low-level loop's state lives outside MjData (see :meth:`copy`)."""
+        raise NotImplementedError(_NO_SNAPSHOT)
+
+    def copy(self, share_model: bool = False) -> "Physics":
+        """Not supported: MjData holds only the body's state, not the low-level loop's.
+
+        The held reference, the plant's clock, the measured state, the aleatoric noise stream
+        and L1-DRAC's estimates are Python-side state of the loop; restoring qpos/qvel alone
+        would continue a different rollout. Episodes are deterministic for a seed: to branch,
+        build a second environment with the same arguments and replay the actions.
+        """
+        raise NotImplementedError(_NO_SNAPSHOT)
+
     # --- stepping ----------------------------------------------------------------------------
-    def step(self, nstep: int = 1) -> None:
-        """Run ``nstep`` physics steps (a multiple of the plant's substeps) of the low-level loop."""
+    def step(self, nstep: Optional[int] = None) -> None:
+        """Run ``nstep`` physics steps (a multiple of the plant's substeps; default: one control step dt)."""
         if self.plant is None:
             raise RuntimeError("no episode started: reset the environment first")
         sub = self.plant.substeps
-        if nstep % sub:
+        if nstep is None:
+            nstep = sub
+        if isinstance(nstep, bool) or not isinstance(nstep, (int, np.integer)) or nstep < 1 or nstep % sub:
             raise ValueError(f"nstep = {nstep} must be a multiple of the {sub} physics steps per control step")
         if self.diverged:
             return
@@ -140,6 +164,20 @@ class Physics(dm_mujoco.Physics):
     def time(self) -> float:
         plant = getattr(self, "plant", None)
         return 0.0 if plant is None else float(plant.t)
+
+
+class Environment(control.Environment):
+    """dm_control's Environment, with a divergence on the episode's last step a termination.
+
+    dm_control checks the time limit before the task's termination, so a rollout that diverges
+    on the last step would end as a truncation with discount 1; here it gets discount 0.
+    """
+
+    def step(self, action: Any) -> dm_env.TimeStep:
+        ts = super().step(action)
+        if ts.last() and ts.discount != 0.0 and getattr(self.physics, "diverged", False):
+            ts = ts._replace(discount=0.0)
+        return ts
 
 
 class CircleTracking(control.Task):
@@ -168,14 +206,13 @@ class CircleTracking(control.Task):
     def initialize_episode(self, physics: Physics) -> None:
         self.episode += 1
         e = self.episode
-        x0, d0 = sample_initial_conditions(self.law, self.task, e + 1, self.seed, self.purpose)
+        # Rollout e's own streams, drawn directly (a reset costs the same at every episode).
+        x0, d0 = sample_initial_conditions(self.law, self.task, 1, self.seed, self.purpose, start=e)
         realization = Uncertainty(aleatoric=False)
         if self.uncertainty is not None:
-            full = self.uncertainty.sample(self.seed, e + 1, self.purpose)
-            h_mu = full.H_mu.take(np.array([e])) if isinstance(full.H_mu, SumOfSinusoids) else full.H_mu
-            realization = Uncertainty(H_mu=h_mu, H_sigma=full.H_sigma, aleatoric=full.aleatoric)
+            realization = self.uncertainty.sample(self.seed, 1, self.purpose, start=e)
         noise_seed = int(generator(self.seed, self.purpose, _EPISODE_NOISE_KEY + e).integers(0, 2**62))
-        physics.start_episode(x0[e], d0[e], realization, self.l1, noise_seed, self.purpose)
+        physics.start_episode(x0[0], d0[0], realization, self.l1, noise_seed, self.purpose)
 
     def before_step(self, action: Any, physics: Physics) -> None:
         a = np.asarray(action)
@@ -205,7 +242,7 @@ def load(*, uncertainty: Optional[UncertaintyConfig] = None, l1: Any = None, see
          purpose: str = "evaluate", uav: Optional[UAVConfig] = None, timing: Optional[TimingConfig] = None,
          task: Optional[TaskConfig] = None, mujoco_config: Optional[MujocoConfig] = None,
          law: InitialConditionConfig = EVAL_LAW, time_limit: Optional[float] = None,
-         flat_observation: bool = False) -> control.Environment:
+         flat_observation: bool = False) -> Environment:
     """The dm_control environment of the planner on the rigid-body quadrotor.
 
     Args:
@@ -219,6 +256,11 @@ def load(*, uncertainty: Optional[UncertaintyConfig] = None, l1: Any = None, see
     """
     model = UAVModel(uav, timing)
     task = task if task is not None else TaskConfig()
+    for name, value, kind in (("task", task, TaskConfig), ("law", law, InitialConditionConfig)):
+        if not isinstance(value, kind):
+            raise ConfigError(f"{name} must be a {kind.__name__} instance, got {type(value).__name__}")
+    if not isinstance(flat_observation, (bool, np.bool_)):
+        raise ConfigError(f"flat_observation must be True or False, got {flat_observation!r}")
     cfg = mujoco_config if mujoco_config is not None else MujocoConfig()
     if not isinstance(cfg, MujocoConfig):
         raise ConfigError(f"mujoco_config must be a MujocoConfig, got {type(cfg).__name__}")
@@ -231,10 +273,10 @@ def load(*, uncertainty: Optional[UncertaintyConfig] = None, l1: Any = None, see
     if time_limit is not None:
         check_positive("load", "time_limit", time_limit)
         periods_ratio("TimingConfig.planner_period", model.timing.planner_period, "time_limit", time_limit)
+    tracking = CircleTracking(model, task, uncertainty=uncertainty, l1=l1, seed=seed, purpose=purpose, law=law)
     physics = Physics.build(model, cfg, task)
     # Checked here, before any episode: the physics step divides the control interval.
     periods_ratio("MujocoConfig.timestep (the physics step)", physics.quadrotor.timestep,
                   "TimingConfig.dt (the control interval)", model.dt)
-    tracking = CircleTracking(model, task, uncertainty=uncertainty, l1=l1, seed=seed, purpose=purpose, law=law)
-    return control.Environment(physics, tracking, time_limit=horizon,
-                               control_timestep=model.timing.planner_period, flat_observation=flat_observation)
+    return Environment(physics, tracking, time_limit=horizon, control_timestep=model.timing.planner_period,
+                       flat_observation=bool(flat_observation))

@@ -47,16 +47,16 @@ EVAL_LAW = InitialConditionConfig(angle_range=(0.75 * math.pi, 1.25 * math.pi))
 
 
 def sample_initial_conditions(
-    law: InitialConditionConfig, task: TaskConfig, n: int, seed: int, purpose: str
+    law: InitialConditionConfig, task: TaskConfig, n: int, seed: int, purpose: str, *, start: int = 0
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(x0 (n, 12), d0 (n, 4)) for rollouts 0..n-1, each from its own stream."""
+    """(x0 (n, 12), d0 (n, 4)) for rollouts start..start+n-1, each from its own stream."""
     check_int("sample_initial_conditions", "n", n)
     if task.radius - law.radial_halfwidth <= 0:
         raise ConfigError(
             f"InitialConditionConfig.radial_halfwidth = {law.radial_halfwidth} must be < the circle radius {task.radius}"
         )
     x0 = np.zeros((n, 12))
-    for i, g in enumerate(rollout_generators(seed, n, "initial", purpose)):
+    for i, g in enumerate(rollout_generators(seed, n, "initial", purpose, start=start)):
         r = task.radius + g.uniform(-law.radial_halfwidth, law.radial_halfwidth)
         ang = g.uniform(*law.angle_range)
         x0[i, 0] = task.center[0] + r * math.cos(ang)

@@ -41,12 +41,16 @@ def check_purpose(purpose: str) -> int:
     return PURPOSES[purpose]
 
 
-def rollout_generators(seed: int, n: int, stream: str, purpose: str = "evaluate") -> list[np.random.Generator]:
-    """One Generator per rollout 0..n-1 for ``stream``; rollout i's is independent of n."""
+def rollout_generators(seed: int, n: int, stream: str, purpose: str = "evaluate", *,
+                       start: int = 0) -> list[np.random.Generator]:
+    """One Generator per rollout start..start+n-1 for ``stream``; rollout i's depends on i only (not on n)."""
     if stream not in STREAMS:
         raise ValueError(f"stream must be one of {', '.join(STREAMS)}; got {stream!r}")
+    if isinstance(start, bool) or not isinstance(start, (int, np.integer)) or start < 0:
+        raise ConfigError(f"start (the first rollout's index) must be a non-negative integer, got {start!r}")
     seed, p, s = check_seed(seed), check_purpose(purpose), STREAMS[stream]
-    return [np.random.Generator(np.random.SFC64(np.random.SeedSequence(seed, spawn_key=(p, i, s)))) for i in range(n)]
+    return [np.random.Generator(np.random.SFC64(np.random.SeedSequence(seed, spawn_key=(p, i, s))))
+            for i in range(int(start), int(start) + n)]
 
 
 def batch_generator(seed: int, stream: str, purpose: str = "evaluate") -> np.random.Generator:

@@ -18,6 +18,7 @@ from drsil_mj.plant.mujoco import MujocoConfig
 from drsil_mj.plant.uncertainty import UncertaintyConfig
 from drsil_mj.planner.base import as_planner
 from drsil_mj.rollout import RolloutConfig, rollout
+from drsil_mj.task import TaskConfig
 
 
 class EnvironmentContractTest(test_utils.EnvironmentTestMixin, absltest.TestCase):
@@ -111,6 +112,53 @@ def test_divergence_terminates_with_discount_zero_and_finite_observations():
     assert env.step(np.zeros(4)).first()  # a new episode, not stuck
 
 
+def test_a_divergence_on_the_last_step_is_a_termination_not_a_truncation():
+    """dm_control checks the time limit first: the subclass gives discount 0 when the last step diverged."""
+    env = drsil_env.load(seed=0, time_limit=0.2)  # 2 planner steps; the runaway reference diverges at the 2nd
+    ts = env.reset()
+    ts = env.step(np.array([3.0, 0.0, 0.0, 0.0]))
+    assert ts.mid() and not env.physics.diverged
+    ts = env.step(np.array([3.0, 0.0, 0.0, 0.0]))
+    assert ts.last() and env.physics.diverged and ts.discount == 0.0
+    ts = env.reset()
+    for _ in range(2):
+        ts = env.step(np.zeros(4))
+    assert ts.last() and not env.physics.diverged and ts.discount == 1.0  # the horizon: truncation
+
+
+def test_late_episodes_draw_their_rollout_directly():
+    """Episode e's initial condition and realization are rollout e's, drawn from its own streams only."""
+    unc = UncertaintyConfig()
+    x_all, d_all = sample_initial_conditions(EVAL_LAW, TaskConfig(), 1001, 3, "evaluate")
+    x_one, d_one = sample_initial_conditions(EVAL_LAW, TaskConfig(), 1, 3, "evaluate", start=1000)
+    np.testing.assert_array_equal(x_one, x_all[1000:])
+    np.testing.assert_array_equal(d_one, d_all[1000:])
+    full, one = unc.sample(3, 1001, "evaluate").H_mu, unc.sample(3, 1, "evaluate", start=1000).H_mu
+    for field in ("amplitude", "frequency", "phase"):
+        np.testing.assert_array_equal(getattr(one, field), getattr(full, field)[1000:])
+    env = drsil_env.load(uncertainty=unc, seed=3, time_limit=0.5)
+    env.task.episode = 999  # the next reset starts episode 1000
+    ts = env.reset()
+    np.testing.assert_allclose(ts.observation["state"], x_all[1000], rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(env.physics.plant.uncertainty.H_mu.amplitude, full.amplitude[1000:])
+    with pytest.raises(ConfigError, match="start .* must be a non-negative integer"):
+        sample_initial_conditions(EVAL_LAW, TaskConfig(), 1, 3, "evaluate", start=-1)
+
+
+def test_the_physics_cannot_be_snapshotted_and_steps_one_control_step_by_default():
+    env = drsil_env.load(seed=0, time_limit=1.0)
+    env.reset()
+    saved = env.physics.get_state()  # MjData's state only: restoring it would not restore the loop
+    with pytest.raises(NotImplementedError, match="replay the actions"):
+        env.physics.set_state(saved)
+    with pytest.raises(NotImplementedError, match="not in MjData"):
+        env.physics.copy()
+    env.physics.step()
+    assert env.physics.time() == pytest.approx(UAVModel().dt)
+    with pytest.raises(ValueError, match="multiple of the 5 physics steps"):
+        env.physics.step(3)
+
+
 def test_every_physics_step_is_checked_for_divergence_as_in_rollout():
     """A state out of bounds at a physics step inside a control step (here the 3rd of 5, then back in
     bounds) ends the episode, as rollout() flags it: not only the control step's last state is checked."""
@@ -155,6 +203,12 @@ def test_bad_actions_and_configs_are_rejected_clearly():
         drsil_env.load(uncertainty="yes")
     with pytest.raises(ConfigError, match="seed must be a non-negative integer"):
         drsil_env.load(seed=-1)
+    with pytest.raises(ConfigError, match="law must be a InitialConditionConfig instance, got str"):
+        drsil_env.load(law="uniform")
+    with pytest.raises(ConfigError, match="task must be a TaskConfig instance, got str"):
+        drsil_env.load(task="circle")
+    with pytest.raises(ConfigError, match="flat_observation must be True or False, got 'no'"):
+        drsil_env.load(flat_observation="no")
 
 
 def test_l1_option_runs_in_the_environment():

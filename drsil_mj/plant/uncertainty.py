@@ -84,9 +84,9 @@ class UncertaintyConfig(Config):
         """Noise only: the nominal stochastic system (eq. 9)."""
         return cls(epistemic=False, aleatoric=True)
 
-    def sample(self, seed: int, n: int, purpose: str = "evaluate") -> "Uncertainty":
-        """Draw rollouts 0..n-1's realization (each from its own stream)."""
-        h_mu = SumOfSinusoids.sample(self, seed, n, purpose) if self.epistemic else None
+    def sample(self, seed: int, n: int, purpose: str = "evaluate", *, start: int = 0) -> "Uncertainty":
+        """Draw rollouts start..start+n-1's realization (each from its own stream)."""
+        h_mu = SumOfSinusoids.sample(self, seed, n, purpose, start=start) if self.epistemic else None
         return Uncertainty(H_mu=h_mu, H_sigma=None, aleatoric=self.aleatoric)
 
 
@@ -105,10 +105,11 @@ class SumOfSinusoids:
     """(N, 4, S) phases in rad."""
 
     @classmethod
-    def sample(cls, cfg: UncertaintyConfig, seed: int, n: int, purpose: str = "evaluate") -> "SumOfSinusoids":
+    def sample(cls, cfg: UncertaintyConfig, seed: int, n: int, purpose: str = "evaluate", *,
+               start: int = 0) -> "SumOfSinusoids":
         S = cfg.n_sinusoids
         u = np.empty((n, 3, 4, S))
-        for i, g in enumerate(rollout_generators(seed, n, "epistemic", purpose)):
+        for i, g in enumerate(rollout_generators(seed, n, "epistemic", purpose, start=start)):
             g.random(out=u[i])  # one draw per rollout: (frequency, amplitude, phase) uniforms
         f_lo, f_hi = cfg.frequency_range
         lo = np.array([r[0] for r in cfg.amplitude_ranges])[:, None]
