@@ -351,6 +351,7 @@ def test_bad_video_options_name_the_option_and_range(field, value, message):
     (["--case", "tasil_uncertain", "--uncertain"], "give either --case or --uncertain"),
     (["--policy", "no/such/run"], "--policy must be 'expert' or an existing training run directory"),
     (["--seed", "-1"], "--seed"),
+    (["--view-span", "0"], "view_span (--view-span) must be"),
 ])
 def test_bad_cli_options_fail_before_any_work(tmp_path, capsys, monkeypatch, args, message):
     import drsil_mj.evaluation.monte_carlo as mc
@@ -388,6 +389,28 @@ def test_gif_frames_start_at_their_times_whatever_the_fps(tmp_path, fps):
 def test_output_suffix_must_be_mp4_or_gif(tmp_path, capsys):
     assert main(["render", "--out", str(tmp_path / "v.avi")]) == 2
     assert "must end in .mp4 or .gif" in capsys.readouterr().err
+
+
+def test_a_gif_above_50_fps_is_refused_before_any_work(tmp_path, capsys):
+    """GIF delays are whole centiseconds: at 120 fps gif_delay_ms gives some frames 0 cs (never shown)."""
+    assert 0 in [V.gif_delay_ms(i, 120) for i in range(12)]
+    assert min(V.gif_delay_ms(i, V.MAX_GIF_FPS) for i in range(100)) > 0
+    assert main(["render", "--fps", "60", "--out", str(tmp_path / "v.gif")]) == 2
+    assert "fps (--fps) must be in [1, 50] for a GIF, got 60" in capsys.readouterr().err
+    assert V.check_output_path(tmp_path / "v.gif", V.VideoConfig(fps=50)).name == "v.gif"
+    assert V.check_output_path(tmp_path / "v.mp4", V.VideoConfig(fps=120)).name == "v.mp4"
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_the_view_span_option_reaches_the_video_config():
+    import argparse
+
+    from drsil_mj.presentation import cmd_render
+
+    p = argparse.ArgumentParser()
+    cmd_render.add_arguments(p)
+    assert cmd_render._video_config(p.parse_args(["--view-span", "1.5"])).view_span == 1.5
+    assert cmd_render._video_config(p.parse_args([])).view_span == V.VideoConfig().view_span
 
 
 def test_interrupted_write_leaves_no_file(tmp_path):

@@ -66,6 +66,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     v.add_argument("--trail", type=float, default=3.0, help="seconds of fading trail (default 3; 0: none)")
     v.add_argument("--antialias", type=int, default=0,
                    help=f"multisample anti-aliasing: {', '.join(map(str, ANTIALIAS_SAMPLES))} samples (default 0)")
+    v.add_argument("--view-span", type=float, default=3.0,
+                   help="top-down camera: the view's height in circle radii (default 3; smaller zooms in)")
     v.add_argument("--no-overlay", action="store_true", help="no time / constraint-distance strip")
     v.add_argument("--no-shadows", action="store_true", help="no shadows (faster)")
 
@@ -93,7 +95,7 @@ def _video_config(args: argparse.Namespace) -> VideoConfig:
     return VideoConfig(camera=args.camera, width=w_default if args.width is None else args.width,
                        height=h_default if args.height is None else args.height, fps=args.fps,
                        duration=args.duration, trail=args.trail, overlay=not args.no_overlay,
-                       shadows=not args.no_shadows, antialias=args.antialias)
+                       shadows=not args.no_shadows, antialias=args.antialias, view_span=args.view_span)
 
 
 def _cases(args: argparse.Namespace) -> list[tuple[str, bool, bool, bool]]:

@@ -77,6 +77,7 @@ GL_PACKAGES = {
 CAMERAS = ("top_down", "chase")
 FORMATS = (".mp4", ".gif")
 MAX_WIDTH, MAX_HEIGHT = 3840, 2160  # the renderer sizes the model's offscreen framebuffer to the frame
+MAX_GIF_FPS = 50  # GIF delays are whole centiseconds: above 50 fps, gif_delay_ms gives some frames 0 cs
 ANTIALIAS_SAMPLES = (0, 2, 4, 8)
 
 MOSAIC_CASES = tuple(c.name for c in PAPER_CASES)
@@ -216,7 +217,8 @@ class VideoConfig(Config):
     height: int = 480
     """Frame (panel) height in pixels, in [16, 2160]; even for MP4."""
     fps: int = 30
-    """Frames per second, an integer in [1, 120]; frame i shows the recorded state nearest to t = i / fps."""
+    """Frames per second, an integer in [1, 120] (at most 50 for a GIF, whose delays are whole 1/100 s);
+    frame i shows the recorded state nearest to t = i / fps."""
     duration: Optional[float] = None
     """Seconds of the rollout to show from t = 0 (> 0; at most the recorded horizon); None: the whole rollout.
     The video has round(duration * fps) frames."""
@@ -271,6 +273,10 @@ def check_output_path(path: "str | os.PathLike[str]", config: VideoConfig) -> Pa
     if suffix not in FORMATS:
         raise ConfigError(f"the video path (--out) must end in {' or '.join(FORMATS)} (H.264 MP4 or GIF); "
                           f"got {str(p)!r}")
+    if suffix == ".gif" and config.fps > MAX_GIF_FPS:
+        raise ConfigError(f"{_flag('fps')} must be in [1, {MAX_GIF_FPS}] for a GIF, got {config.fps}: GIF stores "
+                          f"delays in whole 1/100 s, so above {MAX_GIF_FPS} fps some frames get a 0 delay and are "
+                          f"never shown. Pass --fps {MAX_GIF_FPS} or less, or write an .mp4")
     if suffix == ".mp4":
         odd = [f"{_flag(n)} = {getattr(config, n)}" for n in ("width", "height") if getattr(config, n) % 2]
         if odd:
