@@ -44,7 +44,8 @@ class Experiment:
         from .demos import Demonstrations, generate_demonstrations
 
         cfg = self.cfg
-        demos_cfg = cfg["demos"].replace(seed=seed)
+        # TaSIL of order p = 2 matches the expert's Hessian: the demonstrations then carry it.
+        demos_cfg = cfg["demos"].replace(seed=seed, hessian=cfg["demos"].hessian or cfg["train"].order == 2)
         inputs = {**self.common, "demos": demos_cfg.to_dict()}
         d = self.stages.run("demos", inputs, lambda tmp: generate_demonstrations(
             demos_cfg, uav=cfg["uav"], timing=cfg["timing"], task=self.task, expert=cfg["expert"]

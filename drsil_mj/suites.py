@@ -27,8 +27,8 @@ figures). Everything is validated before anything runs.
     train = { iterations = 1000 }
 
 Lists hold distinct entries (a repeated seed or sweep value would count twice in the means over seeds),
-and the method of every row is its policy's or case's: ``train.method`` is set by no sweep, settings or
-``--set``.
+and what the suite sets itself is set by no sweep, settings or ``--set``: ``train.method`` (each row's
+policy or case), ``demos.seed`` (each training seed), ``train.rho`` when it calibrates, and ``[reproduce]``.
 """
 
 from __future__ import annotations
@@ -139,18 +139,20 @@ def _distinct(where: str, v: Any, verb: str = "lists") -> None:
         raise _err(where, f"{verb} {', '.join(map(repr, dict.fromkeys(repeated)))} more than once")
 
 
-def _check_method_and_rho(where: str, calibrates: bool, sources: list[tuple[str, Mapping[str, Any]]]) -> None:
-    """The method comes from the suite's policies or cases, and a calibrating suite computes train.rho itself:
-    neither may be set by the sweep, the settings or the overrides (the rows would be labelled with values that
-    did not run)."""
+def _check_unused(where: str, calibrates: bool, sources: list[tuple[str, Mapping[str, Any]]]) -> None:
+    """Settings that a suite sets itself may not come from the sweep, the settings or the overrides (the rows
+    would be labelled with values that did not run): the method, the demonstrations' seed, a calibrated rho
+    and reproduce's own section."""
+    from .presentation.settings import refuse_unread
+
+    unused = {"train.method": "the methods are the suite's 'policies' (or 'cases')",
+              "demos.seed": "the demonstrations of each training seed are drawn with that seed ('training_seeds')",
+              "reproduce": "bench runs the suite's n rollouts with its seeds; [reproduce] is for drsil-mj reproduce"}
+    if calibrates:
+        unused["train.rho"] = ("calibrate = true computes it by Monte Carlo for the robust methods; set "
+                               "calibrate = false to give rho yourself")
     for label, sections in sources:
-        train = sections.get("train", {}) if isinstance(sections, Mapping) else {}
-        if "method" in train:
-            raise ConfigError(f"suite {where}: {label} sets train.method; the methods are the suite's 'policies' "
-                              "(or 'cases')")
-        if calibrates and "rho" in train:
-            raise ConfigError(f"suite {where}: {label} sets train.rho, which calibrate = true computes by Monte Carlo "
-                              "for the robust methods; set calibrate = false to give rho yourself")
+        refuse_unread(f"suite {where}", sections if isinstance(sections, Mapping) else {}, unused, source=label)
 
 
 def resolve_suite_path(spec: "str | os.PathLike[str]") -> Path:
@@ -232,6 +234,8 @@ def load_suite(spec: "str | os.PathLike[str]") -> Suite:
     figure.setdefault("kind", "lines")
     if figure["kind"] not in ("lines", "tradeoff"):
         raise _err(f"{where}: figure.kind", f"must be 'lines' or 'tradeoff', got {figure['kind']!r}")
+    if "x" in figure and not isinstance(figure["x"], str):
+        raise _err(f"{where}: figure.x", f"must be the name of one swept parameter (a string), got {figure['x']!r}")
     if sweep:
         figure.setdefault("x", next(iter(sweep)))
         if figure["x"] not in sweep:
@@ -241,10 +245,12 @@ def load_suite(spec: "str | os.PathLike[str]") -> Suite:
     settings = data.get("settings", {})
     if not isinstance(settings, dict) or not all(isinstance(v, dict) for v in settings.values()):
         raise _err(f"{where}: settings", "must be a table of sections, each a table of fields")
-    _check_method_and_rho(where, calibrate and any(r.method in ROBUST_METHODS for r in runs),
-                          [("[sweep]", {"train": {k.split(".", 1)[1]: v for k, v in sweep.items()
-                                                  if k.startswith("train.")}}),
-                           ("[settings]", settings)])
+    swept: dict[str, dict[str, Any]] = {}
+    for key, values in sweep.items():
+        section, field = key.split(".", 1)
+        swept.setdefault(section, {})[field] = values
+    _check_unused(where, calibrate and any(r.method in ROBUST_METHODS for r in runs),
+                  [("[sweep]", swept), ("[settings]", settings)])
     suite = Suite(name=data["name"], description=str(data.get("description", "")), plants=plants, n=n,
                   eval_seed=eval_seed, training_seeds=seeds, runs=tuple(runs), calibrate=calibrate,
                   sweep={k: list(v) for k, v in sweep.items()}, figure=figure, settings=settings, path=path)
@@ -264,7 +270,7 @@ def check_overrides(suite: Suite, overrides: Mapping[str, Mapping[str, Any]]) ->
     from .presentation.settings import build, merge
 
     calibrates = suite.calibrate and any(r.method in ROBUST_METHODS for r in suite.runs)
-    _check_method_and_rho(repr(suite.name), calibrates, [("--set / --config", overrides)])
+    _check_unused(repr(suite.name), calibrates, [("--set / --config", overrides)])
     swept = sorted(k for k in suite.sweep if k.split(".", 1)[1] in overrides.get(k.split(".", 1)[0], {}))
     if swept:
         raise ConfigError(f"the settings given on top of suite {suite.name!r} set {', '.join(swept)}, which the suite "

@@ -141,7 +141,8 @@ def test_schema_rejects_what_it_should():
 
 
 TINY = ["--n", "6", "--plants", "linear", "--set", "train.iterations=30", "--set", "reproduce.n_bootstrap=20",
-        "--set", "rho.n_samples=20", "--set", "rho.n_initial=1", "--set", "rho.n_bootstrap=5",
+        "--set", "reproduce.rho.n_samples=20", "--set", "reproduce.rho.n_initial=1",
+        "--set", "reproduce.rho.n_bootstrap=5",
         "--set", "train.rho_a_initial=2", "--set", "train.rho_a_noise=2", "--set", "timing.horizon=3.0",
         "--set", "demos.n_rollouts=2", "--set", "demos.steps=30"]
 
@@ -191,6 +192,15 @@ def test_bad_reproduce_options_fail_before_work(tmp_path, capsys):
     assert main(["reproduce", "--out", str(tmp_path / "x"), "--n", "0"]) == 2
     assert "n must be an integer >= 1" in capsys.readouterr().err
     assert main(["reproduce", "--out", str(tmp_path / "x"), "--set", "train.method=gail"]) == 2
+    # Settings that reproduce does not read are refused (summary.json recorded them as if they had run).
+    for setting, message in [("demos.seed=5", "sets demos.seed, which is not used: the demonstrations are drawn "
+                                              "with the run's --seed"),
+                             ("train.method=bc", "sets train.method, which is not used"),
+                             ("rho.n_samples=5", "sets [rho], which is not used: reproduce sizes its calibration "
+                                                 "with reproduce.rho"),
+                             ("train.rho=0.05", "sets train.rho, which is not used: rho is calibrated")]:
+        assert main(["reproduce", "--out", str(tmp_path / "x"), "--set", setting]) == 2
+        assert message in capsys.readouterr().err, setting
     assert not (tmp_path / "x").exists()
 
 

@@ -254,3 +254,19 @@ def test_an_interrupted_train_or_evaluate_never_pairs_new_files_with_old_ones(tm
     with pytest.raises((FileNotFoundError, ValueError), match="config.json"):
         load_policy(run)
     assert torch.load(run / "policy.pt", weights_only=True)  # (the new policy, complete on its own)
+
+
+def test_tasil_of_order_2_gets_demonstrations_with_the_expert_hessians(tmp_path):
+    """reproduce and bench train from Experiment.demos: with train.p = 2 they must carry the Hessians (they
+    were generated without, and training then failed after the demos stage, advising `demos --hessian`)."""
+    from drsil_mj.pipeline import Experiment
+    from drsil_mj.presentation.settings import build
+
+    small = {"demos": {"n_rollouts": 1, "steps": 3}}
+    for p, hessian in ((2, True), (1, False)):
+        exp = Experiment(build({**small, "train": {"p": p}}), StageCache(tmp_path / "c", log=lambda m: None),
+                         log=lambda m: None)
+        data, _, inputs = exp.demos(0)
+        assert (data.hessian is not None) is hessian and inputs["demos"]["hessian"] is hessian
+        if hessian:
+            assert data.hessian.shape == (1, 3, 4, 16, 16)

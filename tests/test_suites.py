@@ -60,9 +60,17 @@ def test_shipped_suites_validate(name):
          "[sweep] sets train.method"),
         ('name = "x"\npolicies = ["tasil"]\n[settings]\ntrain = { method = "bc" }\n', "[settings] sets train.method"),
         ('name = "x"\npolicies = ["drs-tasil"]\n[settings]\ntrain = { rho = 0.05 }\n',
-         "[settings] sets train.rho, which calibrate = true computes"),
+         "[settings] sets train.rho, which is not used: calibrate = true computes it"),
         ('name = "x"\npolicies = ["drs-tasil"]\n[sweep]\n"train.safety_weight" = [0.5]\n"train.rho" = [0.0, 0.1]\n',
-         "[sweep] sets train.rho, which calibrate = true computes"),
+         "[sweep] sets train.rho, which is not used: calibrate = true computes it"),
+        # Nor the demonstrations' seed (each training seed's) or reproduce's section: rows labelled 0 and 1
+        # had the same demonstrations, and the same number of rollouts whatever reproduce.n said.
+        ('name = "x"\npolicies = ["tasil"]\n[sweep]\n"demos.seed" = [0, 1]\n', "[sweep] sets demos.seed, which is not used"),
+        ('name = "x"\npolicies = ["tasil"]\n[sweep]\n"reproduce.n" = [1, 2]\n', "[sweep] sets [reproduce], which is not used"),
+        ('name = "x"\npolicies = ["tasil"]\n[settings]\ndemos = { seed = 4 }\n', "[settings] sets demos.seed"),
+        # figure.x names one swept parameter (a list crashed with "unhashable type")
+        ('name = "x"\npolicies = ["tasil"]\n[sweep]\n"train.lr" = [1e-3, 2e-3]\n[figure]\nx = ["train.lr"]\n',
+         "figure.x: must be the name of one swept parameter (a string), got ['train.lr']"),
     ],
 )
 def test_bad_suites_are_rejected_before_anything_runs(tmp_path, text, fragment):
@@ -90,9 +98,13 @@ def test_bench_cli_errors_before_work(tmp_path, capsys):
     assert "which the suite sweeps" in capsys.readouterr().err
     # nor the method, nor the rho that the paper suite calibrates (the summary would record a value that did not run)
     assert main(["bench", "paper", "--out", str(tmp_path / "out"), "--set", "train.rho=0.05"]) == 2
-    assert "sets train.rho, which calibrate = true computes" in capsys.readouterr().err
+    assert "sets train.rho, which is not used: calibrate = true computes it" in capsys.readouterr().err
     assert main(["bench", "paper", "--out", str(tmp_path / "out"), "--set", "train.method=bc"]) == 2
     assert "sets train.method" in capsys.readouterr().err
+    assert main(["bench", "paper", "--out", str(tmp_path / "out"), "--set", "demos.seed=5"]) == 2
+    assert "--set / --config sets demos.seed, which is not used" in capsys.readouterr().err
+    assert main(["bench", "paper", "--out", str(tmp_path / "out"), "--set", "reproduce.n=5"]) == 2
+    assert "sets [reproduce], which is not used" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
 
 

@@ -22,10 +22,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..reproduce import reproduce
     from .cli import _seed, _settings
+    from .settings import load_settings, merge, parse_overrides, refuse_unread
 
     layer = {k: v for k, v in dict(n=args.n, plants=args.plants, video=True if args.video else None,
                                    calibrate=False if args.no_calibrate else None).items() if v is not None}
     settings = _settings(args, reproduce=layer)
+    given = merge(load_settings(args.config), parse_overrides(args.set))
+    unused = {"demos.seed": "the demonstrations are drawn with the run's --seed",
+              "train.method": "reproduce trains TaSIL, then DRS-TaSIL",
+              "rho": "reproduce sizes its calibration with reproduce.rho (e.g. --set reproduce.rho.n_samples=50)"}
+    if settings["reproduce"].calibrate:
+        unused["train.rho"] = "rho is calibrated by Monte Carlo under the TaSIL policy (--no-calibrate uses train.rho)"
+    refuse_unread("reproduce", given, unused)
     if args.out is None:
         raise ConfigError("--out must name a directory")
     reproduce(settings, out=args.out, seed=_seed(args.seed), cache=args.cache,

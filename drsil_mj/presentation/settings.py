@@ -27,7 +27,7 @@ from typing import Any, Iterable, Mapping
 
 from ..config import Config, ConfigError, periods_ratio
 
-__all__ = ["load_settings", "parse_overrides", "build", "merge"]
+__all__ = ["load_settings", "parse_overrides", "build", "merge", "refuse_unread"]
 
 
 def _sections() -> dict[str, type[Config]]:
@@ -107,6 +107,22 @@ def build(settings: Mapping[str, Mapping[str, Any]]) -> dict[str, Config]:
     cfg = {name: cls.from_dict(dict(settings.get(name, {}))) for name, cls in sections.items()}
     _check_across(cfg)
     return cfg
+
+
+def refuse_unread(where: str, given: Mapping[str, Any], unread: Mapping[str, str],
+                  source: str = "--config / --set") -> None:
+    """Refuse settings that a run does not use: its record would show values that did not run.
+
+    ``given`` holds the settings as ``source`` gave them ({section: {field: value}}, before defaults);
+    ``unread`` maps "section" or "section.field" to what the run uses instead (the message's end).
+    """
+    for key, instead in unread.items():
+        section, _, field = key.partition(".")
+        fields = given.get(section, {})
+        fields = fields if isinstance(fields, Mapping) else {}
+        if (field in fields) if field else bool(fields):
+            what = key if field else f"[{section}]"
+            raise ConfigError(f"{where}: {source} sets {what}, which is not used: {instead}")
 
 
 def _check_across(cfg: Mapping[str, Config]) -> None:
