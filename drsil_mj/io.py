@@ -125,10 +125,13 @@ def check_output_directory(path: "str | os.PathLike[str]", flag: str = "--out", 
     result's other files go with it, named in the log), one whose ``provenance.json`` says another
     kind of run made it (``bench --out results/paper`` must not replace the reference), and the
     current directory or one above it: a mistyped ``--out`` must never delete someone's files.
-    Such a run gets the path back with ``.`` and ``..`` resolved (it renames the directory by name).
+    Such a run gets the path back with ``.`` and ``..`` resolved, and a symbolic link resolved to the
+    directory it points to (it renames the directory by name: the link would be replaced, not followed).
     """
     p = Path(path)
     if replaces:
+        if p.is_symlink():  # replace the directory it points to, by its own name; the link stays
+            p = Path(os.path.realpath(p))
         if p.name in ("", ".", ".."):
             p = Path(os.path.abspath(p))
         _check_name(p, flag, "directory")

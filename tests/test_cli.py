@@ -99,6 +99,9 @@ def test_output_paths_are_refused_before_any_work(tmp_path, capsys):
         (["demos", "--out", str(tmp_path)], "is a directory; name the file"),
         (["calibrate", "--out", str(tmp_path)], "is a directory; name the file"),
         (["render", "--out", str(a_file / "v.mp4")], "is a file, not a directory"),
+        # train checks its run directory before the demonstrations and the training (it failed after them)
+        (["train", "--out", str(a_file / "run")], "is a file, not a directory"),
+        (["train", "--out", str(a_file)], "exists and is not a directory"),
     ):
         assert main(argv) == 2, argv
         assert fragment in capsys.readouterr().err, argv
@@ -263,3 +266,32 @@ def test_a_nested_config_field_is_set_with_one_more_dot():
     assert build(parse_overrides(["train.policy.dtype=float64"]))["train"].policy.dtype == "float64"
     with pytest.raises(ConfigError, match="unknown option"):
         build(parse_overrides(["reproduce.rho.colour=1"]))
+
+
+def test_an_interrupt_during_an_import_and_an_os_error_are_one_line(monkeypatch, capsys):
+    """Ctrl-C while mujoco initializes surfaces as an ImportError from the KeyboardInterrupt: exit 130 as for
+    any Ctrl-C; an OSError in the middle of a run (a full disk) is a message and exit 1, not a traceback."""
+    from drsil_mj.presentation import cli
+
+    parser, _, help_ = cli.VERBS["model"]
+
+    def failing(exc):
+        def run(args):
+            raise exc
+        return run
+
+    def interrupted_import(args):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt:
+            raise ImportError("initialization failed")
+
+    for run, code, message in ((interrupted_import, 130, "drsil-mj model: interrupted"),
+                               (failing(OSError(28, "No space left on device")), 1,
+                                "drsil-mj model: error: [Errno 28] No space left on device")):
+        monkeypatch.setitem(cli.VERBS, "model", (parser, run, help_))
+        assert main(["model"]) == code
+        assert message in capsys.readouterr().err
+    monkeypatch.setitem(cli.VERBS, "model", (parser, failing(ImportError("no module named x")), help_))
+    with pytest.raises(ImportError, match="no module named x"):  # a real ImportError is not taken for Ctrl-C
+        main(["model"])

@@ -270,3 +270,22 @@ def test_tasil_of_order_2_gets_demonstrations_with_the_expert_hessians(tmp_path)
         assert (data.hessian is not None) is hessian and inputs["demos"]["hessian"] is hessian
         if hessian:
             assert data.hessian.shape == (1, 3, 4, 16, 16)
+
+
+def test_an_out_that_is_a_symbolic_link_replaces_the_directory_it_points_to(tmp_path):
+    """The replacement renames by name: a link was itself moved aside, then rmtree refused it (after the new
+    results were written), leaving the old results in the target and a dangling backup link."""
+    from drsil_mj.stages import write_directory
+
+    real, link = tmp_path / "real", tmp_path / "link"
+    real.mkdir()
+    (real / "summary.json").write_text("{}")
+    (real / "old.txt").write_text("from an earlier run")
+    link.symlink_to(real, target_is_directory=True)
+    dropped = write_directory(link, lambda tmp: (tmp / "summary.json").write_text('{"new": 1}'), log=lambda m: None)
+    assert dropped == ["old.txt"]
+    assert link.is_symlink() and link.resolve() == real.resolve()
+    assert (real / "summary.json").read_text() == '{"new": 1}' and not (real / "old.txt").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["link", "real"]  # no backup or temporary left
+    out, stages = StageCache.for_results(link, None, "reproduce", log=lambda m: None)
+    assert out == real.resolve() and stages.root == real.resolve().parent / ".cache" / "real"

@@ -258,10 +258,17 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"drsil-mj {args.verb}: error: {e}; use MUJOCO_GL=egl or MUJOCO_GL=osmesa for offscreen rendering, "
               "or unset it", file=sys.stderr)
         return 2
-    except KeyboardInterrupt as e:
-        print(f"drsil-mj {args.verb}: {'terminated' if isinstance(e, Terminated) else 'interrupted'}; no partial "
-              "result file was left behind", file=sys.stderr)
-        return 143 if isinstance(e, Terminated) else 130
+    except OSError as e:  # e.g. a disk that filled up, or a folder on the way that is a file
+        print(f"drsil-mj {args.verb}: error: {e}", file=sys.stderr)
+        return 1
+    except (KeyboardInterrupt, ImportError) as e:
+        # Ctrl-C during a C extension's initialization (mujoco's, in the first seconds) surfaces as its ImportError
+        interrupt = e if isinstance(e, KeyboardInterrupt) else e.__cause__ or e.__context__
+        if not isinstance(interrupt, KeyboardInterrupt):
+            raise
+        print(f"drsil-mj {args.verb}: {'terminated' if isinstance(interrupt, Terminated) else 'interrupted'}; no "
+              "partial result file was left behind", file=sys.stderr)
+        return 143 if isinstance(interrupt, Terminated) else 130
     finally:
         if previous is not _NOT_SET:
             signal.signal(signal.SIGTERM, previous)

@@ -100,6 +100,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from ..demos import Demonstrations, generate_demonstrations
+    from ..io import check_output_directory
     from ..learning.train import resolve_device, train
     from ..model import UAVModel
     from ..planner.expert import ExpertPlanner
@@ -107,6 +108,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.seed < 0:
         raise ConfigError(f"--seed must be a non-negative integer, got {args.seed}")
+    check_output_directory(args.out)  # before the demonstrations and the training, not after
     if args.threads is not None:
         if args.threads < 1:
             raise ConfigError(f"--threads must be a positive integer, got {args.threads}")
