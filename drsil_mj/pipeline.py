@@ -17,7 +17,11 @@ from .evaluation.cases import Case
 from .io import write_json
 from .stages import StageCache
 
-__all__ = ["Experiment"]
+__all__ = ["Experiment", "SPEED_ONLY"]
+
+#: MujocoConfig fields that change how fast the rigid body is simulated, not its numbers (bit for bit, tested in
+#: tests/test_mujoco_plant.py): left out of the evaluation stages' key, so a new --set mujoco.nthread reuses them.
+SPEED_ONLY = ("nthread", "background")
 
 
 class Experiment:
@@ -101,8 +105,10 @@ class Experiment:
                   "case": {"name": case.name, "method": case.method, "uncertain": case.uncertain, "l1": case.l1},
                   "n": n, "seed": seed, "n_bootstrap": n_bootstrap,
                   "uncertainty": None if unc is None else unc.to_dict(), "l1": None if l1 is None else l1.to_dict(),
-                  "mujoco": None if mujoco is None else {**mujoco.to_dict(), "model_sha256": mujoco.model_digest(
-                      cfg["uav"])}}  # an edited model (the MJCF or a file it includes) is a new stage
+                  "mujoco": None if mujoco is None else {
+                      **{k: v for k, v in mujoco.to_dict().items() if k not in SPEED_ONLY},
+                      "model_sha256": mujoco.model_digest(cfg["uav"])}}  # an edited model (the MJCF or a file it
+        # includes) is a new stage; the thread count and the disturbance thread are not (the same bits: tested)
 
         def fn(tmp: Path) -> None:
             self.log(f"  evaluating {case.name} on {plant} ({n} rollouts)")

@@ -35,7 +35,8 @@ from typing import Any, Callable, Iterator
 from .config import ConfigError
 from .io import check_cache_directory, check_output_directory
 
-__all__ = ["StageCache", "code_version", "file_digest", "provenance", "replace_directory", "write_directory"]
+__all__ = ["StageCache", "code_version", "computing_versions", "file_digest", "provenance", "replace_directory",
+           "write_directory"]
 
 
 def file_digest(path: "str | os.PathLike[str]") -> str:
@@ -113,6 +114,22 @@ def code_version() -> str:
     return f"{__version__}+{h.hexdigest()[:12]}"
 
 
+#: The packages whose versions can change a stage's numbers (keyed with the code: an upgrade computes again).
+COMPUTING_PACKAGES = ("numpy", "scipy", "torch", "mujoco", "control", "pot")
+
+
+@functools.lru_cache(maxsize=1)
+def computing_versions() -> dict[str, str]:
+    """Python's and COMPUTING_PACKAGES' versions, as provenance.json reports them."""
+    versions = {"python": sys.version.split()[0]}
+    for pkg in COMPUTING_PACKAGES:
+        try:
+            versions[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            versions[pkg] = "not installed"
+    return versions
+
+
 class StageCache:
     """A directory of finished stages."""
 
@@ -166,7 +183,8 @@ class StageCache:
                     fcntl.flock(f.fileno(), fcntl.LOCK_UN)
 
     def key(self, name: str, inputs: dict[str, Any]) -> str:
-        blob = json.dumps({"name": name, "inputs": inputs, "code": code_version()}, sort_keys=True, default=str)
+        blob = json.dumps({"name": name, "inputs": inputs, "code": code_version(), "versions": computing_versions()},
+                          sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
     def run(self, name: str, inputs: dict[str, Any], fn: Callable[[Path], None]) -> Path:

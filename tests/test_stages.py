@@ -289,3 +289,33 @@ def test_an_out_that_is_a_symbolic_link_replaces_the_directory_it_points_to(tmp_
     assert sorted(p.name for p in tmp_path.iterdir()) == ["link", "real"]  # no backup or temporary left
     out, stages = StageCache.for_results(link, None, "reproduce", log=lambda m: None)
     assert out == real.resolve() and stages.root == real.resolve().parent / ".cache" / "real"
+
+
+def test_the_key_changes_with_the_computing_packages_versions_not_with_the_thread_count(tmp_path, monkeypatch):
+    """After an upgrade a stage is computed again (provenance.json would name versions that did not compute
+    it); a new thread count, which gives the same bits, reuses the rigid-body evaluations."""
+    from drsil_mj import stages as stages_mod
+    from drsil_mj.evaluation.cases import PAPER_CASES
+    from drsil_mj.pipeline import Experiment
+    from drsil_mj.presentation.settings import build
+
+    cache = StageCache(tmp_path / "c", log=lambda m: None)
+    key = cache.key("evaluate", {"n": 1})
+    upgraded = {**stages_mod.computing_versions(), "torch": "99.0"}
+    monkeypatch.setattr(stages_mod, "computing_versions", lambda: upgraded)
+    assert cache.key("evaluate", {"n": 1}) != key
+    monkeypatch.undo()
+    assert cache.key("evaluate", {"n": 1}) == key
+
+    log: list[str] = []
+    small = {"timing": {"horizon": 0.2}}
+    for nthread, background in ((1, False), (2, True)):
+        exp = Experiment(build({**small, "mujoco": {"nthread": nthread, "background": background}}),
+                         StageCache(tmp_path / "c", log=log.append), log=lambda m: None)
+        exp.evaluate(exp.expert, tmp_path / "expert" / "run", PAPER_CASES[0], plant="mujoco", n=2, seed=0,
+                     n_bootstrap=0)
+    assert [m.split()[1] for m in log if m.startswith("[evaluate]")] == ["done", "reusing"]
+    exp = Experiment(build({**small, "mujoco": {"block": 7}}), StageCache(tmp_path / "c", log=log.append),
+                     log=lambda m: None)
+    exp.evaluate(exp.expert, tmp_path / "expert" / "run", PAPER_CASES[0], plant="mujoco", n=2, seed=0, n_bootstrap=0)
+    assert log[-1].split()[1] == "done"  # a setting that may change the numbers is a new stage
