@@ -22,7 +22,7 @@ dm_env semantics: ``reset()`` starts episode e = 0, 1, 2, ... and returns a FIRS
 horizon (truncation, discount 1) or when the rollout diverges (non-finite state, a MuJoCo
 warning, or the RolloutConfig bounds: termination, discount 0 even on the horizon's step, and
 the observation is the last finite state). A step after LAST starts a new episode. The
-Physics cannot be snapshotted (``set_state`` and ``copy`` raise): the loop's state is not all
+Physics cannot be snapshotted (``set_state``, ``copy`` and pickling raise): the loop's state is not all
 in MjData; episodes are deterministic for a seed, so replay the actions to branch. Episode e has rollout e's
 initial condition and epistemic realization of an evaluation with the same seed and purpose
 (so it is paired with ``evaluate(..., plant="mujoco")``); its Brownian path comes from a seed
@@ -117,8 +117,11 @@ class Physics(dm_mujoco.Physics):
         self._d = np.asarray(d, dtype=float).reshape(1, 4).copy()
 
     # --- state -------------------------------------------------------------------------------
-    def set_state(self, physics_state: np.ndarray) -> None:
+    def set_state(self, physics_state: np.ndarray, sig: Optional[int] = None) -> None:
         """Not supported: the low-level loop's state lives outside MjData (see :meth:`copy`)."""
+        raise NotImplementedError(_NO_SNAPSHOT)
+
+    def __getstate__(self) -> Any:  # pickle, copy.copy and copy.deepcopy (dm_control's copies MjData alone)
         raise NotImplementedError(_NO_SNAPSHOT)
 
     def copy(self, share_model: bool = False) -> "Physics":
@@ -140,7 +143,8 @@ class Physics(dm_mujoco.Physics):
         if nstep is None:
             nstep = sub
         if isinstance(nstep, bool) or not isinstance(nstep, (int, np.integer)) or nstep < 1 or nstep % sub:
-            raise ValueError(f"nstep = {nstep} must be a multiple of the {sub} physics steps per control step")
+            raise ValueError(f"nstep = {nstep!r} must be a positive integer multiple of the {sub} physics steps "
+                             "per control step")
         if self.diverged:
             return
         for _ in range(nstep // sub):
@@ -256,9 +260,10 @@ def load(*, uncertainty: Optional[UncertaintyConfig] = None, l1: Any = None, see
     """
     model = UAVModel(uav, timing)
     task = task if task is not None else TaskConfig()
-    for name, value, kind in (("task", task, TaskConfig), ("law", law, InitialConditionConfig)):
+    for name, value, kind, what in (("task", task, TaskConfig, "a TaskConfig"),
+                                    ("law", law, InitialConditionConfig, "an InitialConditionConfig")):
         if not isinstance(value, kind):
-            raise ConfigError(f"{name} must be a {kind.__name__} instance, got {type(value).__name__}")
+            raise ConfigError(f"{name} must be {what}, got {type(value).__name__}")
     if not isinstance(flat_observation, (bool, np.bool_)):
         raise ConfigError(f"flat_observation must be True or False, got {flat_observation!r}")
     cfg = mujoco_config if mujoco_config is not None else MujocoConfig()

@@ -134,6 +134,7 @@ def reproduce(
             "config": {
                 "seed": seed, "reproduce": cfg.to_dict(),
                 **{k: v.to_dict() for k, v in settings.items() if k != "reproduce"},
+                "demos": demos[2]["demos"],  # as generated: the run's seed (and the Hessians for p = 2)
                 "train_tasil": tasil_cfg.to_dict(), "train_drs_tasil": drs_cfg.to_dict(),
                 "calibration": {k: v for k, v in calibration.items()
                                 if k not in ("t", "curve_max_over_initial", "curve_without_l1_max_over_initial")},

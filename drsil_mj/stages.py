@@ -144,10 +144,12 @@ class StageCache:
                     log: Callable[[str], None] = print) -> tuple[Path, "StageCache"]:
         """The checked output directory of a ``kind`` run that replaces it (reproduce, bench), and its stage
         cache: ``cache``, or by default ``<out>/../.cache/<out name>``; both checked before any work."""
+        given = Path(out)
         out = check_output_directory(out, replaces=True, kind=kind)
         if cache is not None:
             check_cache_directory(cache, out)
-        stages = cls(Path(cache) if cache is not None else out.parent / ".cache" / out.name, log=log)
+        beside = given if given.is_symlink() else out  # a linked --out keeps its cache beside the link
+        stages = cls(Path(cache) if cache is not None else beside.parent / ".cache" / beside.name, log=log)
         stages.out = out
         return out, stages
 

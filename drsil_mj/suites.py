@@ -147,7 +147,8 @@ def _check_unused(where: str, calibrates: bool, sources: list[tuple[str, Mapping
 
     unused = {"train.method": "the methods are the suite's 'policies' (or 'cases')",
               "demos.seed": "the demonstrations of each training seed are drawn with that seed ('training_seeds')",
-              "reproduce": "bench runs the suite's n rollouts with its seeds; [reproduce] is for drsil-mj reproduce"}
+              "reproduce": "bench runs the suite's n rollouts with its seeds and sizes its calibration with [rho]; "
+                           "[reproduce] is for drsil-mj reproduce"}
     if calibrates:
         unused["train.rho"] = ("calibrate = true computes it by Monte Carlo for the robust methods; set "
                                "calibrate = false to give rho yourself")

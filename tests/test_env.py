@@ -10,6 +10,7 @@ from dm_control.rl import control
 from dm_env import test_utils
 
 from drsil_mj import env as drsil_env
+from drsil_mj import seeding
 from drsil_mj.config import ConfigError
 from drsil_mj.control.l1_drac import L1Config
 from drsil_mj.initial_conditions import EVAL_LAW, sample_initial_conditions
@@ -126,7 +127,7 @@ def test_a_divergence_on_the_last_step_is_a_termination_not_a_truncation():
     assert ts.last() and not env.physics.diverged and ts.discount == 1.0  # the horizon: truncation
 
 
-def test_late_episodes_draw_their_rollout_directly():
+def test_late_episodes_draw_their_rollout_directly(monkeypatch):
     """Episode e's initial condition and realization are rollout e's, drawn from its own streams only."""
     unc = UncertaintyConfig()
     x_all, d_all = sample_initial_conditions(EVAL_LAW, TaskConfig(), 1001, 3, "evaluate")
@@ -138,7 +139,16 @@ def test_late_episodes_draw_their_rollout_directly():
         np.testing.assert_array_equal(getattr(one, field), getattr(full, field)[1000:])
     env = drsil_env.load(uncertainty=unc, seed=3, time_limit=0.5)
     env.task.episode = 999  # the next reset starts episode 1000
+    drawn = []
+
+    def counting(seed, n, *args, **kwargs):
+        drawn.append(n)
+        return seeding.rollout_generators(seed, n, *args, **kwargs)
+
+    monkeypatch.setattr("drsil_mj.initial_conditions.rollout_generators", counting)
+    monkeypatch.setattr("drsil_mj.plant.uncertainty.rollout_generators", counting)
     ts = env.reset()
+    assert drawn == [1, 1]  # one generator per stream: a reset costs the same at every episode
     np.testing.assert_allclose(ts.observation["state"], x_all[1000], rtol=0, atol=1e-15)
     np.testing.assert_array_equal(env.physics.plant.uncertainty.H_mu.amplitude, full.amplitude[1000:])
     with pytest.raises(ConfigError, match="start .* must be a non-negative integer"):
@@ -151,12 +161,21 @@ def test_the_physics_cannot_be_snapshotted_and_steps_one_control_step_by_default
     saved = env.physics.get_state()  # MjData's state only: restoring it would not restore the loop
     with pytest.raises(NotImplementedError, match="replay the actions"):
         env.physics.set_state(saved)
+    with pytest.raises(NotImplementedError, match="replay the actions"):
+        env.physics.set_state(saved, sig=0)
     with pytest.raises(NotImplementedError, match="not in MjData"):
         env.physics.copy()
+    import copy
+    import pickle
+
+    for snapshot in (copy.copy, copy.deepcopy, pickle.dumps):  # dm_control's __getstate__ keeps MjData alone
+        with pytest.raises(NotImplementedError, match="not in MjData"):
+            snapshot(env.physics)
     env.physics.step()
     assert env.physics.time() == pytest.approx(UAVModel().dt)
-    with pytest.raises(ValueError, match="multiple of the 5 physics steps"):
-        env.physics.step(3)
+    for bad in (3, 0, -5, 5.0):
+        with pytest.raises(ValueError, match="must be a positive integer multiple of the 5 physics steps"):
+            env.physics.step(bad)
 
 
 def test_every_physics_step_is_checked_for_divergence_as_in_rollout():
@@ -203,9 +222,9 @@ def test_bad_actions_and_configs_are_rejected_clearly():
         drsil_env.load(uncertainty="yes")
     with pytest.raises(ConfigError, match="seed must be a non-negative integer"):
         drsil_env.load(seed=-1)
-    with pytest.raises(ConfigError, match="law must be a InitialConditionConfig instance, got str"):
+    with pytest.raises(ConfigError, match="law must be an InitialConditionConfig, got str"):
         drsil_env.load(law="uniform")
-    with pytest.raises(ConfigError, match="task must be a TaskConfig instance, got str"):
+    with pytest.raises(ConfigError, match="task must be a TaskConfig, got str"):
         drsil_env.load(task="circle")
     with pytest.raises(ConfigError, match="flat_observation must be True or False, got 'no'"):
         drsil_env.load(flat_observation="no")

@@ -185,7 +185,8 @@ def test_an_interrupted_run_leaves_no_half_written_results(tmp_path, monkeypatch
     assert not [p for p in tmp_path.rglob("*") if ".tmp-" in p.name]  # no half-written stage or report
     monkeypatch.setattr(mc, "evaluate", real)
     assert main(["reproduce", "--out", str(out), "--seed", "1", *TINY]) == 0  # resumes
-    assert json.loads((out / "summary.json").read_text())["config"]["seed"] == 1
+    config = json.loads((out / "summary.json").read_text())["config"]
+    assert config["seed"] == 1 and config["demos"]["seed"] == 1  # the demonstrations as drawn (not demos.seed's 0)
 
 
 def test_bad_reproduce_options_fail_before_work(tmp_path, capsys):

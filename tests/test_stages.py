@@ -288,7 +288,7 @@ def test_an_out_that_is_a_symbolic_link_replaces_the_directory_it_points_to(tmp_
     assert (real / "summary.json").read_text() == '{"new": 1}' and not (real / "old.txt").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["link", "real"]  # no backup or temporary left
     out, stages = StageCache.for_results(link, None, "reproduce", log=lambda m: None)
-    assert out == real.resolve() and stages.root == real.resolve().parent / ".cache" / "real"
+    assert out == real.resolve() and stages.root == tmp_path / ".cache" / "link"  # the default, beside --out
 
 
 def test_the_key_changes_with_the_computing_packages_versions_not_with_the_thread_count(tmp_path, monkeypatch):
