@@ -367,6 +367,7 @@ def _suite_figures(tmp: Path, suite: Suite, rows: list[dict[str, Any]], first: d
             # One line per method, or per case (method and condition) when the suite has several conditions.
             several = len({(r.uncertain, r.l1) for r in suite.runs}) > 1
             save(sweep_figure(rows, x, metrics, group_key="case" if several else "method", title=suite.name,
+                              group_keys=[k for k in suite.sweep if k != x],
                               logx=all(isinstance(v, (int, float)) and v > 0 for v in suite.sweep[x]) and
                               max(suite.sweep[x]) / min(suite.sweep[x]) >= 10), tmp / f"{suite.name}.png")
     else:

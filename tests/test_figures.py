@@ -111,3 +111,36 @@ def test_the_plant_figure_draws_each_stored_interval():
         assert heights == pytest.approx([m["value"] for m in stored])
         segments = container.errorbar.lines[2][0].get_segments()
         assert [sorted(s[:, 1]) for s in segments] == [pytest.approx(m["ci95"]) for m in stored]
+
+
+def _line(fig, label_part):
+    (line,) = [ln for ln in fig.axes[0].get_lines() if label_part in ln.get_label()]
+    return line
+
+
+def test_a_lines_sweep_draws_one_line_per_other_swept_value_and_skips_null_seeds():
+    """Two swept keys: train.rho on x, one line per safety weight (they were averaged into one line). A
+    null metric of one seed leaves that seed out of the mean and the band (the band broke off where the
+    null seed came first, since min/max of a list holding NaN depend on its order)."""
+    rows = [r for r in _rows() if r["plant"] == "linear"]
+    fig = sweep_figure(rows, "train.rho", ["imitation_gap_mean"], group_keys=["train.safety_weight"])
+    labels = sorted(ln.get_label() for ln in fig.axes[0].get_lines())
+    assert labels == ["drs-tasil, safety_weight=0.45 (linear)", "drs-tasil, safety_weight=0.6 (linear)"]
+    # safety weight 0.6, rho 0.04: seed 1 is null, so the point is seed 0's value 0.14 (not NaN)
+    np.testing.assert_allclose(_line(fig, "=0.6").get_ydata(), [0.105, 0.14])
+    np.testing.assert_allclose(_line(fig, "=0.45").get_ydata(), [0.105, 0.145])
+    band = [c for c in fig.axes[0].collections][1].get_paths()[0].vertices
+    assert np.isfinite(band).all() and band[:, 0].max() == pytest.approx(0.04)
+    reordered = sweep_figure(rows[::-1], "train.rho", ["imitation_gap_mean"], group_keys=["train.safety_weight"])
+    np.testing.assert_allclose(_line(reordered, "=0.6").get_ydata(), [0.105, 0.14])
+
+
+def test_the_tradeoff_figure_keeps_conditions_apart():
+    rows = [r for r in _rows() if r["plant"] == "linear" and r["train.safety_weight"] == 0.45]
+    other = [{**r, "case": "drs_l1", "metrics": {**r["metrics"], "imitation_gap_mean": {"value": 1.0, "ci95": [1, 1]}}}
+             for r in rows]
+    fig = tradeoff_figure(rows + other, "imitation_gap_mean", "violation_rate", ["train.safety_weight"], "train.rho")
+    data = [c.lines[0] for c in fig.axes[0].containers]  # each errorbar's data line
+    xs = sorted(tuple(np.round(np.asarray(ln.get_xdata(), float), 6)) for ln in data)
+    assert xs == [(0.105, 0.145), (1.0, 1.0)]  # two lines, not the average of the two conditions
+    assert sorted(ln.get_label() for ln in data) == ["_nolegend_"] * 2 or len(data) == 2

@@ -5,6 +5,7 @@ Every figure is drawn headless (matplotlib's Agg backend) and written atomically
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 from typing import Any, Mapping, Optional, Sequence
@@ -187,12 +188,22 @@ def time_figure(evaluations: Mapping[str, Any], task: TaskConfig, title: str = "
     return fig
 
 
-def sweep_figure(rows: Sequence[Mapping[str, Any]], x_key: str, metrics: Sequence[str], group_key: str = "method",
-                 x_label: Optional[str] = None, title: str = "", logx: bool = False) -> plt.Figure:
-    """Metric vs a swept parameter, one line per (method, plant), spread over training seeds.
+def _over_seeds(values: Sequence[float]) -> tuple[float, float, float]:
+    """(mean, min, max) of the seeds' values that exist (a null metric, e.g. where every rollout diverged, is
+    left out: the diverged_rate panel shows it); NaN where none does."""
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    return (float(v.mean()), float(v.min()), float(v.max())) if v.size else (math.nan,) * 3
 
-    ``rows``: one per run, with keys x_key, group_key, "plant", "seed" and "metrics". The line is the
-    mean over seeds; the band spans the seeds' minimum and maximum. Where any rollout diverged, a
+
+def sweep_figure(rows: Sequence[Mapping[str, Any]], x_key: str, metrics: Sequence[str], group_key: str = "method",
+                 x_label: Optional[str] = None, title: str = "", logx: bool = False,
+                 group_keys: Sequence[str] = ()) -> plt.Figure:
+    """Metric vs a swept parameter, one line per (method, other swept values, plant), spread over training seeds.
+
+    ``rows``: one per run, with keys x_key, group_key, the ``group_keys`` (the other swept parameters),
+    "plant", "seed" and "metrics". The line is the mean over seeds; the band spans the seeds' minimum and
+    maximum (both over the seeds with a value). Where any rollout diverged, a
     ``diverged_rate`` panel is added (unless asked for already): the safety metrics count a diverged
     rollout only over its finite record and the gap and tracking metrics leave it out, so without
     that panel a sweep into divergence would look benign.
@@ -203,18 +214,21 @@ def sweep_figure(rows: Sequence[Mapping[str, Any]], x_key: str, metrics: Sequenc
     if "diverged_rate" not in metrics and any(_v(r["metrics"]["diverged_rate"]) > 0 for r in rows):
         metrics = [*metrics, "diverged_rate"]
     fig, axes = plt.subplots(1, len(metrics), figsize=(5 * len(metrics), 4))
-    groups = sorted({(r[group_key], r["plant"]) for r in rows})
+    def group(r: Mapping[str, Any]) -> tuple[Any, ...]:
+        return (r[group_key], *(r.get(k) for k in group_keys))
+
+    groups = sorted({(group(r), r["plant"]) for r in rows}, key=str)
     # One colour per group, one line style per plant (solid: linear, dashed: the rigid body).
-    colours = {g: f"C{i % 10}" for i, g in enumerate(sorted({g for g, _ in groups}))}
+    colours = {g: f"C{i % 10}" for i, g in enumerate(sorted({g for g, _ in groups}, key=str))}
     for ax, key in zip(np.atleast_1d(axes), metrics):
         for g, plant in groups:
-            sel = [r for r in rows if r[group_key] == g and r["plant"] == plant]
+            sel = [r for r in rows if group(r) == g and r["plant"] == plant]
             xs = sorted({r[x_key] for r in sel})
-            vals = [[_v(r["metrics"][key]) for r in sel if r[x_key] == x] for x in xs]
-            mean = [np.mean(v) for v in vals]
+            mean, lo, hi = zip(*(_over_seeds([_v(r["metrics"][key]) for r in sel if r[x_key] == x]) for x in xs))
             ls = "-" if plant == "linear" else "--"
-            ax.plot(xs, mean, marker="o", ls=ls, color=colours[g], label=f"{g} ({plant})")
-            ax.fill_between(xs, [min(v) for v in vals], [max(v) for v in vals], alpha=0.12, color=colours[g])
+            name = ", ".join([str(g[0]), *(f"{k.split('.')[-1]}={v}" for k, v in zip(group_keys, g[1:]))])
+            ax.plot(xs, mean, marker="o", ls=ls, color=colours[g], label=f"{name} ({plant})")
+            ax.fill_between(xs, lo, hi, alpha=0.12, color=colours[g])
         ax.set_xlabel(x_label or x_key)
         ax.set_title(key)
         if logx:
@@ -252,29 +266,30 @@ def seeds_figure(rows: Sequence[Mapping[str, Any]], metrics: Sequence[str], titl
 
 def tradeoff_figure(rows: Sequence[Mapping[str, Any]], metric_x: str, metric_y: str, group_keys: Sequence[str],
                     label_key: str, title: str = "") -> plt.Figure:
-    """The safety/performance trade-off: metric_y vs metric_x, one line per group and plant.
+    """The safety/performance trade-off: metric_y vs metric_x, one line per case, group and plant.
 
-    Points along a line follow ``label_key`` (e.g. rho), lines differ in ``group_keys`` (e.g. lambda);
-    each point is the mean over training seeds, with the seeds' range as error bars.
+    Points along a line follow ``label_key`` (e.g. rho), lines differ in ``group_keys`` (e.g. lambda) and
+    case (method and condition); each point is the mean over training seeds, with the seeds' range as
+    error bars (both over the seeds with a value).
     """
     fig, ax = plt.subplots(figsize=(6.5, 5))
-    groups = sorted({(tuple(r.get(k) for k in group_keys), r["plant"], r["method"]) for r in rows}, key=str)
-    for g, plant, method in groups:
+    groups = sorted({(tuple(r.get(k) for k in group_keys), r["plant"], r["case"]) for r in rows}, key=str)
+    for g, plant, case in groups:
         sel = [r for r in rows if tuple(r.get(k) for k in group_keys) == g and r["plant"] == plant
-               and r["method"] == method]
+               and r["case"] == case]
         labels = sorted({r[label_key] for r in sel})
         xs, ys, xe, ye = [], [], [], []
         for lab in labels:
-            vx = [_v(r["metrics"][metric_x]) for r in sel if r[label_key] == lab]
-            vy = [_v(r["metrics"][metric_y]) for r in sel if r[label_key] == lab]
-            xs.append(np.mean(vx))
-            ys.append(np.mean(vy))
-            xe.append([np.mean(vx) - min(vx), max(vx) - np.mean(vx)])
-            ye.append([np.mean(vy) - min(vy), max(vy) - np.mean(vy)])
+            mx, lx, hx = _over_seeds([_v(r["metrics"][metric_x]) for r in sel if r[label_key] == lab])
+            my, ly, hy = _over_seeds([_v(r["metrics"][metric_y]) for r in sel if r[label_key] == lab])
+            xs.append(mx)
+            ys.append(my)
+            xe.append([mx - lx, hx - mx])
+            ye.append([my - ly, hy - my])
         name = ", ".join(f"{k.split('.')[-1]}={v}" for k, v in zip(group_keys, g))
         line = ax.errorbar(xs, ys, xerr=np.array(xe).T, yerr=np.array(ye).T, marker="o",
                            ls="-" if plant == "linear" else "--", capsize=2,
-                           label=f"{method} {name} ({plant})".strip())
+                           label=f"{case} {name} ({plant})".strip())
         for x, y, lab in zip(xs, ys, labels):
             ax.annotate(f"{label_key.split('.')[-1]}={lab:g}", (x, y), fontsize=7, xytext=(3, 3),
                         textcoords="offset points", color=line.lines[0].get_color())
