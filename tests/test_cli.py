@@ -39,6 +39,15 @@ def test_evaluate_expert_nominal(tmp_path, capsys):
         assert f["positions"].shape == (4, 301, 3)
 
 
+def test_evaluate_measures_the_gap_against_the_settings_expert(tmp_path, capsys):
+    """The expert evaluated against itself: a gap of 0 with other gains too (the reference was the default
+    expert's, so other gains gave a gap of 1.3 cm)."""
+    gains = ["--set", "expert.altitude_gain=0.6", "--set", "expert.radial_gain=0.3"]
+    assert main(["evaluate", "--n", "3", "--out", str(tmp_path / "ev"), "--set", "timing.horizon=3.0", *gains]) == 0
+    m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
+    assert m["imitation_gap_mean"]["value"] < 1e-12 and m["config"]["expert"]["altitude_gain"] == 0.6
+
+
 def test_bad_settings_fail_before_work(tmp_path, capsys):
     assert main(["demos", "--out", str(tmp_path / "x.npz"), "--set", "timing.dt=0.03"]) == 2
     err = capsys.readouterr().err

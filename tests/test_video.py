@@ -459,3 +459,13 @@ def test_l1_config_is_built_lazily():
     from drsil_mj.presentation.cmd_render import _l1_config
 
     assert isinstance(_l1_config({}), L1Config)
+
+
+def test_a_diverging_shown_rollout_is_logged_not_a_crash(tmp_path, capsys, backend):
+    """Every rollout diverged (the default --n 1): the gap is null, and the log line said so with a TypeError."""
+    args = ["render", "--uncertain", "--set", "uncertainty.amplitude_scale=3", "--set", "timing.horizon=4",
+            "--duration", "1", "--width", "64", "--height", "48", "--fps", "5", "--out", str(tmp_path / "d.gif")]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "imitation gap mean n/a m" in out and "diverged yes" in out
+    assert _read(tmp_path / "d.gif").shape == (5, 48, 64, 3)

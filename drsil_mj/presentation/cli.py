@@ -128,11 +128,16 @@ def _evaluate_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--n", type=int, default=100, help="number of rollouts (default 100)")
 
 
-def _load_planner(spec: str, cfg: dict[str, Any]) -> Any:
+def _expert(cfg: dict[str, Any]) -> Any:
+    """The expert of the settings: the planner of ``--policy expert`` and the imitation gaps' reference."""
     from ..planner.expert import ExpertPlanner
 
+    return ExpertPlanner(cfg["task"], cfg["expert"], cfg["timing"].planner_period)
+
+
+def _load_planner(spec: str, cfg: dict[str, Any]) -> Any:
     if spec == "expert":
-        return ExpertPlanner(cfg["task"], cfg["expert"], cfg["timing"].planner_period)
+        return _expert(cfg)
     from ..learning.checkpoint import load_policy, load_run_config
 
     policy = load_policy(spec)
@@ -175,7 +180,7 @@ def _evaluate_run(args: argparse.Namespace) -> int:
     plant_options = {"config": cfg["mujoco"]} if args.plant == "mujoco" and "mujoco" in cfg else None
     ev = evaluate(planner, model=model, task=cfg["task"], plant=args.plant,
                   uncertainty=cfg["uncertainty"] if args.uncertain else None, l1=l1, n=args.n, seed=seed,
-                  plant_options=plant_options, progress=True)
+                  expert=_expert(cfg), plant_options=plant_options, progress=True)
     ev.metrics["config"] = {"policy": args.policy, "plant": args.plant, "uncertain": args.uncertain,
                             "l1": args.l1, **{k: v.to_dict() for k, v in cfg.items()}}
     plant_info = {k: v for k, v in ev.trajectory.info.items() if not isinstance(v, np.ndarray)}

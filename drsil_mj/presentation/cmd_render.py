@@ -16,6 +16,7 @@ numbers are of the same runs. Every option is checked before any work starts.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 from typing import Any, Optional
@@ -140,6 +141,11 @@ def _planner(spec: str, cfg: dict[str, Any]) -> Any:
                           f"which is not available: {e}") from e
 
 
+def _g(value: Any, digits: int = 4) -> str:
+    """A metric for the log: n/a where it is null or NaN (e.g. the gap of rollouts that all diverged)."""
+    return "n/a" if value is None or not math.isfinite(value) else f"{value:.{digits}g}"
+
+
 def _describe(policy: str, uncertain: bool, l1: bool) -> str:
     name = "Expert" if policy == "expert" else Path(policy).name
     return f"{name}{' + L1-DRAC' if l1 else ''}, {'with' if uncertain else 'no'} uncertainty"
@@ -180,6 +186,9 @@ def run(args: argparse.Namespace) -> int:
     model = UAVModel(cfg["uav"], cfg["timing"])
     robust_spec = args.robust_policy or args.policy
     planners = {args.policy: _planner(args.policy, cfg)}
+    from .cli import _expert
+
+    expert = _expert(cfg)  # the imitation gaps' reference: the settings' expert, as the evaluate verb's
     if any(c[3] for c in cases) and robust_spec not in planners:
         planners[robust_spec] = _planner(robust_spec, cfg)
     paper_captions = args.policy != "expert" and args.robust_policy is not None
@@ -190,15 +199,15 @@ def run(args: argparse.Namespace) -> int:
         spec = robust_spec if robust else args.policy
         ev = evaluate(planners[spec], model=model, task=cfg["task"], plant="mujoco",
                       uncertainty=cfg["uncertainty"] if uncertain else None, l1=l1 if with_l1 else None,
-                      n=args.n, seed=seed, plant_options={"config": cfg["mujoco"]}, progress=True)
+                      n=args.n, seed=seed, expert=expert, plant_options={"config": cfg["mujoco"]}, progress=True)
         caption = PANEL_TITLES[label] if (args.mosaic and paper_captions) else _describe(spec, uncertain, with_l1)
         m = ev.metrics
         print(f"{label or 'evaluation'} ({caption}; mujoco, n = {args.n}, seed {seed}): violation rate "
-              f"{m['violation_rate']['value']:.3g}, imitation gap mean {m['imitation_gap_mean']['value']:.4g} m, "
-              f"max violation {m['max_violation']['value']:.4g} m, diverged rate {m['diverged_rate']['value']:.3g}")
+              f"{_g(m['violation_rate']['value'], 3)}, imitation gap mean {_g(m['imitation_gap_mean']['value'])} m, "
+              f"max violation {_g(m['max_violation']['value'])} m, diverged rate {_g(m['diverged_rate']['value'], 3)}")
         st = ev.stats
         for i in rollouts:
-            print(f"  shown: rollout {i}: imitation gap {st.imitation_gap[i]:.4g} m, max violation "
+            print(f"  shown: rollout {i}: imitation gap {_g(st.imitation_gap[i])} m, max violation "
                   f"{st.max_violation[i]:.4g} m, time outside {100 * st.violation_time_fraction[i]:.1f} %, "
                   f"diverged {'yes' if st.diverged[i] else 'no'}")
             text = caption if args.mosaic else (f"{caption}, rollout {i}" if len(rollouts) > 1 else None)
