@@ -175,7 +175,8 @@ def rollout(
       planner: ``act(s) -> a`` on numpy, or a torch module s -> a.
       x0: (N, 12) initial states. d0: (N, 4) initial references (default: x0's
         position and yaw, DESIGN.md).
-      plant: "linear", "mujoco", or a Plant instance built for N rollouts.
+      plant: "linear", "mujoco", or a Plant instance built for N rollouts (with its own uncertainty:
+        ``uncertainty`` must then be None).
       uncertainty: an UncertaintyConfig (sampled from ``seed``), a realization, or
         None for none (the nominal deterministic system).
       l1: None, or an ``L1Config`` to augment the input with L1-DRAC (eq. 7).
@@ -194,6 +195,9 @@ def rollout(
         raise ValueError(f"d0 must have shape ({n}, 4), got {d.shape}")
     if not (np.isfinite(x0).all() and np.isfinite(d).all()):
         raise ValueError("x0 and d0 must be finite")
+    if not isinstance(plant, str) and uncertainty is not None:
+        raise ConfigError("uncertainty is given to a plant when it is made: a Plant instance carries its own, so "
+                          "pass uncertainty=None with it (or pass the plant's name, e.g. plant='linear')")
     planner_obj = as_planner(planner)
     act = planner_obj.act
     reset = getattr(planner_obj, "reset", None)

@@ -86,3 +86,21 @@ def test_the_interval_is_a_95_percent_interval_of_the_mean():
         half = 1.96 * v.std(ddof=1) / math.sqrt(n)
         assert (hi - lo) / (2 * half) == pytest.approx(1.0, abs=0.15), key
         assert abs((lo + hi) / 2 - v.mean()) < 0.15 * half, key
+
+
+def test_a_small_bootstrap_and_a_bad_n_bootstrap():
+    """One resample that misses the only rollout with data crashed in np.percentile (an empty list); a
+    negative or fractional n_bootstrap is refused by name before any work."""
+    from drsil_mj.config import ConfigError
+
+    nan, zero = np.array([np.nan] * 4 + [0.3]), np.zeros(5)
+    stats = PerRollout(imitation_gap=nan, violated=zero, violation_time_fraction=zero, max_violation=zero,
+                       tracking_mse=nan, diverged=np.isnan(nan), tracking_mse_far=nan, imitation_gap_far=nan)
+    for seed in range(20):  # some seeds' single resample misses rollout 4
+        m = summarize(stats, seed=seed, n_bootstrap=1)
+        assert m["imitation_gap_mean"]["value"] == pytest.approx(0.3)
+        assert m["imitation_gap_mean"]["ci95"] == [pytest.approx(0.3)] * 2
+    assert summarize(stats, seed=0, n_bootstrap=0)["imitation_gap_mean"]["ci95"] == [pytest.approx(0.3)] * 2
+    for bad in (-5, 2.5, True):
+        with pytest.raises(ConfigError, match="summarize.n_bootstrap must be an integer >= 0"):
+            summarize(stats, seed=0, n_bootstrap=bad)

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from drsil_mj.config import ConfigError
 from drsil_mj.plant.uncertainty import UncertaintyConfig
 from drsil_mj.rollout import RolloutConfig, _out_of_bounds, bad_states, rollout
 
@@ -164,6 +165,16 @@ def test_transient_excursion_is_flagged_whatever_the_other_rollouts_do(model):
     x0 = np.zeros((3, 12))
     tr = rollout(model, Hold(), x0, plant=Kick(LinearPlant(model, 3)))
     assert tr.diverged.tolist() == [True, False, False] and tr.diverged_step[0] == 13
+
+
+def test_a_plant_instance_with_an_uncertainty_is_refused(model):
+    """A Plant instance carries its own uncertainty: one given beside it was sampled and dropped (a nominal
+    run that looked uncertain)."""
+    from drsil_mj.plant.linear import LinearPlant
+
+    with pytest.raises(ConfigError, match="a Plant instance carries its own, so pass uncertainty=None"):
+        rollout(model, lambda s: np.zeros((s.shape[0], 4)), np.zeros((3, 12)), plant=LinearPlant(model, 3),
+                uncertainty=UncertaintyConfig(), seed=1)
 
 
 def test_metrics_skip_empty_windows_but_count_the_divergence(model, task):

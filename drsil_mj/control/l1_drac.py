@@ -39,7 +39,9 @@ where G is the map from an uncertainty held over the step to the state increment
 Euler, int_0^h e^{A_mu s} ds for zero-order hold). This is the exact solution of the
 predictor-error ODE X_tilde' = -lambda_s X_tilde + Lambda_hat - sigma(t) when sigma is held
 over the step, as it is in the Euler-Maruyama scheme, and with no uncertainty it keeps
-X_tilde, Lambda_hat and U_L1 identically zero.
+X_tilde, Lambda_hat and U_L1 identically zero on a plant whose nominal step F is exact (the
+linear plant); on the rigid body, the departure of its dynamics from the linear model is an
+uncertainty like any other.
 """
 
 from __future__ import annotations

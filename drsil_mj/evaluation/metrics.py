@@ -45,6 +45,7 @@ from typing import Any
 
 import numpy as np
 
+from ..config import check_int
 from ..rollout import Trajectory
 from ..seeding import generator
 from ..task import TaskConfig
@@ -127,8 +128,11 @@ _STATISTICS = {
 def summarize(stats: PerRollout, seed: int, n_bootstrap: int = 1000) -> dict[str, Any]:
     """Every metric as {"value", "ci95": [low, high]}, plus n_rollouts, n_diverged, seed.
 
-    A metric no rollout has finite data for (all diverged before its window) is null.
+    A metric no rollout has finite data for (all diverged before its window) is null. The interval is the
+    percentile bootstrap over ``n_bootstrap`` resamples of the rollouts (an integer >= 0); with 0, or where
+    no resample holds a rollout with data, it is the degenerate [value, value].
     """
+    n_bootstrap = check_int("summarize", "n_bootstrap", n_bootstrap, minimum=0)
     n = len(stats.diverged)
     rng = generator(seed, "evaluate", 2_000_000)
     idx = rng.integers(0, n, size=(n_bootstrap, n))
@@ -140,7 +144,7 @@ def summarize(stats: PerRollout, seed: int, n_bootstrap: int = 1000) -> dict[str
             out[key] = {"value": None, "ci95": [None, None]}  # JSON null: no rollout has data here
             continue
         value = float(fn(v[finite]))
-        boot = [fn(v[i][finite[i]]) for i in idx if finite[i].any()] if n_bootstrap else [value]
+        boot = [fn(v[i][finite[i]]) for i in idx if finite[i].any()] or [value]
         lo, hi = np.percentile(np.array(boot), [2.5, 97.5])
         out[key] = {"value": value, "ci95": [float(lo), float(hi)]}
     out["n_rollouts"] = int(n)

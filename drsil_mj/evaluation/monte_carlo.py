@@ -18,6 +18,7 @@ from typing import Any, Optional
 
 import numpy as np
 
+from ..config import check_int
 from ..initial_conditions import EVAL_LAW, InitialConditionConfig, sample_initial_conditions
 from ..io import atomic_path, write_json
 from ..model import UAVModel
@@ -113,7 +114,13 @@ def evaluate(
     plant_options: Optional[dict[str, Any]] = None,
     progress: bool = False,
 ) -> Evaluation:
-    """Run ``planner`` for N seeded rollouts and compute every metric."""
+    """Run ``planner`` for N seeded rollouts and compute every metric.
+
+    ``n_bootstrap`` (an integer >= 0) sizes the metrics' bootstrap intervals (0: [value, value]);
+    ``expert`` is the imitation gaps' reference planner (default: the expert of the default
+    ``ExpertConfig``; pass yours where its gains differ).
+    """
+    check_int("evaluate", "n_bootstrap", n_bootstrap, minimum=0)  # before the rollouts
     x0, d0 = sample_initial_conditions(law, task, n, seed, "evaluate")
     ref = expert_reference(model, task, x0, d0, expert)
     traj = rollout(model, planner, x0, d0, plant=plant, uncertainty=uncertainty, l1=l1, seed=seed,
