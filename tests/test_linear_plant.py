@@ -193,3 +193,24 @@ def test_advance_equals_stepping_bit_for_bit(model, rng):
         b.close()
         np.testing.assert_array_equal(whole, steps)
         assert a.t == b.t == pytest.approx(23 * model.dt)
+
+
+def test_bad_input_is_refused_as_on_the_rigid_body():
+    """The linear plant checks what the MuJoCo plant checks (n=0 was accepted, 2.7 truncated, a NaN x0 taken,
+    a step before reset ran from zeros, and a U of shape (4,) was broadcast to every rollout)."""
+    from drsil_mj.config import ConfigError
+
+    model = UAVModel()
+    for n in (0, 2.7, -1, True):
+        with pytest.raises(ConfigError, match="LinearPlant.n must be an integer >= 1"):
+            LinearPlant(model, n)
+    plant = LinearPlant(model, 2)
+    with pytest.raises(RuntimeError, match="reset"):
+        plant.step(np.zeros((2, 4)))
+    with pytest.raises(ValueError, match="x0 must be finite"):
+        plant.reset(np.full((2, 12), np.nan))
+    plant.reset(np.zeros((2, 12)))
+    for U in (np.zeros(4), np.zeros((1, 4)), np.zeros((2, 3))):
+        with pytest.raises(ValueError, match=r"U must have shape \(2, 4\)"):
+            plant.step(U)
+    assert plant.step(np.zeros((2, 4))).shape == (1, 2, 12)

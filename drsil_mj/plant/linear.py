@@ -29,6 +29,7 @@ from typing import Optional
 
 import numpy as np
 
+from ..config import check_int
 from ..model import UAVModel
 from .noise import BrownianIncrements
 from .uncertainty import SinusoidGrid, Uncertainty
@@ -45,11 +46,11 @@ class LinearPlant:
     def __init__(self, model: UAVModel, n: int, uncertainty: Uncertainty | None = None, *, seed: int = 0,
                  purpose: str = "evaluate", block: int = 100, background: bool = True) -> None:
         self.model = model
-        self.n = int(n)
+        self.n = check_int("LinearPlant", "n", n)
         self.dt = model.dt
         self.uncertainty = unc = uncertainty if uncertainty is not None else Uncertainty(aleatoric=False)
         self.seed, self.purpose = seed, purpose
-        self._block = int(block)
+        self._block = check_int("LinearPlant", "block", block)
         self._background = background
         self._AT = np.ascontiguousarray(model.A.T)
         self._BT = np.ascontiguousarray(model.B.T)
@@ -71,6 +72,7 @@ class LinearPlant:
         self.t = 0.0
         self._k = 0
         self._x = np.zeros((self.n, 12))
+        self._ready = False  # reset() sets the initial state
         self._noise: Optional[BrownianIncrements] = None
         self._pool: Optional[ThreadPoolExecutor] = None
         self._next: Optional[Future] = None
@@ -99,7 +101,10 @@ class LinearPlant:
         x0 = np.asarray(x0, dtype=float)
         if x0.shape != (self.n, 12):
             raise ValueError(f"x0 must have shape ({self.n}, 12), got {x0.shape}")
+        if not np.isfinite(x0).all():
+            raise ValueError("x0 must be finite")
         self.close()
+        self._ready = True
         self.t = 0.0
         self._k = 0
         self._noise = BrownianIncrements(self.seed, self.n, self.model.n_w, self.dt, self.purpose,
@@ -145,6 +150,10 @@ class LinearPlant:
         Written into ``out`` (steps, N, 12) when given: the closed loop passes its record, so
         each step's product lands there directly.
         """
+        if not self._ready:
+            raise RuntimeError("call reset(x0) before step()")
+        if np.shape(U) != (self.n, 4):
+            raise ValueError(f"U must have shape ({self.n}, 4), got {np.shape(U)}")
         out = np.empty((steps, self.n, 12)) if out is None else out
         if not self._fast:
             for i in range(steps):

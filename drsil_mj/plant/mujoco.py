@@ -732,6 +732,8 @@ class MujocoPlant:
         """Advance by dt with U (N, 4) held; returns the (substeps, N, 12) states after each physics step."""
         if not self._ready:
             raise RuntimeError("call reset(x0) before step()")
+        if np.shape(U) != (self.n, 4):
+            raise ValueError(f"U must have shape ({self.n}, 4), got {np.shape(U)}")
         N, sub, k = self.n, self.substeps, self._k
         if out is None:
             out = np.empty((sub, N, 12))
