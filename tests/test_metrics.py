@@ -104,3 +104,39 @@ def test_a_small_bootstrap_and_a_bad_n_bootstrap():
     for bad in (-5, 2.5, True):
         with pytest.raises(ConfigError, match="summarize.n_bootstrap must be an integer >= 0"):
             summarize(stats, seed=0, n_bootstrap=bad)
+
+
+def test_an_evaluation_round_trips_through_its_files(tmp_path):
+    """Evaluation.load gives back the saved metrics and statistics exactly, the states at the control steps,
+    the first NaN control step of a diverged rollout (physics step 69 of 5 per control step is control step 14,
+    not 13, whose state is finite), and the expert reference with its own flags (it had the policy's)."""
+    from drsil_mj.evaluation.monte_carlo import Evaluation, evaluate
+    from drsil_mj.model import UAVModel
+    from drsil_mj.task import TaskConfig
+    from drsil_mj.timing import TimingConfig
+
+    from drsil_mj.planner.expert import ExpertPlanner
+
+    expert = ExpertPlanner(TaskConfig())
+
+    class Runaway:
+        def act(self, s):
+            a = expert.act(s)
+            a[0, 0] += 0.5  # rollout 0's reference runs away: it tilts out of bounds inside a control step
+            return a
+
+    model = UAVModel(timing=TimingConfig(horizon=3.0))
+    ev = evaluate(Runaway(), model=model, task=TaskConfig(), plant="mujoco", n=3, seed=1, n_bootstrap=20)
+    back = Evaluation.load(ev.save(tmp_path / "ev"))
+    assert back.metrics == ev.metrics
+    for f in ("imitation_gap", "violated", "diverged", "max_violation"):
+        np.testing.assert_array_equal(getattr(back.stats, f), getattr(ev.stats, f))
+    tr, sub = ev.trajectory, ev.trajectory.substeps
+    np.testing.assert_array_equal(back.trajectory.x, tr.control_states)
+    assert tr.diverged.tolist() == [True, False, False] and tr.diverged_step[0] % sub  # mid-control-step
+    c = back.trajectory.diverged_step[0]
+    assert c == -(-tr.diverged_step[0] // sub) and back.trajectory.diverged_step[1:].tolist() == [-1, -1]
+    assert np.isfinite(back.trajectory.x[0, c - 1]).all() and not np.isfinite(back.trajectory.x[0, c]).all()
+    assert not back.expert.diverged.any() and (back.expert.diverged_step == -1).all()
+    np.testing.assert_array_equal(back.expert.x, ev.expert.control_states)
+    assert np.isnan(back.expert.a).all() and back.expert.a.shape == ev.expert.a.shape

@@ -236,3 +236,19 @@ def test_the_readme_table_is_the_committed_summary():
                                      (rmse_far, m["tracking_rmse_far"]["value"], 3)):
             assert float(shown) == round(exact, digits), (plant, case, shown, exact)
         assert int(diverged) == m["n_diverged"]
+
+
+def test_the_csv_writes_a_null_metric_as_an_empty_cell_and_numbers_exactly():
+    import csv
+    import io as _io
+
+    from drsil_mj.evaluation.metrics import METRIC_KEYS
+    from drsil_mj.evaluation.summary import summary_csv
+
+    metrics = {k: {"value": 0.1 + i / 3, "ci95": [0.05, 0.9 + i]} for i, k in enumerate(METRIC_KEYS)}
+    metrics["tracking_rmse"] = {"value": None, "ci95": [None, None]}  # a horizon of 2 s or less
+    d = {"cases": [{"plant": "linear", "case": "tasil_nominal",
+                    "metrics": {**metrics, "n_rollouts": 3, "n_diverged": 0, "seed": 0}}]}
+    (row,) = csv.DictReader(_io.StringIO(summary_csv(d)))
+    assert row["tracking_rmse"] == row["tracking_rmse_ci_low"] == row["tracking_rmse_ci_high"] == ""  # was "None"
+    assert float(row["imitation_gap_mean"]) == metrics["imitation_gap_mean"]["value"]  # repr: every digit

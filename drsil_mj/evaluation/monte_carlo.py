@@ -73,7 +73,9 @@ class Evaluation:
 
     @classmethod
     def load(cls, directory: "str | os.PathLike[str]") -> "Evaluation":
-        """Read what :meth:`save` wrote. The trajectories come back at the control steps (x every dt)."""
+        """Read what :meth:`save` wrote. The trajectories come back at the control steps (x every dt), and a
+        diverged rollout's ``diverged_step`` becomes the first control step of its NaN record. The expert's
+        planner states and actions are not saved: they come back NaN."""
         d = Path(directory)
         metrics = json.loads((d / "metrics.json").read_text())
         with np.load(d / "trajectories.npz", allow_pickle=False) as f:
@@ -81,14 +83,21 @@ class Evaluation:
         sub = int(z["substeps"])
         t_ctrl = z["t"][::sub]
 
-        def traj(x: np.ndarray, u_l1: Optional[np.ndarray]) -> Trajectory:
-            return Trajectory(plant=str(z["plant"]), t=t_ctrl, x=x, t_planner=z["t_planner"], s=z["s"], a=z["a"],
-                              steps_per_planner=int(z["steps_per_planner"]), substeps=1, diverged=z["diverged"],
-                              diverged_step=z["diverged_step"] // sub, u_l1=u_l1)
+        def traj(x: np.ndarray, u_l1: Optional[np.ndarray], s: np.ndarray, a: np.ndarray, diverged: np.ndarray,
+                 step: np.ndarray) -> Trajectory:
+            """``step``: the first control step of the NaN record (the loaded grid's physics step), -1 if none."""
+            return Trajectory(plant=str(z["plant"]), t=t_ctrl, x=x, t_planner=z["t_planner"], s=s, a=a,
+                              steps_per_planner=int(z["steps_per_planner"]), substeps=1, diverged=diverged,
+                              diverged_step=step, u_l1=u_l1)
 
         stats = PerRollout(**{f.name: z[f"stat_{f.name}"] for f in dataclasses.fields(PerRollout)})
-        return cls(metrics=metrics, stats=stats, trajectory=traj(z["x"], z.get("u_l1")),
-                   expert=traj(z["expert_x"], None))
+        step = z["diverged_step"]  # a physics step: its control step rounds up (the last one before is finite)
+        policy = traj(z["x"], z.get("u_l1"), z["s"], z["a"], z["diverged"], np.where(step < 0, -1, -(-step // sub)))
+        ex = z["expert_x"]
+        bad = ~np.isfinite(ex).all(-1)
+        expert = traj(ex, None, np.full_like(z["s"], np.nan), np.full_like(z["a"], np.nan), bad.any(1),
+                      np.where(bad.any(1), bad.argmax(1), -1))
+        return cls(metrics=metrics, stats=stats, trajectory=policy, expert=expert)
 
 
 def expert_reference(model: UAVModel, task: TaskConfig, x0: np.ndarray, d0: np.ndarray,

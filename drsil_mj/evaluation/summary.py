@@ -97,7 +97,7 @@ def validate_summary(d: Any) -> None:
 
 
 def summary_csv(d: Mapping[str, Any]) -> str:
-    """One row per (plant, case): value, low and high of every metric."""
+    """One row per (plant, case): value, low and high of every metric (an empty cell where it is null)."""
     buf = io.StringIO()
     extra = sorted({k for c in d["cases"] for k in c if k not in ("plant", "case", "metrics")})
     cols = ["plant", "case", *extra]
@@ -110,7 +110,7 @@ def summary_csv(d: Mapping[str, Any]) -> str:
         m = c["metrics"]
         row = [c["plant"], c["case"], *[c.get(k, "") for k in extra]]
         for k in METRIC_KEYS:
-            row += [repr(m[k]["value"]), repr(m[k]["ci95"][0]), repr(m[k]["ci95"][1])]
+            row += ["" if v is None else repr(v) for v in (m[k]["value"], *m[k]["ci95"])]
         row += [m["n_rollouts"], m["n_diverged"], m["seed"]]
         w.writerow(row)
     return buf.getvalue()
