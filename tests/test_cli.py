@@ -205,6 +205,7 @@ def test_calibrate_gives_the_rho_a_that_training_uses(tmp_path, capsys):
              "--set", "train.rho_a_noise=4", "--seed", "2"]
     run = tmp_path / "run"
     assert main(["train", "--out", str(run), "--iterations", "2", "--no-progress", *small]) == 0
+    assert "samples; tasil does not use rho_L (rho_L = " in capsys.readouterr().out  # (it printed rho_L's terms)
     assert main(["calibrate", "--policy", str(run), "--out", str(tmp_path / "c.json"), "--set", "rho.n_initial=1",
                  "--set", "rho.n_samples=20", "--set", "rho.n_bootstrap=5", "--set", "timing.horizon=2.0",
                  *small]) == 0

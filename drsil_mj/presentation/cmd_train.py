@@ -101,6 +101,7 @@ def run(args: argparse.Namespace) -> int:
 
     from ..demos import Demonstrations, generate_demonstrations
     from ..io import check_output_directory
+    from ..learning.methods import ROBUST_METHODS
     from ..learning.train import resolve_device, train
     from ..model import UAVModel
     from ..planner.expert import ExpertPlanner
@@ -132,9 +133,12 @@ def run(args: argparse.Namespace) -> int:
                    task=cfg["task"], expert=expert, demos_source=source, progress=not args.no_progress)
     final = result.log[-1]
     terms = ", ".join(f"{k} {v:.4g}" for k, v in final.items() if k not in ("iteration", "lr"))
+    rho = (f"rho_L = {result.rho['rho_L']:.4g} m (rho {result.rho['rho']:.4g} + rho_a {result.rho['rho_a']:.4g}, "
+           f"{result.rho['rho_a_source']})")
+    if train_cfg.method not in ROBUST_METHODS:  # recorded in config.json all the same, for comparison
+        rho = f"{train_cfg.method} does not use rho_L ({rho.split(' (')[0]}, recorded)"
     print(f"trained {train_cfg.method} (p = {train_cfg.order}) for {train_cfg.iterations} iterations on "
-          f"{demos.n_samples} samples; rho_L = {result.rho['rho_L']:.4g} m "
-          f"(rho {result.rho['rho']:.4g} + rho_a {result.rho['rho_a']:.4g}, {result.rho['rho_a_source']})")
+          f"{demos.n_samples} samples; {rho}")
     print(f"final: {terms}")
     print(f"wrote {result.run_dir / 'policy.pt'}, config.json and log.csv")
     return 0
