@@ -8,6 +8,7 @@ thread so that a busy machine does not stall the intra-op thread pool.
 import copy
 import csv
 import json
+import math
 import warnings
 
 import numpy as np
@@ -262,6 +263,14 @@ def test_corrupted_or_missing_checkpoints_are_clear_errors(run_dir, tmp_path):
     with pytest.raises(ValueError, match=r"another dtype than config.json's train.policy.dtype = 'float32': "
                                          r"input_mean \(float64\)"):
         load_policy(bad)
+    # A NaN weight or a zero input_std (the policy's own constructor refuses it) loaded and flew NaN actions.
+    nan_weight = {k: (torch.full_like(v, math.nan) if k.endswith("weight") else v) for k, v in state.items()}
+    for damaged, name in ((nan_weight, "net.0.weight"), ({**state, "input_std": torch.zeros_like(state["input_std"])},
+                                                          "input_std (not > 0)")):
+        torch.save(damaged, bad / "policy.pt")
+        with pytest.raises(ValueError, match="non-finite or invalid tensors: ") as e:
+            load_policy(bad)
+        assert name in str(e.value)
     torch.save({"policy": Exploit()}, bad / "policy.pt")  # an arbitrary pickled object
     with pytest.raises(ValueError, match="not a readable policy checkpoint"):
         load_policy(bad)
@@ -370,3 +379,21 @@ def test_the_command_line_says_the_warning_in_one_line(tmp_path, capsys):
     lines = [ln for ln in capsys.readouterr().err.splitlines() if "warning" in ln.lower() or ".py" in ln]
     assert len(lines) == 1 and lines[0].startswith("drsil-mj train: warning: rho_L = 1 tightens"), lines
     assert lines[0].endswith("(TightenedSetWarning)")
+
+
+def test_rho_a_is_estimated_over_the_demonstrations_law():
+    """rho.py says the estimate uses the demonstrations' law: train drew rho_a's initial conditions from the
+    default law whatever law the demonstrations came from."""
+    from drsil_mj.initial_conditions import DEMO_LAW, InitialConditionConfig
+    from drsil_mj.learning.rho import estimate_rho_a
+    from drsil_mj.model import UAVModel
+    from drsil_mj.planner.expert import ExpertPlanner
+    from drsil_mj.task import TaskConfig
+
+    law = InitialConditionConfig(radial_halfwidth=0.0, angle_range=(2.0, 3.0))
+    demos = generate_demonstrations(DemoConfig(n_rollouts=2, steps=10, initial=law))
+    res = train(TrainConfig(method="tasil", iterations=1, rho_a_initial=3, rho_a_noise=4), demos, seed=0)
+    sizes = dict(n_initial=3, n_noise=4, seed=0, components="position")
+    expert = ExpertPlanner(TaskConfig())
+    assert res.rho["rho_a"] == estimate_rho_a(UAVModel(), expert, law=law, **sizes).value
+    assert res.rho["rho_a"] != estimate_rho_a(UAVModel(), expert, law=DEMO_LAW, **sizes).value

@@ -70,4 +70,9 @@ def load_policy(run_dir: "str | os.PathLike[str]", device: "str | torch.device" 
     if cast:
         raise ValueError(f"{weights} holds tensors of another dtype than config.json's train.policy.dtype = "
                          f"{config.dtype!r}: {', '.join(cast)}")
+    bad = sorted(k for k, v in state.items() if v.is_floating_point() and not torch.isfinite(v).all())
+    if "input_std" in state and not (state["input_std"] > 0).all():
+        bad.append("input_std (not > 0)")
+    if bad:  # training stops on a non-finite loss, so such a file is damaged or hand-made
+        raise ValueError(f"{weights} holds non-finite or invalid tensors: {', '.join(bad)}")
     return policy.to(device).eval()

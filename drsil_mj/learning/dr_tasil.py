@@ -114,7 +114,8 @@ class AscentResult:
     transport: torch.Tensor
     """Scalar: the achieved transport sqrt(E || y* - x ||^2)."""
     inner_start: torch.Tensor
-    """Scalar: mean relaxed inner objective at y = x (there it equals the mean per-state loss)."""
+    """Scalar: mean relaxed inner objective at y = x (there it equals the mean per-state loss; the order-0 term
+    alone for ascent_objective = "value")."""
     inner_end: torch.Tensor
     """Scalar: mean relaxed inner objective at y*, l(y*) - gamma || y* - x ||^2."""
 

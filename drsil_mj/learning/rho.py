@@ -12,8 +12,8 @@ E||e_k||^2 by its rho_a; this module (and everything downstream: rho_L = rho + r
 the DR ball, the safety tightening) uses the distance sqrt(E||e_k||^2), so that rho_a
 adds to rho, itself a W2 distance (DESIGN.md).
 
-Estimator. ``n_initial`` initial conditions xi_i from a law D (by default the
-demonstrations' law), each simulated ``n_noise`` times on the nominal stochastic
+Estimator. ``n_initial`` initial conditions xi_i from a law D (by default the default
+demonstration law; ``train`` and ``calibrate`` pass the demonstrations' own), each simulated ``n_noise`` times on the nominal stochastic
 plant and once on the nominal deterministic plant, at every physics step k of the
 horizon:
 

@@ -52,6 +52,7 @@ import torch
 from ..config import (Config, ConfigError, check_bool, check_choice, check_int, check_nonnegative,
                       check_positive, check_range)
 from ..demos import Demonstrations
+from ..initial_conditions import DEMO_LAW, InitialConditionConfig
 from ..io import atomic_path, write_json, write_text
 from ..model import UAVModel
 from ..planner.expert import ExpertPlanner
@@ -243,15 +244,24 @@ def resolve_device(device: "str | torch.device") -> torch.device:
     return dev
 
 
+def demonstrations_law(demos: Demonstrations) -> InitialConditionConfig:
+    """The law the demonstrations' initial conditions were drawn from (recorded in their config), where
+    rho_a is estimated; the default demonstration law for demonstrations that do not record it."""
+    initial = (demos.config or {}).get("demos", {}).get("initial") if isinstance(demos.config, dict) else None
+    return InitialConditionConfig.from_dict(initial) if isinstance(initial, dict) else DEMO_LAW
+
+
 def resolve_rho(config: TrainConfig, model: UAVModel, task: TaskConfig, expert: ExpertPlanner,
-                seed: int) -> dict[str, Any]:
-    """rho_L = rho + rho_a, with rho_a from the config or estimated under the expert."""
+                seed: int, law: Optional[InitialConditionConfig] = None) -> dict[str, Any]:
+    """rho_L = rho + rho_a, with rho_a from the config or estimated under the expert, from initial
+    conditions of ``law`` (default: the default demonstration law)."""
     out: dict[str, Any] = {"rho": config.rho}
     if config.rho_a is not None:
         out.update(rho_a=config.rho_a, rho_a_source="config")
     else:
-        est = estimate_rho_a(model, expert, task=task, n_initial=config.rho_a_initial, n_noise=config.rho_a_noise,
-                             seed=seed, components=config.rho_a_components)
+        est = estimate_rho_a(model, expert, task=task, law=law if law is not None else DEMO_LAW,
+                             n_initial=config.rho_a_initial, n_noise=config.rho_a_noise, seed=seed,
+                             components=config.rho_a_components)
         if not math.isfinite(est.value):
             raise ConfigError(f"the rho_a Monte Carlo under the expert diverged ({est.n_diverged} rollouts); "
                               "set train.rho_a explicitly")
@@ -321,7 +331,8 @@ def train(
     p = config.order
     dtype = config.policy.torch_dtype
     data = ExpertData.from_demonstrations(demos, p, dtype=dtype, device=dev)
-    rho = resolve_rho(config, model, task, expert, int(seed))
+    law = demonstrations_law(demos)  # rho_a over the states the policy learns from
+    rho = resolve_rho(config, model, task, expert, int(seed), law)
     rho_L = rho["rho_L"]
 
     # --- 1. policy (normalized by the demonstrations), optimizer, schedule --------------------
@@ -404,7 +415,7 @@ def train(
     # --- 4. the run directory ---------------------------------------------------------------------
     result = TrainResult(policy=policy, config=config, log=log, rho=rho)
     if out is not None:
-        trained = estimate_rho_a(model, policy, task=task, n_initial=config.rho_a_initial,
+        trained = estimate_rho_a(model, policy, task=task, law=law, n_initial=config.rho_a_initial,
                                  n_noise=config.rho_a_noise, seed=int(seed), components=config.rho_a_components)
         rho["rho_a_trained_policy"] = trained.to_dict()
         result.run_dir = write_run(Path(out), result, seed=int(seed), device=str(dev), model=model, task=task,

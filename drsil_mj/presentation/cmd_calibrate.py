@@ -48,11 +48,13 @@ def run(args: argparse.Namespace) -> int:
                        config=rho_cfg, seed=seed, plant=args.plant, plant_options=plant_options)
     print("estimating rho_a (Proposition 1) under the expert, as train does ...")
     rho_L = resolve_rho(train_cfg.replace(rho=rho.rho, rho_a=None), model, cfg["task"], _load_planner("expert", cfg),
-                        seed)  # train's own estimate (expert, [train] sizes, the seed; a diverged one refused)
+                        seed, cfg["demos"].initial)  # train's own estimate (expert, [train] sizes, the seed, the
+    # demonstrations' law; a diverged one refused)
     extra = {}
     if args.policy != "expert":
         print(f"estimating rho_a under {args.policy}, for comparison ...")
-        extra["rho_a_policy"] = estimate_rho_a(model, planner, task=cfg["task"], n_initial=train_cfg.rho_a_initial,
+        extra["rho_a_policy"] = estimate_rho_a(model, planner, task=cfg["task"], law=cfg["demos"].initial,
+                                               n_initial=train_cfg.rho_a_initial,
                                                n_noise=train_cfg.rho_a_noise, seed=seed,
                                                components=train_cfg.rho_a_components).to_dict()
     result = {"policy": args.policy, "plant": args.plant, "seed": seed, "coordinates": rho_cfg.coordinates,
