@@ -219,6 +219,19 @@ def test_calibrate_gives_the_rho_a_that_training_uses(tmp_path, capsys):
     assert c["rho_a"] == rho["rho_a"] and c["rho_L"] == rho["rho_L"]
     assert c["rho_a_policy"]["rho_a"] != c["rho_a"]  # the 2-iteration policy is not the expert
     assert f"--set train.rho_a={c['rho_a']:.6g}" in capsys.readouterr().out
+    # A run trained on demonstrations of another law: calibrate draws rho_a's initial conditions from the law the
+    # run recorded (train does), not from the settings' (it printed another rho_a than the one train used).
+    other = ["--set", "demos.initial.angle_range=[2, 3]", "--set", "demos.initial.radial_halfwidth=0"]
+    assert main(["demos", "--out", str(tmp_path / "d.npz"), "--n-rollouts", "2", "--steps", "10", *other]) == 0
+    run2 = tmp_path / "run2"
+    assert main(["train", "--demos", str(tmp_path / "d.npz"), "--out", str(run2), "--iterations", "2",
+                 "--no-progress", "--set", "timing.horizon=2.0", *small]) == 0
+    assert main(["calibrate", "--policy", str(run2), "--out", str(tmp_path / "c2.json"), "--set", "rho.n_initial=1",
+                 "--set", "rho.n_samples=20", "--set", "rho.n_bootstrap=5", "--set", "timing.horizon=2.0",
+                 *small]) == 0
+    c2 = json.loads((tmp_path / "c2.json").read_text())
+    trained2 = json.loads((run2 / "config.json").read_text())["rho"]
+    assert c2["rho_a"] == trained2["rho_a"] != c["rho_a"]
 
 
 def test_a_policy_evaluated_under_other_settings_than_its_training_says_so(tmp_path, capsys):

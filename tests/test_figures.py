@@ -143,4 +143,11 @@ def test_the_tradeoff_figure_keeps_conditions_apart():
     data = [c.lines[0] for c in fig.axes[0].containers]  # each errorbar's data line
     xs = sorted(tuple(np.round(np.asarray(ln.get_xdata(), float), 6)) for ln in data)
     assert xs == [(0.105, 0.145), (1.0, 1.0)]  # two lines, not the average of the two conditions
-    assert sorted(ln.get_label() for ln in data) == ["_nolegend_"] * 2 or len(data) == 2
+
+
+def test_a_swept_list_value_is_a_group_of_its_own():
+    """A swept tuple field (a TOML list, e.g. mujoco.external_force) grouped lines with an unhashable list."""
+    rows = [{**r, "mujoco.external_force": [0.0, 0.0, float(r["train.safety_weight"] == 0.6)]}
+            for r in _rows() if r["plant"] == "linear"]
+    fig = sweep_figure(rows, "train.rho", ["imitation_gap_mean"], group_keys=["mujoco.external_force"])
+    assert len(fig.axes[0].get_lines()) == 2

@@ -752,3 +752,18 @@ def test_cli_evaluates_on_the_rigid_body_with_its_settings_section(tmp_path, cap
                  "--set", "mujoco.timestep=0.003"]) == 2
     assert "multiple of the physics step mujoco.timestep" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+
+
+def test_the_rigid_body_lanes_refuse_a_u_of_another_shape():
+    """The default rigid-body plant for N >= 4 is MujocoLanes: it sliced U per lane and dropped extra rows."""
+    from drsil_mj.plant.mujoco import MujocoLanes
+
+    plant = MujocoLanes(UAVModel(), 4, lanes=2)
+    x0 = np.zeros((4, 12))
+    x0[:, 2] = 1.0
+    plant.reset(x0)
+    for U in (np.zeros((5, 4)), np.zeros(4), np.zeros((4, 3))):
+        with pytest.raises(ValueError, match=r"U must have shape \(4, 4\)"):
+            plant.step(U)
+    assert plant.step(np.tile([0.0, 0.0, 1.0, 0.0], (4, 1))).shape[1:] == (4, 12)
+    plant.close()

@@ -244,10 +244,12 @@ def resolve_device(device: "str | torch.device") -> torch.device:
     return dev
 
 
-def demonstrations_law(demos: Demonstrations) -> InitialConditionConfig:
-    """The law the demonstrations' initial conditions were drawn from (recorded in their config), where
-    rho_a is estimated; the default demonstration law for demonstrations that do not record it."""
-    initial = (demos.config or {}).get("demos", {}).get("initial") if isinstance(demos.config, dict) else None
+def demonstrations_law(generating: Any) -> InitialConditionConfig:
+    """The law the demonstrations' initial conditions were drawn from, where rho_a is estimated: from their
+    generating config (``Demonstrations.config``, or a run's ``config.json`` ``demos.generating_config``);
+    the default demonstration law where it is not recorded."""
+    demos = generating.get("demos") if isinstance(generating, dict) else None
+    initial = demos.get("initial") if isinstance(demos, dict) else None
     return InitialConditionConfig.from_dict(initial) if isinstance(initial, dict) else DEMO_LAW
 
 
@@ -331,7 +333,7 @@ def train(
     p = config.order
     dtype = config.policy.torch_dtype
     data = ExpertData.from_demonstrations(demos, p, dtype=dtype, device=dev)
-    law = demonstrations_law(demos)  # rho_a over the states the policy learns from
+    law = demonstrations_law(demos.config)  # rho_a over the states the policy learns from
     rho = resolve_rho(config, model, task, expert, int(seed), law)
     rho_L = rho["rho_L"]
 

@@ -973,6 +973,8 @@ class MujocoLanes:
     def step(self, U: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:
         """Advance every lane by dt with U (N, 4) held, in turn; returns the (substeps, N, 12) states."""
         U = np.asarray(U, dtype=float)
+        if U.shape != (self.n, 4):
+            raise ValueError(f"U must have shape ({self.n}, 4), got {U.shape}")
         if out is None:
             out = np.empty((self.substeps, self.n, 12))
         for r, plant in self.lanes:

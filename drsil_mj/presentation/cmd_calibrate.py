@@ -30,7 +30,7 @@ def run(args: argparse.Namespace) -> int:
     from ..evaluation.l1_bound import estimate_rho
     from ..io import check_output_file, write_json
     from ..learning.rho import estimate_rho_a
-    from ..learning.train import check_rho_coordinates, resolve_rho
+    from ..learning.train import check_rho_coordinates, demonstrations_law, resolve_rho
     from ..model import UAVModel
     from .cli import _load_planner, _seed, _settings
 
@@ -47,13 +47,20 @@ def run(args: argparse.Namespace) -> int:
     rho = estimate_rho(model, planner, task=cfg["task"], uncertainty=cfg["uncertainty"], l1=cfg["l1"],
                        config=rho_cfg, seed=seed, plant=args.plant, plant_options=plant_options)
     print("estimating rho_a (Proposition 1) under the expert, as train does ...")
+    # rho_a's initial conditions: the law of the demonstrations the run was trained on (as train draws them),
+    # or the settings' demonstration law for the expert
+    law = cfg["demos"].initial
+    if args.policy != "expert":
+        from ..learning.checkpoint import load_run_config
+
+        law = demonstrations_law(load_run_config(args.policy).get("demos", {}).get("generating_config"))
     rho_L = resolve_rho(train_cfg.replace(rho=rho.rho, rho_a=None), model, cfg["task"], _load_planner("expert", cfg),
-                        seed, cfg["demos"].initial)  # train's own estimate (expert, [train] sizes, the seed, the
-    # demonstrations' law; a diverged one refused)
+                        seed, law)  # train's own estimate (expert, [train] sizes, the seed, the law; a diverged
+    # one refused)
     extra = {}
     if args.policy != "expert":
         print(f"estimating rho_a under {args.policy}, for comparison ...")
-        extra["rho_a_policy"] = estimate_rho_a(model, planner, task=cfg["task"], law=cfg["demos"].initial,
+        extra["rho_a_policy"] = estimate_rho_a(model, planner, task=cfg["task"], law=law,
                                                n_initial=train_cfg.rho_a_initial,
                                                n_noise=train_cfg.rho_a_noise, seed=seed,
                                                components=train_cfg.rho_a_components).to_dict()

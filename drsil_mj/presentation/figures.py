@@ -188,6 +188,11 @@ def time_figure(evaluations: Mapping[str, Any], task: TaskConfig, title: str = "
     return fig
 
 
+def _hashable(value: Any) -> Any:
+    """A swept value as a set member: a TOML list (e.g. a swept mujoco.external_force) as a tuple."""
+    return tuple(_hashable(v) for v in value) if isinstance(value, list) else value
+
+
 def _over_seeds(values: Sequence[float]) -> tuple[float, float, float]:
     """(mean, min, max) of the seeds' values that exist (a null metric, e.g. where every rollout diverged, is
     left out: the diverged_rate panel shows it); NaN where none does."""
@@ -215,7 +220,7 @@ def sweep_figure(rows: Sequence[Mapping[str, Any]], x_key: str, metrics: Sequenc
         metrics = [*metrics, "diverged_rate"]
     fig, axes = plt.subplots(1, len(metrics), figsize=(5 * len(metrics), 4))
     def group(r: Mapping[str, Any]) -> tuple[Any, ...]:
-        return (r[group_key], *(r.get(k) for k in group_keys))
+        return (r[group_key], *(_hashable(r.get(k)) for k in group_keys))
 
     groups = sorted({(group(r), r["plant"]) for r in rows}, key=str)
     # One colour per group, one line style per plant (solid: linear, dashed: the rigid body).
@@ -223,8 +228,9 @@ def sweep_figure(rows: Sequence[Mapping[str, Any]], x_key: str, metrics: Sequenc
     for ax, key in zip(np.atleast_1d(axes), metrics):
         for g, plant in groups:
             sel = [r for r in rows if group(r) == g and r["plant"] == plant]
-            xs = sorted({r[x_key] for r in sel})
-            mean, lo, hi = zip(*(_over_seeds([_v(r["metrics"][key]) for r in sel if r[x_key] == x]) for x in xs))
+            xs = sorted({_hashable(r[x_key]) for r in sel})
+            mean, lo, hi = zip(*(_over_seeds([_v(r["metrics"][key]) for r in sel if _hashable(r[x_key]) == x])
+                                 for x in xs))
             ls = "-" if plant == "linear" else "--"
             name = ", ".join([str(g[0]), *(f"{k.split('.')[-1]}={v}" for k, v in zip(group_keys, g[1:]))])
             ax.plot(xs, mean, marker="o", ls=ls, color=colours[g], label=f"{name} ({plant})")
@@ -273,9 +279,9 @@ def tradeoff_figure(rows: Sequence[Mapping[str, Any]], metric_x: str, metric_y: 
     error bars (both over the seeds with a value).
     """
     fig, ax = plt.subplots(figsize=(6.5, 5))
-    groups = sorted({(tuple(r.get(k) for k in group_keys), r["plant"], r["case"]) for r in rows}, key=str)
+    groups = sorted({(tuple(_hashable(r.get(k)) for k in group_keys), r["plant"], r["case"]) for r in rows}, key=str)
     for g, plant, case in groups:
-        sel = [r for r in rows if tuple(r.get(k) for k in group_keys) == g and r["plant"] == plant
+        sel = [r for r in rows if tuple(_hashable(r.get(k)) for k in group_keys) == g and r["plant"] == plant
                and r["case"] == case]
         labels = sorted({r[label_key] for r in sel})
         xs, ys, xe, ye = [], [], [], []
