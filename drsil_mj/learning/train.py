@@ -254,16 +254,15 @@ def demonstrations_law(generating: Any) -> InitialConditionConfig:
 
 
 def resolve_rho(config: TrainConfig, model: UAVModel, task: TaskConfig, expert: ExpertPlanner,
-                seed: int, law: Optional[InitialConditionConfig] = None) -> dict[str, Any]:
+                seed: int, law: InitialConditionConfig = DEMO_LAW) -> dict[str, Any]:
     """rho_L = rho + rho_a, with rho_a from the config or estimated under the expert, from initial
     conditions of ``law`` (default: the default demonstration law)."""
     out: dict[str, Any] = {"rho": config.rho}
     if config.rho_a is not None:
         out.update(rho_a=config.rho_a, rho_a_source="config")
     else:
-        est = estimate_rho_a(model, expert, task=task, law=law if law is not None else DEMO_LAW,
-                             n_initial=config.rho_a_initial, n_noise=config.rho_a_noise, seed=seed,
-                             components=config.rho_a_components)
+        est = estimate_rho_a(model, expert, task=task, law=law, n_initial=config.rho_a_initial,
+                             n_noise=config.rho_a_noise, seed=seed, components=config.rho_a_components)
         if not math.isfinite(est.value):
             raise ConfigError(f"the rho_a Monte Carlo under the expert diverged ({est.n_diverged} rollouts); "
                               "set train.rho_a explicitly")
