@@ -30,6 +30,7 @@ __all__ = [
     "check_nonnegative",
     "check_positive",
     "check_range",
+    "check_sequence",
     "periods_ratio",
 ]
 
@@ -94,6 +95,15 @@ def check_int(owner: str, field: str, value: Any, *, minimum: int = 1) -> int:
     if value < minimum:
         raise ConfigError(f"{_where(owner, field)} must be an integer >= {minimum}, got {value!r}")
     return int(value)
+
+
+def check_sequence(owner: str, field: str, value: Any, form: str) -> tuple:
+    """``value`` as a tuple; it must be a list or tuple (a number, string or None is an error; ``form``: e.g. (x, y))."""
+    if isinstance(value, np.ndarray):
+        value = value.tolist()
+    if not isinstance(value, (list, tuple)):
+        raise ConfigError(f"{_where(owner, field)} must be a list {form}, got {value!r}")
+    return tuple(value)
 
 
 def check_choice(owner: str, field: str, value: Any, choices: Iterable[Any]) -> Any:

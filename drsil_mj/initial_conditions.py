@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from .config import Config, ConfigError, check_finite, check_nonnegative, check_int
+from .config import Config, ConfigError, check_finite, check_nonnegative, check_int, check_sequence
 from .seeding import rollout_generators
 from .task import TaskConfig
 
@@ -33,7 +33,7 @@ class InitialConditionConfig(Config):
     def __post_init__(self) -> None:
         o = type(self).__name__
         check_nonnegative(o, "radial_halfwidth", self.radial_halfwidth)
-        if len(self.angle_range) != 2:
+        if len(check_sequence(o, "angle_range", self.angle_range, "(low, high)")) != 2:
             raise ConfigError(f"{o}.angle_range must be (low, high), got {self.angle_range!r}")
         lo = check_finite(o, "angle_range[0]", self.angle_range[0])
         hi = check_finite(o, "angle_range[1]", self.angle_range[1])

@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Optional
 
-from .config import Config, ConfigError, check_bool, check_choice, check_int
+from .config import Config, ConfigError, check_bool, check_choice, check_int, check_sequence
 from .evaluation.cases import PAPER_CASES, PLANTS
 from .evaluation.l1_bound import RhoConfig
 from .evaluation.summary import markdown_table, summary_csv, validate_summary
@@ -58,7 +58,7 @@ class ReproduceConfig(Config):
     def __post_init__(self) -> None:
         o = type(self).__name__
         check_int(o, "n", self.n)
-        if not self.plants:
+        if not check_sequence(o, "plants", self.plants, f"of plants ({', '.join(PLANTS)})"):
             raise ConfigError(f"{o}.plants must name at least one plant of {', '.join(PLANTS)}")
         for i, p in enumerate(self.plants):
             check_choice(o, f"plants[{i}]", p, PLANTS)

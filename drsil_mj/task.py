@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from .config import Config, ConfigError, check_finite, check_positive
+from .config import Config, ConfigError, check_finite, check_positive, check_sequence
 
 __all__ = ["TaskConfig"]
 
@@ -38,18 +38,18 @@ class TaskConfig(Config):
     def __post_init__(self) -> None:
         o = type(self).__name__
         check_positive(o, "radius", self.radius)
-        if len(self.center) != 2:
+        if len(check_sequence(o, "center", self.center, "(x, y)")) != 2:
             raise ConfigError(f"{o}.center must be (x, y), got {self.center!r}")
         for i, c in enumerate(self.center):
             check_finite(o, f"center[{i}]", c)
         check_finite(o, "altitude", self.altitude)
         check_finite(o, "yaw", self.yaw)
         check_positive(o, "angular_speed", self.angular_speed)
-        if len(self.safe_halfplanes) == 0:
+        if len(check_sequence(o, "safe_halfplanes", self.safe_halfplanes, "of (c_x, c_y, b) half-planes")) == 0:
             raise ConfigError(f"{o}.safe_halfplanes must hold at least one (c_x, c_y, b) half-plane")
         planes = []
         for j, h in enumerate(self.safe_halfplanes):
-            if len(h) != 3:
+            if len(check_sequence(o, f"safe_halfplanes[{j}]", h, "(c_x, c_y, b)")) != 3:
                 raise ConfigError(f"{o}.safe_halfplanes[{j}] must be (c_x, c_y, b), got {h!r}")
             cx, cy, b = (check_finite(o, f"safe_halfplanes[{j}][{i}]", v) for i, v in enumerate(h))
             if cx == 0.0 and cy == 0.0:

@@ -64,3 +64,72 @@ def test_configs_are_frozen():
     cfg = UAVConfig()
     with pytest.raises(Exception):
         cfg.mass = 2.0  # type: ignore[misc]
+
+
+def _all_configs():
+    """Every Config subclass in the package (each module imported, the CLI entry point excepted)."""
+    import importlib
+    import pkgutil
+
+    import drsil_mj
+    from drsil_mj.config import Config
+
+    for m in pkgutil.walk_packages(drsil_mj.__path__, "drsil_mj."):
+        if not m.name.endswith("__main__"):
+            importlib.import_module(m.name)
+
+    def below(c):
+        for s in c.__subclasses__():
+            yield s
+            yield from below(s)
+
+    return sorted(set(below(Config)), key=lambda c: f"{c.__module__}.{c.__name__}")
+
+
+def _documented_fields(cls) -> set[str]:
+    """The fields with a string literal right below them in the class body."""
+    import ast
+    import inspect
+    import textwrap
+
+    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
+    return {st.target.id for st, nxt in zip(body, body[1:] + [None])
+            if isinstance(st, ast.AnnAssign) and isinstance(st.target, ast.Name)
+            and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str)}
+
+
+def test_every_config_field_is_documented_and_refuses_a_wrong_type():
+    """The guide's contract for every config, checked on all of them: one docstring per field, and a value of the
+    wrong kind (NaN for a number, a fraction for a count, 1 for a flag, a number where a list belongs) is a
+    ConfigError naming the field, not a TypeError from inside ``__post_init__`` or a silently accepted value."""
+    import dataclasses
+    import typing
+
+    from drsil_mj.config import Config
+
+    configs = _all_configs()
+    assert len(configs) >= 15, [c.__name__ for c in configs]
+    wrong = {float: [math.nan, math.inf, "1", True], int: [0.5, "1", True], bool: [1, "true", None],
+             str: [3, None], tuple: [3, None, "ab"]}
+    problems = []
+    for cls in configs:
+        missing = set(cls.field_names()) - _documented_fields(cls)
+        problems += [f"{cls.__name__}.{name}: no docstring" for name in sorted(missing)]
+        base = {name: getattr(cls(), name) for name in cls.field_names()}
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            if not f.init:
+                continue
+            tp = hints[f.name]
+            key = tuple if typing.get_origin(tp) is tuple else tp
+            values = wrong.get(key, [object()]) if not (isinstance(tp, type) and issubclass(tp, Config)) else [3]
+            for v in values:
+                try:
+                    cls(**{**base, f.name: v})
+                    problems.append(f"{cls.__name__}.{f.name} accepts {v!r}")
+                except ConfigError as e:
+                    if f.name not in str(e):
+                        problems.append(f"{cls.__name__}.{f.name}: {v!r} refused without naming it: {e}")
+                except Exception as e:  # noqa: BLE001 - any other exception is what this test catches
+                    problems.append(f"{cls.__name__}.{f.name}: {v!r} -> {type(e).__name__}: {e}")
+    assert not problems, "\n".join(problems)

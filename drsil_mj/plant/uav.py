@@ -21,7 +21,7 @@ import dataclasses
 
 import numpy as np
 
-from ..config import Config, ConfigError, check_finite, check_nonnegative, check_positive
+from ..config import Config, ConfigError, check_finite, check_nonnegative, check_positive, check_sequence
 
 __all__ = ["UAVConfig", "STATE_NAMES", "REFERENCE_NAMES", "INPUT_NAMES", "POSITION", "VELOCITY", "EULER", "RATES",
            "REFERENCE_STATE_INDEX", "NOISE_STATE_INDEX", "STATE_GROUPS", "quadrotor_A_q", "quadrotor_B_q", "noise_matrix"]
@@ -82,9 +82,9 @@ class UAVConfig(Config):
         check_finite(o, "psi_0", self.psi_0)
         check_nonnegative(o, "sigma_v", self.sigma_v)
         check_nonnegative(o, "sigma_eta", self.sigma_eta)
-        if len(self.Q) != 12:
+        if len(check_sequence(o, "Q", self.Q, "of 12 weights")) != 12:
             raise _len_error(o, "Q", 12, self.Q)
-        if len(self.R) != 4:
+        if len(check_sequence(o, "R", self.R, "of 4 weights")) != 4:
             raise _len_error(o, "R", 4, self.R)
         for i, q in enumerate(self.Q):
             check_nonnegative(o, f"Q[{i}]", q)

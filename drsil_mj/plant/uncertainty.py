@@ -23,7 +23,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from ..config import Config, ConfigError, check_bool, check_int, check_nonnegative
+from ..config import Config, ConfigError, check_bool, check_int, check_nonnegative, check_sequence
 from ..seeding import rollout_generators
 
 __all__ = ["UncertaintyConfig", "Uncertainty", "SumOfSinusoids", "SinusoidGrid", "EpistemicFn", "DiffusionFn"]
@@ -33,7 +33,7 @@ DiffusionFn = Callable[[np.ndarray], np.ndarray]
 
 
 def _check_interval(owner: str, field: str, value: tuple, *, positive: bool = True) -> tuple[float, float]:
-    if len(value) != 2:
+    if len(check_sequence(owner, field, value, "(low, high)")) != 2:
         raise ConfigError(f"{owner}.{field} must be (low, high), got {value!r}")
     lo = check_nonnegative(owner, f"{field}[0]", value[0])
     hi = check_nonnegative(owner, f"{field}[1]", value[1])
@@ -65,7 +65,7 @@ class UncertaintyConfig(Config):
             check_bool(o, name, getattr(self, name))
         check_int(o, "n_sinusoids", self.n_sinusoids)
         object.__setattr__(self, "frequency_range", _check_interval(o, "frequency_range", self.frequency_range))
-        if len(self.amplitude_ranges) != 4:
+        if len(check_sequence(o, "amplitude_ranges", self.amplitude_ranges, "of 4 (low, high) pairs")) != 4:
             raise ConfigError(f"{o}.amplitude_ranges must hold 4 (low, high) pairs, got {len(self.amplitude_ranges)}")
         object.__setattr__(
             self,
