@@ -109,6 +109,17 @@ def test_transport_grows_with_one_over_gamma(p2_policy, p2_data):
     assert transports[1] * 300 == pytest.approx(transports[0] * 1000, rel=0.05)
 
 
+def test_transport_is_the_root_mean_square_displacement(p2_policy, p2_data):
+    """The empirical W2 between the expert states and the worst-case states, paired one to one: the square
+    root of the mean squared displacement ||y - x|| (not its mean, which is smaller whenever the displacements
+    differ, as they do at a fixed gamma)."""
+    res = WassersteinAdversary(p2_data, 1, 0.05, gamma=30.0, dual_rate=0.0).maximize(p2_policy, p2_data)
+    disp = torch.linalg.vector_norm(res.y - p2_data.s, dim=-1)
+    assert torch.equal(res.displacement, disp)
+    assert float(disp.std()) > 0.1 * float(disp.mean())  # spread out enough for the mean to differ from the RMS
+    assert float(res.transport) == pytest.approx(float((disp**2).mean().sqrt()), rel=1e-12)
+
+
 @pytest.mark.parametrize("gamma_mode", ["per-state", "shared"])
 def test_dual_update_meets_rho_L(p2_policy, p2_data, gamma_mode):
     rho_L = 0.05

@@ -4,8 +4,10 @@ import numpy as np
 import torch
 
 from drsil_mj.planner.base import as_planner
+from drsil_mj.planner.expert import ExpertConfig, ExpertPlanner
 from drsil_mj.planner.derivatives import batched_hessian, batched_jacobian
 from drsil_mj.rollout import rollout
+from drsil_mj.task import TaskConfig
 
 
 def _starts(task, n_angles=24, offsets=(-0.15, -0.1, -0.05, 0.0, 0.05, 0.1, 0.15)):
@@ -69,6 +71,32 @@ def test_expert_is_an_integrator_of_the_errors(expert, task):
     expected = task.radius * np.array([np.cos(ang + w) - np.cos(ang), np.sin(ang + w) - np.sin(ang)])
     np.testing.assert_allclose(a[:2], expected, atol=1e-12)
     np.testing.assert_allclose(a[2:], 0.0, atol=1e-15)
+
+
+def test_action_equals_the_documented_formula_at_a_generic_state():
+    """The module docstring's formula, at a state where nothing coincides: p off the circle and off d, z != z_d,
+    psi != psi_d, and a circle centre off the origin. (At the states of the test above, p = d, z = z_d and
+    psi = psi_d, so an expert that used z_d for z, psi_d for psi, or R for r_d gave the same action.)"""
+    task = TaskConfig(center=(0.1, -0.05))
+    cfg = ExpertConfig()
+    expert = ExpertPlanner(task, cfg)
+    s = np.zeros(16)
+    s[0:3] = (0.5, 0.3, 0.9)
+    s[8] = 0.2
+    s[12:16] = (0.4, 0.2, 1.1, 0.1)
+    c = np.array(task.center)
+    w = task.angular_speed * expert.planner_period
+    rotation = np.array([[np.cos(w), -np.sin(w)], [np.sin(w), np.cos(w)]])
+    r_p, r_d = np.linalg.norm(s[0:2] - c), np.linalg.norm(s[12:14] - c)
+    d_xy_next = c + (1.0 + cfg.radial_gain * (task.radius - r_p) / r_d) * rotation @ (s[12:14] - c)
+    expected = np.r_[d_xy_next - s[12:14], cfg.altitude_gain * (task.altitude - s[2]), cfg.yaw_gain * (task.yaw - s[8])]
+    # the softening (1e-6) under the square roots moves r_p and r_d by ~1e-12 at these radii
+    np.testing.assert_allclose(expert(torch.tensor(s)[None])[0].numpy(), expected, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(expert.act(s[None])[0], expected, rtol=0, atol=1e-9)
+    # altitude and yaw act on the measured state only (exact: they are linear in it)
+    J = batched_jacobian(expert, torch.tensor(s)[None])[0].numpy()
+    assert J[2, 2] == -cfg.altitude_gain and J[3, 8] == -cfg.yaw_gain
+    assert J[2, 14] == 0.0 and J[3, 15] == 0.0
 
 
 def test_numpy_act_is_the_torch_map(expert, rng):

@@ -44,6 +44,24 @@ def test_curves_have_one_point_per_compared_tick(estimate, model):
     assert estimate.curves[:, 0] == pytest.approx(0.0, abs=1e-12)  # same initial condition at t = 0
     d = estimate.to_dict()
     assert d["coordinates"] == "position" and len(d["t"]) == estimate.curves.shape[1]
+    # rho is the maximum over the initial conditions and the compared ticks, with and without L1-DRAC
+    assert estimate.rho == estimate.curves.max() and estimate.rho_without_l1 == estimate.curves_without_l1.max()
+
+
+class _HoldReference:
+    """Delta d = 0: the loop is linear and time-invariant, so every initial condition's W2 curve has one law."""
+
+    def act(self, s):
+        return np.zeros((s.shape[0], 4))
+
+
+def test_each_initial_condition_draws_its_own_noise(model, task):
+    """With the reference held, the distance does not depend on the initial condition: two initial conditions
+    that shared their noise streams would give the same curve to rounding (measured 2e-15); their own streams
+    give curves that differ by the sampling error (measured 4.8e-3)."""
+    est = estimate_rho(model, _HoldReference(), task=task, seed=1,
+                       config=RhoConfig(n_samples=30, n_initial=2, every=5, n_bootstrap=0))
+    assert np.abs(est.curves[0] - est.curves[1]).max() > 1e-6
 
 
 def test_bad_config():

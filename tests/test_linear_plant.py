@@ -79,6 +79,13 @@ def test_sum_of_sinusoids_law_and_per_rollout_streams():
     assert _ks_uniform(many.phase / (2 * np.pi)) < 0.05
     for c, (lo, hi) in enumerate(cfg.amplitude_ranges):
         assert _ks_uniform((many.amplitude[:, c] - lo) / (hi - lo)) < 0.08, c
+    # ... and independent of each other: frequency, amplitude and phase of the same sinusoid are uncorrelated
+    # (|r| < 0.15 is ~5 standard errors at 1200 pairs per channel; one shared uniform would give r = 1)
+    for c, (lo, hi) in enumerate(cfg.amplitude_ranges):
+        u = [(many.frequency[:, c] - f_lo) / (f_hi - f_lo), (many.amplitude[:, c] - lo) / (hi - lo),
+             many.phase[:, c] / (2 * np.pi)]
+        r = np.corrcoef([v.ravel() for v in u])
+        assert np.abs(r[np.triu_indices(3, 1)]).max() < 0.15, (c, r)
     # Rollout i's realization does not depend on how many rollouts are drawn.
     h5 = SumOfSinusoids.sample(cfg, seed=5, n=5)
     np.testing.assert_array_equal(h5.amplitude, h.amplitude[:5])

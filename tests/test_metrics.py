@@ -8,6 +8,7 @@ import pytest
 
 from drsil_mj.evaluation.metrics import METRIC_KEYS, PerRollout, evaluate_metrics, summarize
 from drsil_mj.rollout import Trajectory
+from drsil_mj.task import TaskConfig
 
 K, DT = 100, 0.05  # physics steps 0..100 over 5 s; the tracking window (t > 2 s) is steps 41..100
 C45 = 0.8 / math.sqrt(2.0)
@@ -60,6 +61,26 @@ def test_every_metric_equals_its_hand_computed_value(cases):
     for key, value in expected.items():
         assert cases[key]["value"] == pytest.approx(value, rel=1e-12, abs=1e-15), key
     assert cases["n_rollouts"] == 4 and cases["n_diverged"] == 1
+
+
+def test_a_start_outside_the_safe_set_counts_as_a_violation_but_not_as_time_outside(task):
+    """t = 0 is in the record: a rollout that starts 0.05 m past x = 0.8 and is inside from the next step on has
+    violated (v = 1, m = 0.05), while its fraction of time outside, over the K steps it flew, is 0."""
+    p = np.tile(EXPERT, (1, K + 1, 1))
+    p[0, 0] = [0.85, 0.0, 0.0]
+    m = evaluate_metrics(_trajectory(p, np.array([-1])), _trajectory(p.copy(), np.array([-1])), task, seed=0,
+                         n_bootstrap=0)
+    assert m["violation_rate"]["value"] == 1.0
+    assert m["max_violation"]["value"] == pytest.approx(0.05, abs=1e-15)
+    assert m["violation_time_fraction"]["value"] == 0.0
+
+
+def test_the_depth_outside_is_a_distance_whatever_the_normal_s_length():
+    """max_j (c_j^T p - d_j) / ||c_j||: the half-plane 2 x <= 1.6 is x <= 0.8, and 0.1 m past it is a depth of
+    0.1 m (not 0.2); in the corner the most violated constraint gives the depth."""
+    task = TaskConfig(safe_halfplanes=((2.0, 0.0, 1.6), (0.0, 0.5, 0.4)))
+    np.testing.assert_allclose(task.violation_depth(np.array([[0.9, 0.0], [0.0, 0.6], [0.85, 0.95]])),
+                               [0.1, -0.2, 0.15], rtol=0, atol=1e-15)
 
 
 def test_intervals_bracket_the_values(cases):

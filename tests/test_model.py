@@ -8,7 +8,8 @@ import scipy.linalg
 
 from drsil_mj.model import UAVModel
 from drsil_mj.plant.linear import LinearPlant
-from drsil_mj.plant.uav import UAVConfig
+from drsil_mj.plant.uav import (EULER, POSITION, RATES, REFERENCE_STATE_INDEX, STATE_GROUPS, STATE_NAMES, VELOCITY,
+                                UAVConfig)
 from drsil_mj.timing import TimingConfig
 
 
@@ -32,12 +33,24 @@ def test_A_q_B_q_match_the_paper_entry_by_entry():
     np.testing.assert_array_equal(m.A_sigma, G)
 
 
+def test_state_groups_name_the_entries_of_the_state_layout():
+    """x = (p, v, eta, omega): the named groups (used by the rho estimates) are the layout's slices."""
+    for group, sl in (("position", POSITION), ("velocity", VELOCITY), ("attitude", EULER), ("rates", RATES)):
+        assert STATE_GROUPS[group] == tuple(range(12))[sl], group
+        assert [STATE_NAMES[i] for i in STATE_GROUPS[group]] == list(STATE_NAMES[sl]), group
+    assert STATE_GROUPS["full"] == tuple(range(12))
+    assert [STATE_NAMES[i] for i in REFERENCE_STATE_INDEX] == ["p_x", "p_y", "p_z", "psi"]
+
+
 def test_closed_loop_is_hurwitz_and_euler_is_schur(model):
     assert np.linalg.eigvals(model.A_mu).real.max() < 0
     assert max(abs(np.linalg.eigvals(model.A))) < 1
 
 
 def test_lqr_gain_equals_independent_riccati_solution(model):
+    # the paper's weights (Section IV): Q = diag(10, 10, 100, 0, 0, 0, 0, 0, 10, 0, 0, 0), R = diag(1, 0.1, 0.1, 0.1)
+    np.testing.assert_array_equal(model.Q, np.diag([10.0, 10, 100, 0, 0, 0, 0, 0, 10, 0, 0, 0]))
+    np.testing.assert_array_equal(model.R, np.diag([1.0, 0.1, 0.1, 0.1]))
     P = scipy.linalg.solve_continuous_are(model.A_q, model.B_q, model.Q, model.R)
     K = np.linalg.solve(model.R, model.B_q.T @ P)
     np.testing.assert_allclose(model.K, K, rtol=1e-8, atol=1e-9)

@@ -432,6 +432,33 @@ def test_constant_epistemic_uncertainty_is_a_reference_offset_on_the_rigid_body(
         np.testing.assert_allclose(xs[:, -1][:, [0, 1, 2, 8]], d + H, atol=2e-4)
 
 
+def test_the_disturbance_thrust_acts_along_the_tilted_body_z(model):
+    """At a tilted attitude the thrust part of L H acts along body z in world, R e_3, not along R^T e_3.
+
+    (The test above settles level, where the two agree.) One physics step from the same state, with and without
+    a constant H on the z channel: the control is the same in both, so the velocity difference after the step is
+    the wrench's alone, h F / m R e_3 (MuJoCo's Euler step; xfrc_applied is constant over the step).
+    """
+    H = np.array([0.0, 0.0, 0.04, 0.0])  # the z channel: thrust only (L's third column has no moments)
+    x0 = np.zeros((1, 12))
+    x0[0, 0:3] = (0.1, -0.2, 1.0)
+    x0[0, 6:9] = (0.3, -0.2, 0.7)
+    d = x0[:, [0, 1, 2, 8]].copy()
+    after = []
+    for h_mu in (None, lambda x, t: np.tile(H, (x.shape[0], 1))):
+        plant = MujocoPlant(model, 1, Uncertainty(H_mu=h_mu, aleatoric=False))
+        plant.reset(x0)
+        after.append(plant.step(d)[0, 0].copy())
+    thrust = (model.L @ H)[0]
+    assert thrust > 0 and np.allclose((model.L @ H)[1:], 0.0)
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, euler_to_quat(x0[0, 6:9]))
+    R = R.reshape(3, 3)
+    assert np.linalg.norm(R[:, 2] - R[2, :]) > 0.1  # the two directions differ at this attitude
+    np.testing.assert_allclose(after[1][3:6] - after[0][3:6], plant.h * thrust / model.uav.mass * R[:, 2],
+                               rtol=1e-6, atol=1e-12)
+
+
 def test_aleatoric_noise_is_the_linear_plants_brownian_path(model):
     """Same seed: the rigid body's noise force integrates to the linear plant's sigma_v dW over each dt.
 

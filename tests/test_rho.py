@@ -4,7 +4,9 @@ import numpy as np
 import pytest
 
 from drsil_mj.config import ConfigError
+from drsil_mj.initial_conditions import DEMO_LAW
 from drsil_mj.learning.rho import estimate_rho_a
+from drsil_mj.learning.train import TrainConfig, resolve_rho
 
 
 class HoldReference:
@@ -47,10 +49,36 @@ def test_worst_initial_condition_and_determinism(model, expert):
     c = estimate_rho_a(model, expert, n_initial=4, n_noise=8, seed=1, components="position")
     assert a.per_initial_condition.shape == (4, model.timing.control_steps + 1)
     np.testing.assert_array_equal(a.curve, a.per_initial_condition.max(0))
+    # each initial condition is compared with its own deterministic rollout: both start at the same state
+    assert np.all(a.per_initial_condition[:, 0] == 0.0)
     assert a.value == b.value and a.value != c.value
     full = estimate_rho_a(model, expert, n_initial=4, n_noise=8, seed=0, components="state")
     assert 0 < a.value < full.value  # the position marginal's W2 is at most the state's
     assert 0.0 < a.argmax_time <= model.timing.horizon
+
+
+def test_every_initial_condition_has_the_closed_form_law(model):
+    """With the reference held, the error e = x - x_det has the same law from every initial condition (the loop is
+    linear and time-invariant), so each initial condition's curve is the closed form on its own; one that was
+    compared with another initial condition's deterministic rollout would start, and stay, far from it."""
+    est = estimate_rho_a(model, HoldReference(), n_initial=3, n_noise=400, seed=5, components="state")
+    exact = np.sqrt(closed_form_mean_square(model, model.timing.control_steps, slice(0, 12)))
+    for i in range(3):
+        assert est.per_initial_condition[i, 0] == 0.0
+        for k in (100, 500, 1000):  # 12 %: the tolerance of the closed-form test above, per initial condition
+            assert est.per_initial_condition[i, k] == pytest.approx(exact[k], rel=0.12), (i, k)
+
+
+def test_rho_L_is_rho_plus_rho_a(model, task, expert):
+    """Proposition 1's triangle inequality, rho_L = rho + rho_a: with rho_a given, and with rho_a estimated under
+    the expert (the same Monte Carlo as estimate_rho_a's, same seed and law)."""
+    given = resolve_rho(TrainConfig(method="drs-tasil", rho=0.03, rho_a=0.02), model, task, expert, 0)
+    assert given["rho_L"] == pytest.approx(0.05, abs=1e-15) and given["rho_a_source"] == "config"
+    cfg = TrainConfig(method="drs-tasil", rho=0.03, rho_a_initial=2, rho_a_noise=4)
+    est = resolve_rho(cfg, model, task, expert, 7)
+    rho_a = estimate_rho_a(model, expert, task=task, law=DEMO_LAW, n_initial=2, n_noise=4, seed=7,
+                           components=cfg.rho_a_components).value
+    assert est["rho_a"] == rho_a > 0 and est["rho_L"] == 0.03 + rho_a
 
 
 def test_bad_arguments(model, expert):

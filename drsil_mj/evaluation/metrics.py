@@ -4,7 +4,7 @@
 |---------------------------|-------------------------------------------------|-----------------------|
 | imitation_gap_mean / _p95 | g_i = max_k ||p_k - p_k^expert|| (control steps) | mean / 95th percentile|
 | violation_rate            | v_i = 1 if outside the safe set at any physics step | mean              |
-| violation_time_fraction   | f_i = fraction of physics steps outside         | mean                  |
+| violation_time_fraction   | f_i = fraction of the physics steps after t = 0 outside | mean          |
 | max_violation             | m_i = largest depth outside the safe set (m)    | max                   |
 | tracking_rmse             | e_i = mean of (||p_xy - c|| - R)^2 after 2 s     | sqrt(mean)            |
 | diverged_rate             | 1 if flagged diverged                           | mean                  |
@@ -18,6 +18,9 @@ region at least that far from the unsafe set x > 0.8 or y > 0.8 is exactly the
 bottom-left quadrant x < 0, y < 0. ``tracking_rmse_far`` measures how closely the
 *path* follows the circle there; ``imitation_gap_far_mean`` compares positions at
 equal times there, so it also carries any lag in phase accumulated elsewhere.
+
+v_i and m_i include t = 0 (a rollout that starts outside the safe set has violated it); f_i is a fraction of
+the time flown, the K steps after t = 0, each standing for the interval dt that ends at it.
 
 The depth outside the safe set is that of the most violated constraint, max_j (c_j^T p - d_j) / ||c_j||
 (:meth:`~drsil_mj.task.TaskConfig.violation_depth`): past one edge it is the distance to the safe set;
