@@ -109,14 +109,6 @@ class Trajectory:
         """(N, C + 1, 12) states at control steps."""
         return self.x[:, :: self.substeps]
 
-    def take(self, idx: Any) -> "Trajectory":
-        """A subset of rollouts."""
-        pick = lambda v: None if v is None else v[idx]  # noqa: E731
-        return dataclasses.replace(
-            self, x=self.x[idx], s=self.s[idx], a=self.a[idx], diverged=self.diverged[idx],
-            diverged_step=self.diverged_step[idx], u_l1=pick(self.u_l1), predictor_error=pick(self.predictor_error),
-        )
-
 
 PlantFactory = Callable[..., Plant]
 PLANTS: dict[str, PlantFactory] = {}

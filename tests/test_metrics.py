@@ -83,6 +83,28 @@ def test_the_depth_outside_is_a_distance_whatever_the_normal_s_length():
                                [0.1, -0.2, 0.15], rtol=0, atol=1e-15)
 
 
+def test_the_expert_reference_is_the_given_expert_nominal_from_the_same_starts():
+    """evaluate()'s expert reference: the expert it is given (here with other gains than the default), on the
+    nominal deterministic linear model, from the evaluation's own initial conditions: bit for bit a rollout of
+    it, whatever the evaluated case's uncertainty."""
+    from drsil_mj.evaluation.monte_carlo import evaluate
+    from drsil_mj.initial_conditions import EVAL_LAW, sample_initial_conditions
+    from drsil_mj.model import UAVModel
+    from drsil_mj.planner.expert import ExpertConfig, ExpertPlanner
+    from drsil_mj.plant.uav import UAVConfig
+    from drsil_mj.plant.uncertainty import UncertaintyConfig
+    from drsil_mj.rollout import rollout
+    from drsil_mj.timing import TimingConfig
+
+    model, task = UAVModel(UAVConfig(), TimingConfig(horizon=2.0)), TaskConfig()
+    mine = ExpertPlanner(task, ExpertConfig(radial_gain=0.6), model.timing.planner_period)
+    ev = evaluate(ExpertPlanner(task), model=model, task=task, uncertainty=UncertaintyConfig(), n=3, seed=2,
+                  n_bootstrap=0, expert=mine)
+    x0, d0 = sample_initial_conditions(EVAL_LAW, task, 3, 2, "evaluate")
+    np.testing.assert_array_equal(ev.expert.x, rollout(model, mine, x0, d0, plant="linear", uncertainty=None).x)
+    assert not np.array_equal(ev.trajectory.x, ev.expert.x)
+
+
 def test_intervals_bracket_the_values(cases):
     for key in METRIC_KEYS:
         lo, hi = cases[key]["ci95"]

@@ -735,6 +735,27 @@ def test_diverging_rollouts_are_flagged_not_hidden(model, tmp_path, monkeypatch)
     assert tr.info["warnings"].get("mjWARN_BADQACC", 0) >= 1 and tr.info["flagged_by_mujoco"] >= 1
 
 
+def test_a_flagged_rollouts_clip_counts_stop_at_its_flag():
+    """clip_counts count a diverged rollout until it was flagged (the end of its planner period): its parked
+    state with the runaway reference would keep its commands clipped, and those steps are not flown."""
+    model = UAVModel(UAVConfig(), TimingConfig(horizon=2.0))
+
+    class Runaway:
+        def act(self, s):
+            a = np.zeros((s.shape[0], 4))
+            a[0, 0] = 5.0
+            return a
+
+    x0 = _hover(2, np.tile([0, 0, 1, 0], (2, 1)))
+    tr = rollout(model, Runaway(), x0, plant="mujoco")
+    assert tr.diverged.tolist() == [True, False]
+    per_tick = tr.steps_per_planner * tr.substeps
+    flown = ((tr.diverged_step[0] - 1) // per_tick + 1) * per_tick
+    per = tr.info["clip_counts_per_rollout"]
+    assert 0 < per[0].max() <= flown
+    assert sum(tr.info["clip_counts"].values()) == per.sum()
+
+
 # --- L1-DRAC on the rigid body -------------------------------------------------------------------
 def test_l1_drac_estimates_and_cancels_a_constant_external_force():
     """A payload-like constant force F_z = -2 N and yaw torque 0.1 N m through MujocoConfig, 10 s hover.

@@ -82,6 +82,20 @@ def test_bad_policy_config(kw, field):
         PolicyConfig(**kw)
 
 
+def test_a_component_that_does_not_vary_is_centred_not_scaled():
+    """std = 1 where the demonstrations' std is at most std_floor (dividing by it would blow up a 1e-9 spread
+    to order one); a component just above the floor is scaled by its own std."""
+    rng = np.random.default_rng(0)
+    s = rng.normal(size=(200, 16))
+    s[:, 2] = 1.0 + 1e-9 * rng.normal(size=200)
+    s[:, 3] *= 2e-6
+    mean, std = input_statistics(s, std_floor=1e-6)
+    assert 0 < s[:, 2].std() <= 1e-6 and std[2] == 1.0
+    assert std[3] > 1e-6 and std[3] == pytest.approx(s[:, 3].std(), rel=1e-9)
+    np.testing.assert_allclose(mean, s.mean(0), rtol=1e-12, atol=1e-15)
+    assert input_statistics(s, std_floor=0.0)[1][2] == pytest.approx(s[:, 2].std(), rel=1e-9)
+
+
 def test_statistics_need_planner_states():
     with pytest.raises(ValueError, match=r"\(\.\.\., 16\)"):
         input_statistics(np.zeros((3, 12)))

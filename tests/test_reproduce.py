@@ -245,10 +245,26 @@ def test_the_csv_writes_a_null_metric_as_an_empty_cell_and_numbers_exactly():
     from drsil_mj.evaluation.metrics import METRIC_KEYS
     from drsil_mj.evaluation.summary import summary_csv
 
-    metrics = {k: {"value": 0.1 + i / 3, "ci95": [0.05, 0.9 + i]} for i, k in enumerate(METRIC_KEYS)}
+    metrics = {k: {"value": 0.1 + (i + 1) / 3, "ci95": [0.05, 0.9 + i]} for i, k in enumerate(METRIC_KEYS)}
     metrics["tracking_rmse"] = {"value": None, "ci95": [None, None]}  # a horizon of 2 s or less
     d = {"cases": [{"plant": "linear", "case": "tasil_nominal",
                     "metrics": {**metrics, "n_rollouts": 3, "n_diverged": 0, "seed": 0}}]}
     (row,) = csv.DictReader(_io.StringIO(summary_csv(d)))
     assert row["tracking_rmse"] == row["tracking_rmse_ci_low"] == row["tracking_rmse_ci_high"] == ""  # was "None"
     assert float(row["imitation_gap_mean"]) == metrics["imitation_gap_mean"]["value"]  # repr: every digit
+    assert all(float(row[k]) == metrics[k]["value"] for k in METRIC_KEYS if k != "tracking_rmse")
+
+
+def test_the_markdown_table_shows_value_low_high_per_metric():
+    from drsil_mj.evaluation.metrics import METRIC_KEYS
+    from drsil_mj.evaluation.summary import markdown_table
+
+    metrics = {k: {"value": 0.1, "ci95": [0.05, 0.2]} for k in METRIC_KEYS}
+    metrics["violation_rate"] = {"value": 0.25, "ci95": [0.125, 0.5]}
+    metrics["tracking_rmse"] = {"value": None, "ci95": [None, None]}
+    d = {"cases": [{"plant": "mujoco", "case": "tasil_l1_uncertain", "seed": 2,
+                    "metrics": {**metrics, "n_rollouts": 4, "n_diverged": 0, "seed": 0}}]}
+    head, rule, row = markdown_table(d, keys=("violation_rate", "tracking_rmse", "max_violation"),
+                                     columns=("seed",)).splitlines()
+    assert head == "| plant | case | seed | violation_rate | tracking_rmse | max_violation |"
+    assert row == "| mujoco | tasil_l1_uncertain | 2 | 0.25 [0.125, 0.5] | n/a | 0.1 [0.05, 0.2] |"

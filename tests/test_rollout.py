@@ -58,6 +58,32 @@ def test_diverging_rollouts_are_flagged_not_dropped(model):
     assert np.abs(tr.x[0, k - 1, 0]) <= 10.0
     assert not bad_states(tr.x[0, :k][:, None], RolloutConfig()).any()  # k is the first bad step: none before it
     assert np.isfinite(tr.x[1:]).all()
+    # Flagged at the end of its planner period p, it is parked at x0 with its reference reset to d0 (so it
+    # cannot overflow): the next tick sees exactly (x0, d0), and the reference it holds is d0 + the action.
+    p = (k - 1) // (tr.steps_per_planner * tr.substeps)
+    np.testing.assert_array_equal(tr.s[0, p + 1], np.r_[x0[0], x0[0, [0, 1, 2, 8]]])
+    np.testing.assert_array_equal(tr.reference[0, p + 1], x0[0, [0, 1, 2, 8]] + [5.0, 0, 0, 0])
+
+
+def test_l1_drac_restarts_for_a_rollout_parked_after_a_divergence(model):
+    """At the quarantine L1-DRAC restarts that rollout (predictor at x0, U_L1 = 0): the first U_L1 of the next
+    planner period is exactly 0 and the later ones are of the size of a healthy rollout's, not the stale
+    estimate of the runaway (uncertain system, so that L1-DRAC has something to estimate)."""
+    from drsil_mj.control.l1_drac import L1Config
+
+    class Runaway:
+        def act(self, s):
+            a = np.zeros((s.shape[0], 4))
+            a[0, 0] = 0.8
+            return a
+
+    x0 = np.zeros((2, 12))
+    x0[:, 2] = 1.0
+    tr = rollout(model, Runaway(), x0, l1=L1Config(), uncertainty=UncertaintyConfig(), seed=3)
+    assert tr.diverged.tolist() == [True, False]
+    c = ((tr.diverged_step[0] - 1) // (tr.steps_per_planner * tr.substeps) + 1) * tr.steps_per_planner
+    np.testing.assert_array_equal(tr.u_l1[0, c], 0.0)
+    assert np.abs(tr.u_l1[0, c:]).max() < 3 * np.abs(tr.u_l1[1]).max()
 
 
 @pytest.mark.parametrize("plant", ["linear", "mujoco"])

@@ -319,3 +319,30 @@ def test_the_key_changes_with_the_computing_packages_versions_not_with_the_threa
                      log=lambda m: None)
     exp.evaluate(exp.expert, tmp_path / "expert" / "run", PAPER_CASES[0], plant="mujoco", n=2, seed=0, n_bootstrap=0)
     assert log[-1].split()[1] == "done"  # a setting that may change the numbers is a new stage
+
+
+def test_each_case_evaluates_its_own_system_and_each_seed_is_its_own_stage(tmp_path):
+    """The stage behind every figure: a nominal case runs the nominal deterministic system (no L1-DRAC, the
+    expert's own reference to the bit), an uncertain one the true system, with L1-DRAC exactly where the case
+    says; another seed is another stage with other numbers, the same seed a reuse."""
+    import numpy as np
+
+    from drsil_mj.evaluation.cases import PAPER_CASES
+    from drsil_mj.pipeline import Experiment
+    from drsil_mj.presentation.settings import build
+
+    log: list[str] = []
+    exp = Experiment(build({"timing": {"horizon": 0.5}}), StageCache(tmp_path / "c", log=log.append),
+                     log=lambda m: None)
+    run = tmp_path / "expert" / "run"
+    evs = {c.name: exp.evaluate(exp.expert, run, c, plant="linear", n=2, seed=0, n_bootstrap=0) for c in PAPER_CASES}
+    for case in PAPER_CASES:
+        ev = evs[case.name]
+        assert (ev.trajectory.u_l1 is not None) == case.l1, case.name
+        same_as_expert = np.array_equal(ev.trajectory.x, ev.expert.x)
+        assert same_as_expert == (not case.uncertain), case.name  # the expert, on the nominal system, is its reference
+    again = exp.evaluate(exp.expert, run, PAPER_CASES[1], plant="linear", n=2, seed=0, n_bootstrap=0)
+    other = exp.evaluate(exp.expert, run, PAPER_CASES[1], plant="linear", n=2, seed=1, n_bootstrap=0)
+    assert [m.split()[1] for m in log if m.startswith("[evaluate]")] == ["done"] * 4 + ["reusing", "done"]
+    np.testing.assert_array_equal(again.trajectory.x, evs[PAPER_CASES[1].name].trajectory.x)
+    assert not np.array_equal(other.trajectory.x, again.trajectory.x)

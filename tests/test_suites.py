@@ -79,6 +79,23 @@ def test_bad_suites_are_rejected_before_anything_runs(tmp_path, text, fragment):
     assert fragment in str(e.value)
 
 
+def test_a_sweep_is_the_full_grid_of_its_values(tmp_path):
+    """Two swept keys of 2 and 3 values: 6 points, each pair once, and each point's settings carry its values."""
+    import itertools
+
+    (tmp_path / "s.toml").write_text('name = "x"\npolicies = ["tasil"]\n[sweep]\n"train.lr" = [1e-3, 2e-3]\n'
+                                     '"uncertainty.amplitude_scale" = [0.5, 1.0, 1.5]\n')
+    suite = load_suite(tmp_path / "s.toml")
+    points = suite.points()
+    assert len(points) == 6
+    assert {(p["train.lr"], p["uncertainty.amplitude_scale"]) for p in points} == set(
+        itertools.product([1e-3, 2e-3], [0.5, 1.0, 1.5]))
+    for p in points:
+        settings = suite.settings_at(p)
+        assert (settings["train"]["lr"], settings["uncertainty"]["amplitude_scale"]) == (
+            p["train.lr"], p["uncertainty.amplitude_scale"])
+
+
 def test_unknown_suite_name_lists_the_known_ones():
     with pytest.raises(ConfigError, match="known: .*paper"):
         load_suite("no_such_suite")

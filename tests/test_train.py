@@ -145,6 +145,35 @@ def test_cli_rejects_bad_flags_before_work(tmp_path, capsys):
 
 
 # --- reproducibility, run directory, checkpoints ---------------------------------------------------
+def test_the_optimizer_schedule_and_the_logged_loss_are_the_configured_ones(small_demos, monkeypatch):
+    """AdamW with train.weight_decay; the logged lr (the one each step used) follows the cosine schedule
+    lr_0 (1 + cos(pi (i - 1) / T)) / 2 from lr_0 at iteration 1 (torch computes it recursively: equal to
+    rounding); the logged loss is the sum of the order terms, plus lambda times the safety penalty for
+    drs-tasil (eq. 15; its terms are float32 sums, hence 1e-5) and without it for tasil, which only logs it."""
+    seen = {}
+    adamw = torch.optim.AdamW
+
+    class Spy(adamw):
+        def __init__(self, params, **kw):
+            seen.update(kw)
+            super().__init__(params, **kw)
+
+    monkeypatch.setattr(torch.optim, "AdamW", Spy)
+    run = train(TrainConfig(method="tasil", iterations=12, lr=2e-3, weight_decay=0.037, rho_a=0.01), small_demos,
+                seed=0, progress=False)
+    assert seen == {"lr": 2e-3, "weight_decay": 0.037}
+    lr = np.array([row["lr"] for row in run.log])
+    i = np.arange(1, 13)
+    assert lr[0] == 2e-3
+    np.testing.assert_allclose(lr, 2e-3 * (1 + np.cos(np.pi * (i - 1) / 12)) / 2, rtol=1e-9, atol=1e-15)
+    for row in run.log:
+        assert row["loss"] == pytest.approx(row["order_0"] + row["order_1"], rel=1e-5) and row["safety_penalty"] > 0
+    run = train(TrainConfig(method="drs-tasil", iterations=3, rho_a=0.01, safety_weight=0.6), small_demos, seed=0,
+                progress=False)
+    for row in run.log:
+        assert row["loss"] == pytest.approx(row["order_0"] + row["order_1"] + 0.6 * row["safety_penalty"], rel=1e-5)
+
+
 def test_same_seed_same_numbers(small_demos):
     cfg = TrainConfig(method="dr-tasil", iterations=15, rho_a=0.01)
     a = train(cfg, small_demos, seed=4, progress=False)
