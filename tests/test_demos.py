@@ -5,8 +5,11 @@ import pytest
 import torch
 
 from drsil_mj.demos import DemoConfig, Demonstrations, generate_demonstrations
-from drsil_mj.planner.derivatives import batched_jacobian
+from drsil_mj.initial_conditions import DEMO_LAW, sample_initial_conditions
+from drsil_mj.planner.derivatives import batched_hessian, batched_jacobian
 from drsil_mj.planner.expert import ExpertPlanner
+from drsil_mj.task import TaskConfig
+from drsil_mj.timing import TimingConfig
 
 
 @pytest.fixture(scope="module")
@@ -47,10 +50,31 @@ def test_save_load_round_trip_and_config(demos, tmp_path):
     assert not list(tmp_path.glob(".*"))  # no temporary left behind
 
 
-def test_hessians_on_request():
-    d = generate_demonstrations(DemoConfig(n_rollouts=1, steps=3, hessian=True))
-    assert d.hessian.shape == (1, 3, 4, 16, 16)
+def test_hessians_on_request(tmp_path):
+    d = generate_demonstrations(DemoConfig(n_rollouts=2, steps=3, hessian=True))
+    assert d.hessian.shape == (2, 3, 4, 16, 16)
     np.testing.assert_allclose(d.hessian, np.swapaxes(d.hessian, -1, -2), atol=1e-12)  # symmetric
+    # the expert's Hessian at the recorded states, and kept by a save and a load
+    H = batched_hessian(ExpertPlanner(), torch.from_numpy(d.s.reshape(-1, 16))).numpy()
+    np.testing.assert_allclose(d.hessian.reshape(-1, 4, 16, 16), H, rtol=1e-10, atol=1e-12)
+    back = Demonstrations.load(d.save(tmp_path / "h.npz"))
+    np.testing.assert_array_equal(back.hessian, d.hessian)
+    for key in ("jacobian", "hessian"):
+        bad = getattr(d, key).copy()
+        bad[0, 0, 0, 0] = np.nan
+        fields = dict(s=d.s, a=d.a, jacobian=d.jacobian, x=d.x, t=d.t, config={}, hessian=d.hessian)
+        with pytest.raises(ValueError, match=f"'{key}' holds non-finite"):
+            Demonstrations(**{**fields, key: bad})
+
+
+def test_demonstrations_start_from_the_demonstration_law_at_the_planner_times():
+    """Rollout i starts at sample_initial_conditions(DEMO_LAW, ..., seed, "demos")'s i-th draw, and t is the
+    planner tick times 0, 0.1, ..."""
+    d = generate_demonstrations(DemoConfig(n_rollouts=3, steps=5, seed=7))
+    x0, d0 = sample_initial_conditions(DEMO_LAW, TaskConfig(), 3, 7, "demos")
+    np.testing.assert_array_equal(d.s[:, 0, :12], x0)
+    np.testing.assert_array_equal(d.s[:, 0, 12:], d0)
+    np.testing.assert_allclose(d.t, np.arange(5) * TimingConfig().planner_period, rtol=0, atol=1e-12)
 
 
 def test_bad_files_are_clear_errors(demos, tmp_path):

@@ -92,6 +92,37 @@ def test_episode_e_is_rollout_e_of_an_evaluation_with_the_same_seed(expert):
         np.testing.assert_allclose(np.array(states[:-1]), tr.s[e, :20, :12], rtol=0, atol=1e-9)
 
 
+def test_with_l1_drac_episode_e_is_still_rollout_e(expert):
+    """L1-DRAC starts from the episode's x0 as in rollout(): without noise, the same trajectory."""
+    unc = UncertaintyConfig(aleatoric=False)
+    env = drsil_env.load(uncertainty=unc, l1=L1Config(), seed=2, time_limit=1.0)
+    x0, d0 = sample_initial_conditions(EVAL_LAW, env.task.task, 1, 2, "evaluate")
+    tr = rollout(UAVModel(), expert, x0, d0, plant="mujoco", uncertainty=unc, l1=L1Config(), seed=2)
+    act = as_planner(expert).act
+    ts = env.reset()
+    states = [ts.observation["state"]]
+    while not ts.last():
+        ts = env.step(act(np.concatenate([ts.observation["state"], ts.observation["reference"]])[None])[0])
+        states.append(ts.observation["state"])
+    np.testing.assert_allclose(np.array(states[:-1]), tr.s[0, :10, :12], rtol=0, atol=1e-9)
+
+
+def test_each_episode_draws_its_own_brownian_path(monkeypatch):
+    seeds = []
+    plant_cls = drsil_env.MujocoPlant
+
+    class Recording(plant_cls):
+        def __init__(self, *args, **kwargs):
+            seeds.append(kwargs["seed"])
+            super().__init__(*args, **kwargs)
+
+    monkeypatch.setattr(drsil_env, "MujocoPlant", Recording)
+    env = drsil_env.load(uncertainty=UncertaintyConfig(), seed=5, time_limit=0.5)
+    for _ in range(3):
+        env.reset()
+    assert len(seeds) == 3 and len(set(seeds)) == 3, seeds
+
+
 def test_flat_observation_is_the_planner_state():
     env = drsil_env.load(flat_observation=True, seed=0, time_limit=0.5)
     ts = env.reset()
@@ -110,7 +141,19 @@ def test_divergence_terminates_with_discount_zero_and_finite_observations():
     assert n < 150 and ts.discount == 0.0
     assert all(np.isfinite(v).all() for v in ts.observation.values())
     assert env.physics.diverged
+    assert env.task.get_termination(env.physics) == 0.0  # the task's own answer, whatever wraps it
     assert env.step(np.zeros(4)).first()  # a new episode, not stuck
+
+
+def test_the_reward_is_minus_the_distance_to_the_circle_with_the_altitude_error():
+    """On the circle but 0.5 m above its altitude the reward is -0.5 (not 0: the altitude error counts)."""
+    env = drsil_env.load(seed=0, time_limit=0.5)
+    env.reset()
+    task = env.task.task
+    x = np.zeros((1, 12))
+    x[0, 0], x[0, 2] = task.center[0] + task.radius, task.altitude + 0.5
+    env.physics._x = x  # the state the task reads (physics.state), set directly
+    assert env.task.get_reward(env.physics) == pytest.approx(-0.5, abs=1e-12)
 
 
 def test_a_divergence_on_the_last_step_is_a_termination_not_a_truncation():

@@ -306,6 +306,11 @@ def test_the_key_changes_with_the_computing_packages_versions_not_with_the_threa
     assert cache.key("evaluate", {"n": 1}) != key
     monkeypatch.undo()
     assert cache.key("evaluate", {"n": 1}) == key
+    monkeypatch.setattr(stages_mod, "code_version", lambda: "0.0.0+edited")  # the package's source changed
+    assert cache.key("evaluate", {"n": 1}) != key
+    monkeypatch.undo()
+    # the key is of the inputs' content, not of their order
+    assert cache.key("t", {"a": 1, "b": {"x": 1, "y": 2}}) == cache.key("t", {"b": {"y": 2, "x": 1}, "a": 1})
 
     log: list[str] = []
     small = {"timing": {"horizon": 0.2}}

@@ -174,6 +174,17 @@ def test_the_optimizer_schedule_and_the_logged_loss_are_the_configured_ones(smal
         assert row["loss"] == pytest.approx(row["order_0"] + row["order_1"] + 0.6 * row["safety_penalty"], rel=1e-5)
 
 
+def test_the_dual_variable_is_updated_once_per_iteration(small_demos, monkeypatch):
+    from drsil_mj.learning import dr_tasil
+
+    calls = []
+    update = dr_tasil.WassersteinAdversary.update_dual
+    monkeypatch.setattr(dr_tasil.WassersteinAdversary, "update_dual",
+                        lambda self, result: (calls.append(1), update(self, result))[1])
+    train(TrainConfig(method="dr-tasil", iterations=6, rho_a=0.01), small_demos, seed=0, progress=False)
+    assert len(calls) == 6
+
+
 def test_same_seed_same_numbers(small_demos):
     cfg = TrainConfig(method="dr-tasil", iterations=15, rho_a=0.01)
     a = train(cfg, small_demos, seed=4, progress=False)
