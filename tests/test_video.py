@@ -154,6 +154,42 @@ def test_frames_sample_the_record_at_the_video_fps():
     assert V.frame_indices(np.array([0.0, 1.0, 2.0]), np.array([0.5, 1.5, 1.4999, 1.5001])).tolist() == [0, 1, 1, 2]
 
 
+class _RecordingRenderer:
+    """Stands in for the MuJoCo renderer: a black frame, and a note of which clip and sample it was asked for."""
+
+    def __init__(self, config, task=None):
+        self.config, self.task, self.calls = config, task, []
+
+    def render(self, clip, k):
+        self.calls.append((id(clip), k))
+        return np.zeros((self.config.height, self.config.width, 3), np.uint8)
+
+
+def test_each_mosaic_panel_samples_its_own_clips_time_grid():
+    """Clips recorded at 100 Hz and 500 Hz, a 10 fps video: each panel shows its own clip's sample nearest to
+    the frame time (0, 10, 20, ... and 0, 50, 100, ...), not the first clip's indices."""
+    a = V.Clip(t=np.arange(101) * 0.01, x=np.zeros((101, 12)))
+    b = V.Clip(t=np.arange(501) * 0.002, x=np.zeros((501, 12)))
+    r = _RecordingRenderer(V.VideoConfig(fps=10, width=32, height=32, overlay=False))
+    list(V.render_frames(r, [a, b], 11))
+    assert [k for c, k in r.calls if c == id(a)] == list(range(0, 101, 10))
+    assert [k for c, k in r.calls if c == id(b)] == list(range(0, 501, 50))
+
+
+def test_the_overlay_shows_the_last_finite_states_distance_after_a_divergence(task):
+    """A record NaN from sample 7 (0.21 s): the frame at 0.2 s, nearest to sample 7, shows the time and the
+    constraint distance of sample 6, the last finite state, not NaN."""
+    t = np.arange(51) * 0.03
+    x = np.zeros((51, 12))
+    x[:, 0], x[:, 2] = 0.8, task.altitude
+    x[7:] = np.nan
+    clip = V.Clip(t=t, x=x)
+    frames = list(V.render_frames(_RecordingRenderer(V.VideoConfig(fps=10, width=160, height=120), task), [clip], 11))
+    want = np.zeros((120, 160, 3), np.uint8)
+    V._draw_overlay(want, 0.2, float(task.violation_depth(x[6, 0:3])), clip.diverged_at)
+    np.testing.assert_array_equal(frames[2], want)
+
+
 def test_replay_shows_recorded_state_and_holds_after_divergence(backend, task):
     clip = _line_clip((-0.6, -0.2, 1.0), (0.2, 0.4, 1.0), 2.0)
     x = clip.x.copy()
