@@ -24,7 +24,7 @@ def test_default_sizes_and_labels(demos):
     pi = ExpertPlanner()
     s = torch.from_numpy(demos.s.reshape(-1, 16))
     np.testing.assert_allclose(pi(s).numpy(), demos.a.reshape(-1, 4), rtol=1e-14, atol=1e-15)
-    np.testing.assert_allclose(batched_jacobian(pi, s[:20]).numpy(), demos.jacobian.reshape(-1, 4, 16)[:20])
+    np.testing.assert_allclose(batched_jacobian(pi, s).numpy(), demos.jacobian.reshape(-1, 4, 16))  # all 1500
     # Initial law: radius within 0.1 m of the circle, at rest, at the task altitude, d0 = p0.
     r0 = np.linalg.norm(demos.s[:, 0, :2], axis=1)
     assert (np.abs(r0 - 0.8) <= 0.1).all()
