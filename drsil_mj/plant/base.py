@@ -21,7 +21,13 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Plant"]
+__all__ = ["Plant", "check_input"]
+
+
+def check_input(U: np.ndarray, n: int) -> None:
+    """A plant's step takes one held input per rollout: U of shape (n, 4) (a (4,) input is not broadcast)."""
+    if np.shape(U) != (n, 4):
+        raise ValueError(f"U must have shape ({n}, 4), got {np.shape(U)}")
 
 
 @runtime_checkable

@@ -31,6 +31,7 @@ import numpy as np
 
 from ..config import check_int
 from ..model import UAVModel
+from .base import check_input
 from .noise import BrownianIncrements
 from .uncertainty import SinusoidGrid, Uncertainty
 
@@ -152,8 +153,7 @@ class LinearPlant:
         """
         if not self._ready:
             raise RuntimeError("call reset(x0) before step()")
-        if np.shape(U) != (self.n, 4):
-            raise ValueError(f"U must have shape ({self.n}, 4), got {np.shape(U)}")
+        check_input(U, self.n)
         out = np.empty((steps, self.n, 12)) if out is None else out
         if not self._fast:
             for i in range(steps):

@@ -71,6 +71,7 @@ from ..config import (Config, ConfigError, check_bool, check_choice, check_finit
                       check_range, periods_ratio)
 from ..model import UAVModel
 from ..task import TaskConfig
+from .base import check_input
 from .noise import BrownianIncrements
 from .quadrotor_model import INTEGRATORS, QuadrotorModel, build_quadrotor
 from .uncertainty import SinusoidGrid, SumOfSinusoids, Uncertainty
@@ -732,8 +733,7 @@ class MujocoPlant:
         """Advance by dt with U (N, 4) held; returns the (substeps, N, 12) states after each physics step."""
         if not self._ready:
             raise RuntimeError("call reset(x0) before step()")
-        if np.shape(U) != (self.n, 4):
-            raise ValueError(f"U must have shape ({self.n}, 4), got {np.shape(U)}")
+        check_input(U, self.n)
         N, sub, k = self.n, self.substeps, self._k
         if out is None:
             out = np.empty((sub, N, 12))
@@ -973,8 +973,7 @@ class MujocoLanes:
     def step(self, U: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:
         """Advance every lane by dt with U (N, 4) held, in turn; returns the (substeps, N, 12) states."""
         U = np.asarray(U, dtype=float)
-        if U.shape != (self.n, 4):
-            raise ValueError(f"U must have shape ({self.n}, 4), got {U.shape}")
+        check_input(U, self.n)
         if out is None:
             out = np.empty((self.substeps, self.n, 12))
         for r, plant in self.lanes:

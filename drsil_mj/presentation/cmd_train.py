@@ -133,10 +133,12 @@ def run(args: argparse.Namespace) -> int:
                    task=cfg["task"], expert=expert, demos_source=source, progress=not args.no_progress)
     final = result.log[-1]
     terms = ", ".join(f"{k} {v:.4g}" for k, v in final.items() if k not in ("iteration", "lr"))
-    rho = (f"rho_L = {result.rho['rho_L']:.4g} m (rho {result.rho['rho']:.4g} + rho_a {result.rho['rho_a']:.4g}, "
-           f"{result.rho['rho_a_source']})")
-    if train_cfg.method not in ROBUST_METHODS:  # recorded in config.json all the same, for comparison
-        rho = f"{train_cfg.method} does not use rho_L ({rho.split(' (')[0]}, recorded)"
+    rho_L = f"rho_L = {result.rho['rho_L']:.4g} m"
+    if train_cfg.method in ROBUST_METHODS:
+        rho = (f"{rho_L} (rho {result.rho['rho']:.4g} + rho_a {result.rho['rho_a']:.4g}, "
+               f"{result.rho['rho_a_source']})")
+    else:  # recorded in config.json all the same, for comparison
+        rho = f"{train_cfg.method} does not use rho_L ({rho_L}, recorded)"
     print(f"trained {train_cfg.method} (p = {train_cfg.order}) for {train_cfg.iterations} iterations on "
           f"{demos.n_samples} samples; {rho}")
     print(f"final: {terms}")
