@@ -51,8 +51,16 @@ def test_shipped_suites_validate(name):
         ('name = "../../escaped"\npolicies = ["tasil"]\n', "name: must be letters, digits"),
         ('name = "/tmp/escaped"\npolicies = ["tasil"]\n', "name: must be letters, digits"),
         ('name = ".hidden"\npolicies = ["tasil"]\n', "name: must be letters, digits"),
+        ('name = "ok/../../escaped"\npolicies = ["tasil"]\n', "name: must be letters, digits"),  # the whole name
         # A repeated seed or sweep value would be trained twice and counted twice in the means over seeds.
         ('name = "x"\npolicies = ["tasil"]\ntraining_seeds = [0, 0]\n', "training_seeds: lists 0 more than once"),
+        ('name = "x"\npolicies = ["tasil"]\ntraining_seeds = [0, 1, 0]\n', "training_seeds: lists 0 more than once"),
+        ('name = "x"\npolicies = ["tasil"]\neval_seed = true\n', "eval_seed: must be a non-negative integer"),
+        ('name = "x"\ncases = ["tasil_nominal"]\npolicies = ["tasil"]\n', "give either 'cases' or 'policies'"),
+        ('name = "x"\ncases = ["tasil_nominal"]\nconditions = ["nominal"]\n', "give either 'cases' or 'policies'"),
+        ('name = "x"\npolicies = ["tasil"]\n[sweep]\n"train.policy.hidden" = [[8]]\n', "must be 'section.field'"),
+        ('name = "x"\npolicies = ["tasil"]\n[sweep]\n"train.lr" = [1e-3]\n[figure]\nx = "train.weight_decay"\n',
+         "figure.x: must be one of the swept parameters train.lr"),
         ('name = "x"\npolicies = ["tasil"]\n[sweep]\n"train.safety_weight" = [0.3, 0.3]\n',
          "sweep.train.safety_weight: lists 0.3 more than once"),
         # The method is the policies' (or cases'); a calibrating suite computes rho itself.
@@ -77,6 +85,21 @@ def test_bad_suites_are_rejected_before_anything_runs(tmp_path, text, fragment):
     with pytest.raises(ConfigError) as e:
         load_suite(_write(tmp_path, text))
     assert fragment in str(e.value)
+
+
+def test_suite_defaults_and_figure_axis(tmp_path):
+    """Policies alone run under uncertainty with L1-DRAC; figure.x, when given, is kept (the first swept key
+    only by default); a suite of non-robust methods may set train.rho (only a calibrating robust run computes
+    it, and only there is a hand-set value unused)."""
+    suite = load_suite(_write(tmp_path, 'name = "x"\npolicies = ["tasil", "bc"]\n'))
+    assert [r.name for r in suite.runs] == ["tasil_uncertain_l1", "bc_uncertain_l1"]
+    assert all(r.uncertain and r.l1 for r in suite.runs)
+    sweep = '[sweep]\n"train.lr" = [1e-3, 2e-3]\n"train.weight_decay" = [0.0, 1e-2]\n'
+    assert load_suite(_write(tmp_path, f'name = "x"\npolicies = ["tasil"]\n{sweep}')).figure["x"] == "train.lr"
+    given = load_suite(_write(tmp_path, f'name = "x"\npolicies = ["tasil"]\n{sweep}[figure]\nx = "train.weight_decay"\n'))
+    assert given.figure["x"] == "train.weight_decay"
+    plain = load_suite(_write(tmp_path, 'name = "x"\npolicies = ["tasil"]\n[settings]\ntrain = { rho = 0.05 }\n'))
+    assert plain.settings["train"]["rho"] == 0.05
 
 
 def test_a_sweep_is_the_full_grid_of_its_values(tmp_path):
