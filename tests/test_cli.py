@@ -318,3 +318,49 @@ def test_an_interrupt_during_an_import_and_an_os_error_are_one_line(monkeypatch,
     monkeypatch.setitem(cli.VERBS, "model", (parser, failing(ImportError("no module named x")), help_))
     with pytest.raises(ImportError, match="no module named x"):  # a real ImportError is not taken for Ctrl-C
         main(["model"])
+
+
+def test_train_flags_name_their_fields_and_reach_them(tmp_path):
+    """Every --flag is its TrainConfig field with '-' for '_' (the one exception, --lambda for safety_weight, is
+    listed), a flag's value lands in that field, and a settings-file value survives when its flag is absent
+    (--no-normalize not given must leave a file's normalize = false alone)."""
+    from drsil_mj.presentation import cmd_train
+    from drsil_mj.presentation.cli import build_parser
+    from drsil_mj.presentation.settings import build
+
+    exceptions = {"--lambda": "safety_weight"}
+    for flag, field, _, _ in cmd_train._FLAGS:
+        assert field == exceptions.get(flag, flag[2:].replace("-", "_")), (flag, field)
+
+    def train_config(*argv):
+        return build(cmd_train._train_layers(build_parser().parse_args(["train", *argv])))["train"]
+
+    cfg = train_config("--rho-a-initial", "5", "--rho-a-noise", "7", "--lambda", "0.3", "--ascent-steps", "2")
+    assert (cfg.rho_a_initial, cfg.rho_a_noise, cfg.safety_weight, cfg.ascent_steps) == (5, 7, 0.3, 2)
+    settings = tmp_path / "c.toml"
+    settings.write_text("[train]\ncompile = false\n[train.policy]\nnormalize = false\n")
+    assert train_config("--config", str(settings)).policy.normalize is False
+    assert train_config("--no-normalize").policy.normalize is False
+    assert train_config().policy.normalize is True
+
+
+def test_a_settings_file_hessian_is_kept_without_the_flag(tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[demos]\nhessian = true\nn_rollouts = 1\nsteps = 3\n")
+    assert main(["demos", "--config", str(cfg), "--out", str(tmp_path / "d.npz")]) == 0
+    assert Demonstrations.load(tmp_path / "d.npz").hessian is not None
+
+
+def test_evaluate_takes_its_seed_and_refuses_a_bad_n(tmp_path, capsys):
+    """--seed picks the evaluation initial conditions (another seed, other starts; the same, the same);
+    --n 0 is refused by name before anything is written."""
+    starts = {}
+    for name, seed in (("a", "3"), ("b", "3"), ("c", "0")):
+        assert main(["evaluate", "--n", "2", "--seed", seed, "--out", str(tmp_path / name),
+                     "--set", "timing.horizon=0.2"]) == 0
+        with np.load(tmp_path / name / "trajectories.npz") as f:
+            starts[name] = f["positions"][:, 0]
+    assert np.array_equal(starts["a"], starts["b"]) and not np.allclose(starts["a"], starts["c"])
+    capsys.readouterr()
+    assert main(["evaluate", "--n", "0", "--out", str(tmp_path / "zero")]) == 2
+    assert "--n must be a positive integer" in capsys.readouterr().err and not (tmp_path / "zero").exists()
