@@ -33,6 +33,12 @@ def test_A_q_B_q_match_the_paper_entry_by_entry():
     np.testing.assert_array_equal(m.A_sigma, G)
 
 
+def test_the_inertia_vector_is_in_body_axis_order():
+    """(J_x, J_y, J_z): the rigid body's aleatoric torque scales each axis by its own inertia (the defaults have
+    J_x = J_y, which hides a swap)."""
+    np.testing.assert_array_equal(UAVConfig(J_x=0.011, J_y=0.012, J_z=0.021).inertia, [0.011, 0.012, 0.021])
+
+
 def test_state_groups_name_the_entries_of_the_state_layout():
     """x = (p, v, eta, omega): the named groups (used by the rho estimates) are the layout's slices."""
     for group, sl in (("position", POSITION), ("velocity", VELOCITY), ("attitude", EULER), ("rates", RATES)):

@@ -99,3 +99,12 @@ def test_a_component_that_does_not_vary_is_centred_not_scaled():
 def test_statistics_need_planner_states():
     with pytest.raises(ValueError, match=r"\(\.\.\., 16\)"):
         input_statistics(np.zeros((3, 12)))
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, np.nan])
+def test_a_normalization_scale_must_be_positive_and_finite(bad):
+    """A zero or negative input_std would divide by zero or flip an input's sign."""
+    std = np.ones(16)
+    std[5] = bad
+    with pytest.raises(ValueError, match="input_std finite and > 0"):
+        MLPPolicy(input_mean=np.zeros(16), input_std=std)

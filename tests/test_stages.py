@@ -326,6 +326,16 @@ def test_the_key_changes_with_the_computing_packages_versions_not_with_the_threa
     assert log[-1].split()[1] == "done"  # a setting that may change the numbers is a new stage
 
 
+def test_the_paper_cases_are_design_md_s_table():
+    """The four cases of DESIGN.md ("The four cases"): the test below follows whatever PAPER_CASES declares, so
+    the declarations themselves are pinned here."""
+    from drsil_mj.evaluation.cases import PAPER_CASES
+
+    assert [(c.name, c.method, c.uncertain, c.l1) for c in PAPER_CASES] == [
+        ("tasil_nominal", "tasil", False, False), ("tasil_uncertain", "tasil", True, False),
+        ("tasil_l1_uncertain", "tasil", True, True), ("drs_tasil_l1_uncertain", "drs-tasil", True, True)]
+
+
 def test_each_case_evaluates_its_own_system_and_each_seed_is_its_own_stage(tmp_path):
     """The stage behind every figure: a nominal case runs the nominal deterministic system (no L1-DRAC, the
     expert's own reference to the bit), an uncertain one the true system, with L1-DRAC exactly where the case
