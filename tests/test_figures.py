@@ -151,3 +151,31 @@ def test_a_swept_list_value_is_a_group_of_its_own():
             for r in _rows() if r["plant"] == "linear"]
     fig = sweep_figure(rows, "train.rho", ["imitation_gap_mean"], group_keys=["mujoco.external_force"])
     assert len(fig.axes[0].get_lines()) == 2
+
+
+def test_the_time_figure_follows_the_median_rollout_of_the_first_uncertain_case():
+    """Rollout r sits at x = 0.1 r, y = -0.5: its distance to the nearest constraint is 0.8 - 0.1 r (> 0, safe).
+    TaSIL uncertain's gaps put its median (NaN last) at rollout 3, TaSIL + L1-DRAC's at 2: the figure draws
+    rollout 3 in every case, with a positive distance."""
+    from types import SimpleNamespace
+
+    from drsil_mj.presentation.figures import representative_rollout, time_figure
+    from drsil_mj.task import TaskConfig
+
+    n, t = 5, np.arange(4) * 0.1
+    positions = np.zeros((n, t.size, 3))
+    positions[..., 0] = 0.1 * np.arange(n)[:, None]
+    positions[..., 1] = -0.5
+
+    def evaluation(gaps, l1):
+        traj = SimpleNamespace(positions=positions, t=t, substeps=1, u_l1=np.zeros((n, 3, 4)) if l1 else None)
+        return SimpleNamespace(trajectory=traj, stats=SimpleNamespace(imitation_gap=np.array(gaps)))
+
+    evs = {"tasil_uncertain": evaluation([0.5, np.nan, 0.1, 0.3, 0.2], False),
+           "tasil_l1_uncertain": evaluation([0.1, 0.2, 0.3, 0.4, 0.5], True)}
+    assert representative_rollout(evs["tasil_uncertain"]) == 3
+    fig = time_figure(evs, TaskConfig())
+    assert "rollout 3 " in fig.get_suptitle()
+    distance_lines = fig.axes[0].get_lines()[:2]  # one per case, before the zero line
+    for line in distance_lines:
+        np.testing.assert_allclose(line.get_ydata(), 0.5, atol=1e-12)
