@@ -163,6 +163,28 @@ def test_a_run_does_not_replace_another_kind_of_runs_results(tmp_path):
     assert check_output_directory(paper, replaces=True, kind="reproduce") == paper
     with pytest.raises(ConfigError, match="holds the results of `drsil-mj reproduce`"):
         check_output_directory(paper, replaces=True, kind="bench")
-    for unknown in ('{"command": "python my_script.py"}', "not json", '{"no": "command"}'):
+    # The verb is found on reproduce's default command line (two words) and from an installed script's path.
+    for command, made_by, other in (("drsil-mj reproduce", "reproduce", "bench"),
+                                    ("/venv/bin/drsil-mj reproduce --n 5", "reproduce", "bench"),
+                                    ("drsil-mj bench paper", "bench", "reproduce")):
+        (paper / "provenance.json").write_text(f'{{"command": "{command}"}}')
+        assert check_output_directory(paper, replaces=True, kind=made_by) == paper
+        with pytest.raises(ConfigError, match=f"holds the results of `drsil-mj {made_by}`"):
+            check_output_directory(paper, replaces=True, kind=other)
+    for unknown in ('{"command": "python my_script.py"}', "not json", '{"no": "command"}',
+                    '{"command": "drsil-mj evaluate --out x"}'):
         (paper / "provenance.json").write_text(unknown)  # no verb to go by: an earlier result all the same
         assert check_output_directory(paper, replaces=True, kind="bench") == paper
+
+
+def test_json_keeps_numpy_scalars_kinds_and_key_order(tmp_path):
+    """An np.int64 count stays an integer and an np.bool_ a boolean (not 5.0 and 1.0); keys keep their order."""
+    import json
+
+    import numpy as np
+
+    p = write_json(tmp_path / "a.json", {"n": np.int64(5), "rate": np.float32(0.5), "ok": np.bool_(True), "a": 1})
+    text = p.read_text()
+    assert json.loads(text) == {"n": 5, "rate": 0.5, "ok": True, "a": 1}
+    assert '"n": 5,' in text and '"ok": true' in text
+    assert list(json.loads(text)) == ["n", "rate", "ok", "a"]
