@@ -58,3 +58,9 @@ def test_the_streams_of_one_rollout_are_independent():
     u_r = np.linalg.norm(x0[:, 0:2], axis=1)
     u_f = h.frequency[:, 0, 0]
     assert abs(np.corrcoef(u_r, u_f)[0, 1]) < 0.15
+
+
+def test_a_range_with_equal_ends_is_a_fixed_value():
+    """frequency_range = (3.5, 3.5) fixes every frequency (low <= high, not low < high)."""
+    h = SumOfSinusoids.sample(UncertaintyConfig(frequency_range=(3.5, 3.5)), seed=0, n=4, purpose="evaluate")
+    np.testing.assert_array_equal(h.frequency, 3.5)

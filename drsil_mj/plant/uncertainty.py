@@ -196,10 +196,6 @@ class Uncertainty:
     The linear plant only: the MuJoCo plant refuses it (the rigid body has no 12-state input)."""
 
     @property
-    def deterministic(self) -> bool:
-        return not self.aleatoric and self.H_sigma is None
-
-    @property
     def time_only(self) -> bool:
         """Whether H_mu depends on time only (a SumOfSinusoids, or none) and H_sigma is zero.
 
