@@ -815,3 +815,15 @@ def test_the_rigid_body_lanes_refuse_a_u_of_another_shape():
             plant.step(U)
     assert plant.step(np.tile([0.0, 0.0, 1.0, 0.0], (4, 1))).shape[1:] == (4, 12)
     plant.close()
+
+
+def test_the_config_s_air_density_reaches_the_model_and_simulation_strips_both_visual_groups():
+    """MujocoConfig.air_density (default 0, which hides a dropped setting) is the compiled model's density, and
+    the simulation model keeps no geom of either visual group (1: body geometry, 2: task markers)."""
+    from drsil_mj.plant.quadrotor_model import VISUAL_GROUPS
+
+    u = UAVConfig()
+    assert MujocoConfig(air_density=1.2).build(u).model.opt.density == 1.2
+    shown, bare = MujocoConfig().build(u, visuals=True).model, MujocoConfig().build(u, visuals=False).model
+    assert set(VISUAL_GROUPS) <= set(shown.geom_group.tolist())
+    assert not set(VISUAL_GROUPS) & set(bare.geom_group.tolist())
