@@ -108,3 +108,26 @@ def test_a_normalization_scale_must_be_positive_and_finite(bad):
     std[5] = bad
     with pytest.raises(ValueError, match="input_std finite and > 0"):
         MLPPolicy(input_mean=np.zeros(16), input_std=std)
+
+
+def test_torch_planner_declares_rowwise_only_when_the_module_does_and_takes_a_buffer_s_dtype():
+    """A module without ``rowwise`` is seen whole (it may mix rows); one with only buffers gets its input in
+    their dtype (a float32 buffer, not float64)."""
+
+    class Mix(torch.nn.Module):  # couples rows: each action is the batch mean
+        def __init__(self):
+            super().__init__()
+            self.register_buffer("scale", torch.ones(4, dtype=torch.float32))
+            self.seen = None
+
+        def forward(self, s):
+            self.seen = s.dtype
+            return s[:, :4].mean(0, keepdim=True).expand(len(s), 4) * self.scale
+
+    planner = TorchPlanner(Mix())
+    assert planner.rowwise is False
+    planner.act(np.zeros((3, 16)))
+    assert planner.module.seen == torch.float32
+    rowwise = Mix()
+    rowwise.rowwise = True
+    assert TorchPlanner(rowwise).rowwise is True
