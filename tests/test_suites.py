@@ -264,3 +264,13 @@ demos = { n_rollouts = 2, steps = 20 }
     assert main(["bench", str(p), "--out", str(out), "--seed", "1"]) == 130
     assert (out / "summary.json").read_bytes() == before  # the earlier results, whole
     assert not [q for q in tmp_path.rglob("*") if ".tmp-" in q.name or ".old-" in q.name]
+
+
+def test_a_sweep_point_leaves_the_suite_s_settings_alone_and_a_suite_file_needs_no_suffix(tmp_path):
+    """settings_at copies each section before setting the point's value (else the first point's value would be in
+    the suite's own [settings] for every later point); a suite file is found by its path without '.toml' too."""
+    text = 'name = "x"\npolicies = ["tasil"]\n[settings]\ntrain = { lr = 2e-3 }\n[sweep]\n"train.weight_decay" = [0.0, 0.1]\n'
+    suite = load_suite(_write(tmp_path, text, name="my_suite"))
+    first, second = (suite.settings_at(p) for p in suite.points())
+    assert first["train"] == {"lr": 2e-3, "weight_decay": 0.0} and second["train"] == {"lr": 2e-3, "weight_decay": 0.1}
+    assert suite.settings == {"train": {"lr": 2e-3}}
