@@ -361,3 +361,20 @@ def test_each_case_evaluates_its_own_system_and_each_seed_is_its_own_stage(tmp_p
     assert [m.split()[1] for m in log if m.startswith("[evaluate]")] == ["done"] * 4 + ["reusing", "done"]
     np.testing.assert_array_equal(again.trajectory.x, evs[PAPER_CASES[1].name].trajectory.x)
     assert not np.array_equal(other.trajectory.x, again.trajectory.x)
+
+
+def test_an_evaluation_stage_is_keyed_on_its_bootstrap_size_and_the_expert_s_gains(tmp_path):
+    """Another n_bootstrap (other intervals) or other expert gains (another reference, another gap) is another
+    stage; the same inputs again, a reuse."""
+    from drsil_mj.evaluation.cases import PAPER_CASES
+    from drsil_mj.pipeline import Experiment
+    from drsil_mj.presentation.settings import build
+
+    log: list[str] = []
+    cache = StageCache(tmp_path / "c", log=log.append)
+    run = tmp_path / "expert" / "run"
+    plain = Experiment(build({"timing": {"horizon": 0.5}}), cache, log=lambda m: None)
+    gains = Experiment(build({"timing": {"horizon": 0.5}, "expert": {"radial_gain": 0.3}}), cache, log=lambda m: None)
+    for exp, n_bootstrap in ((plain, 0), (plain, 0), (plain, 20), (gains, 0)):
+        exp.evaluate(exp.expert, run, PAPER_CASES[1], plant="linear", n=2, seed=0, n_bootstrap=n_bootstrap)
+    assert [m.split()[1] for m in log if m.startswith("[evaluate]")] == ["done", "reusing", "done", "done"]
