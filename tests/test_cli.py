@@ -364,3 +364,23 @@ def test_evaluate_takes_its_seed_and_refuses_a_bad_n(tmp_path, capsys):
     capsys.readouterr()
     assert main(["evaluate", "--n", "0", "--out", str(tmp_path / "zero")]) == 2
     assert "--n must be a positive integer" in capsys.readouterr().err and not (tmp_path / "zero").exists()
+
+
+def test_calibrate_estimates_rho_with_its_seed_and_the_settings_uncertainty(tmp_path):
+    """calibrate's rho (and rho without L1-DRAC) is estimate_rho's under the --seed and the settings' uncertainty
+    law (an amplitude of 1.5x here), not under seed 0 or the default law."""
+    from drsil_mj.evaluation.l1_bound import estimate_rho
+    from drsil_mj.model import UAVModel
+    from drsil_mj.presentation.cli import _expert
+    from drsil_mj.presentation.settings import build
+
+    layer = {"rho": {"n_initial": 1, "n_samples": 20, "n_bootstrap": 5}, "timing": {"horizon": 1.0},
+             "train": {"rho_a_initial": 2, "rho_a_noise": 2}, "uncertainty": {"amplitude_scale": 1.5}}
+    sets = [f"--set={s}.{f}={v}" for s, fields in layer.items() for f, v in fields.items()]
+    assert main(["calibrate", "--seed", "2", "--out", str(tmp_path / "c.json"), *sets]) == 0
+    c = json.loads((tmp_path / "c.json").read_text())
+    cfg = build(layer)
+    direct = estimate_rho(UAVModel(cfg["uav"], cfg["timing"]), _expert(cfg), task=cfg["task"],
+                          uncertainty=cfg["uncertainty"], l1=cfg["l1"], config=cfg["rho"], seed=2, plant="linear")
+    assert (c["rho"], c["rho_without_l1"]) == (direct.rho, direct.rho_without_l1)
+    assert c["rho_without_l1"] != c["rho"]
