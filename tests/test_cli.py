@@ -384,3 +384,74 @@ def test_calibrate_estimates_rho_with_its_seed_and_the_settings_uncertainty(tmp_
                           uncertainty=cfg["uncertainty"], l1=cfg["l1"], config=cfg["rho"], seed=2, plant="linear")
     assert (c["rho"], c["rho_without_l1"]) == (direct.rho, direct.rho_without_l1)
     assert c["rho_without_l1"] != c["rho"]
+
+
+
+def test_a_set_value_may_hold_an_equals_sign():
+    from drsil_mj.presentation.settings import parse_overrides
+
+    assert parse_overrides(["mujoco.model_path=/data/run=3/quad.xml", "train.policy.hidden=[8, 8]"]) == {
+        "mujoco": {"model_path": "/data/run=3/quad.xml"}, "train": {"policy": {"hidden": [8, 8]}}}
+
+
+def test_merge_leaves_the_layers_it_merges_unchanged():
+    """One base layer merged with several points' overrides (as a sweep does) must not take up the first point's
+    nested fields: merge copies a nested table before it merges into it."""
+    from drsil_mj.presentation.settings import merge
+
+    base = {"train": {"policy": {"dtype": "float64"}}}
+    first = merge(base, {"train": {"policy": {"hidden": [8]}}})
+    second = merge(base, {"train": {"policy": {"activation": "tanh"}}})
+    assert first == {"train": {"policy": {"dtype": "float64", "hidden": [8]}}}
+    assert second == {"train": {"policy": {"dtype": "float64", "activation": "tanh"}}}
+    assert base == {"train": {"policy": {"dtype": "float64"}}}
+
+
+def _train_args(*argv):
+    from drsil_mj.presentation.cli import build_parser
+
+    return build_parser().verb_parsers["train"].parse_args(list(argv))
+
+
+def test_train_flags_left_out_keep_the_settings_file_and_set_overrides_a_flag(tmp_path):
+    """Precedence: settings file < flags < --set; a flag that is not given changes nothing (--no-normalize absent
+    keeps the file's normalize = false)."""
+    from drsil_mj.presentation.cmd_train import _train_layers
+    from drsil_mj.presentation.settings import build
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[train]\nlr = 0.01\n[train.policy]\nnormalize = false\nhidden = [8]\n")
+    t = build(_train_layers(_train_args("--config", str(cfg))))["train"]
+    assert (t.lr, t.policy.normalize, t.policy.hidden, t.compile) == (0.01, False, (8,), False)
+    t = build(_train_layers(_train_args("--config", str(cfg), "--lr", "0.1", "--set", "train.lr=0.2",
+                                        "--hidden", "4", "--compile")))["train"]
+    assert (t.lr, t.policy.normalize, t.policy.hidden, t.compile) == (0.2, False, (4,), True)
+
+
+def test_calibrate_hands_its_plant_seed_and_uncertainty_to_the_rho_estimate(tmp_path, monkeypatch, capsys):
+    """rho under the given plant (with its [mujoco] settings), the seed and the true system's uncertainty; the
+    estimate's every number is what calibration.json records."""
+    from types import SimpleNamespace
+
+    import drsil_mj.evaluation.l1_bound as l1_bound
+    from drsil_mj.plant.uncertainty import UncertaintyConfig
+
+    seen = {}
+
+    def fake_estimate_rho(model, planner, **kw):
+        seen.update(kw)
+        return SimpleNamespace(rho=0.011, ci95=(0.01, 0.012), rho_bias_corrected=0.0105, rho_without_l1=0.05,
+                               floor=0.001, to_dict=lambda: {"rho": 0.011})
+
+    monkeypatch.setattr(l1_bound, "estimate_rho", fake_estimate_rho)
+    out = tmp_path / "c.json"
+    assert main(["calibrate", "--plant", "mujoco", "--seed", "4", "--out", str(out),
+                 "--set", "mujoco.max_yaw_moment=0.9", "--set", "train.rho_a_initial=2",
+                 "--set", "train.rho_a_noise=2", "--set", "timing.horizon=1.0"]) == 0
+    assert seen["seed"] == 4 and seen["plant"] == "mujoco"
+    assert seen["plant_options"]["config"].max_yaw_moment == 0.9
+    assert seen["uncertainty"] == UncertaintyConfig()
+    c = json.loads(out.read_text())
+    assert (c["rho"], c["rho_ci95"], c["rho_bias_corrected"], c["rho_without_l1"], c["rho_floor"]) == (
+        0.011, [0.01, 0.012], 0.0105, 0.05, 0.001)
+    assert c["rho_L"] == pytest.approx(0.011 + c["rho_a"])

@@ -179,3 +179,59 @@ def test_the_time_figure_follows_the_median_rollout_of_the_first_uncertain_case(
     distance_lines = fig.axes[0].get_lines()[:2]  # one per case, before the zero line
     for line in distance_lines:
         np.testing.assert_allclose(line.get_ydata(), 0.5, atol=1e-12)
+
+
+
+def test_the_paper_figure_states_the_violation_rate_and_the_gap_in_cm():
+    from types import SimpleNamespace
+
+    from drsil_mj.presentation.figures import paper_figure
+    from drsil_mj.task import TaskConfig
+
+    x = np.zeros((2, 5, 12))
+    metrics = {k: {"value": 0.5, "ci95": [0.4, 0.6]} for k in METRIC_KEYS}
+    metrics["violation_rate"] = {"value": 0.25, "ci95": [0.1, 0.4]}
+    metrics["imitation_gap_mean"] = {"value": 0.034, "ci95": [0.03, 0.04]}
+    ev = SimpleNamespace(trajectory=SimpleNamespace(control_states=x), expert=SimpleNamespace(control_states=x),
+                         metrics=metrics)
+    fig = paper_figure({"tasil_nominal": ev}, TaskConfig())
+    assert [t.get_text() for t in fig.axes[0].texts] == ["violation rate 0.25\nimitation gap 3.4 cm"]
+    assert [t.get_text() for t in fig.axes[1].texts] == ["not run"]
+
+
+def test_the_plant_bars_stand_side_by_side_around_their_case():
+    cases = [{"plant": plant, "case": case, "metrics": {k: {"value": 0.1, "ci95": [0.05, 0.2]} for k in METRIC_KEYS}}
+             for plant in ("linear", "mujoco") for case in ("a", "b")]
+    fig = plant_comparison_figure(cases, metrics=("imitation_gap_mean",))
+    ax = fig.axes[0]
+    bars = [c for c in ax.containers if hasattr(c, "errorbar")]
+    centres = [[r.get_x() + r.get_width() / 2 for r in c.patches] for c in bars]
+    assert centres == [pytest.approx([-0.2, 0.8]), pytest.approx([0.2, 1.2])]  # width 0.4 each, ticks at 0 and 1
+    assert list(ax.get_xticks()) == [0, 1]
+
+
+def test_the_seeds_figure_bar_is_the_mean_over_seeds_and_a_dot_per_seed():
+    rows = [{"plant": "linear", "case": "a", "seed": s,
+             "metrics": {k: {"value": v, "ci95": [v, v]} for k in METRIC_KEYS}} for s, v in ((0, 0.1), (1, 0.3))]
+    ax = seeds_figure(rows, ["imitation_gap_mean"]).axes[0]
+    assert [p.get_height() for p in ax.patches] == pytest.approx([0.2])
+    (dots,) = [ln for ln in ax.get_lines() if ln.get_marker() == "."]
+    assert sorted(dots.get_ydata()) == pytest.approx([0.1, 0.3])
+
+
+def test_the_tradeoff_error_bars_span_the_seeds_minimum_to_maximum():
+    rows = [{"plant": "linear", "case": "c", "seed": s, "train.rho": 0.0, "train.safety_weight": 0.6,
+             "metrics": {"imitation_gap_mean": {"value": x, "ci95": [x, x]},
+                         "violation_rate": {"value": 0.5, "ci95": [0.5, 0.5]}}}
+            for s, x in enumerate((0.1, 0.2, 0.6))]
+    fig = tradeoff_figure(rows, "imitation_gap_mean", "violation_rate", ["train.safety_weight"], "train.rho")
+    (c,) = fig.axes[0].containers
+    assert list(c.lines[0].get_xdata()) == pytest.approx([0.3])  # the mean
+    (x_bar,) = c.lines[2][0].get_segments()  # the x error bar: from the seeds' minimum to their maximum
+    assert sorted(x_bar[:, 0]) == pytest.approx([0.1, 0.6])
+
+
+def test_a_sweep_draws_the_linear_plant_solid_and_the_rigid_body_dashed():
+    fig = sweep_figure(_rows(), "train.rho", ["imitation_gap_mean"], group_keys=["train.safety_weight"])
+    styles = {(ln.get_label().rsplit("(", 1)[1].rstrip(")"), ln.get_linestyle()) for ln in fig.axes[0].get_lines()}
+    assert styles == {("linear", "-"), ("mujoco", "--")}

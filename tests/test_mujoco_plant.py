@@ -827,3 +827,23 @@ def test_the_config_s_air_density_reaches_the_model_and_simulation_strips_both_v
     shown, bare = MujocoConfig().build(u, visuals=True).model, MujocoConfig().build(u, visuals=False).model
     assert set(VISUAL_GROUPS) <= set(shown.geom_group.tolist())
     assert not set(VISUAL_GROUPS) & set(bare.geom_group.tolist())
+
+
+
+def test_a_model_without_cameras_simulates_and_the_air_density_is_written(tmp_path):
+    """Only rendering needs the cameras: a model file without them builds for simulation (visuals=False) and is
+    refused, naming the camera, for rendering. MujocoConfig.air_density reaches the model's option."""
+    text = DEFAULT_MODEL_PATH.read_text()
+    no_cameras = tmp_path / "no_cameras.xml"
+    no_cameras.write_text("\n".join(line for line in text.splitlines() if "<camera " not in line))
+    qm = build_quadrotor(UAVConfig(), path=no_cameras, visuals=False, air_density=1.2)
+    assert qm.model.ncam == 0 and qm.model.opt.density == 1.2
+    with pytest.raises(QuadrotorModelError, match="lacks the camera 'top_down'"):
+        build_quadrotor(UAVConfig(), path=no_cameras)
+
+
+def test_the_circle_markers_close_into_a_polygon():
+    """64 tangent segments of half-length R tan(pi / 64): consecutive ones meet, neither gap nor overlap."""
+    m = build_quadrotor(UAVConfig(), task=TaskConfig(radius=0.6)).model
+    seg = [i for i in range(m.ngeom) if m.geom(i).name.startswith("reference_circle")]
+    np.testing.assert_allclose(m.geom_size[seg, 1], 0.6 * math.tan(math.pi / 64), rtol=1e-9)

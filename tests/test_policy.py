@@ -131,3 +131,30 @@ def test_torch_planner_declares_rowwise_only_when_the_module_does_and_takes_a_bu
     rowwise = Mix()
     rowwise.rowwise = True
     assert TorchPlanner(rowwise).rowwise is True
+
+
+
+def test_a_zero_std_floor_still_leaves_a_constant_component_unscaled():
+    """std_floor >= 0, so 0 is allowed: every component that varies at all is scaled, but one that does not vary
+    (std exactly 0, like the altitude) gets sigma = 1 ("std = 1 where std <= std_floor"), not a division by 0."""
+    rng = np.random.default_rng(1)
+    s = rng.normal(size=(50, 16))
+    s[:, 2] = 1.0
+    mean, std = input_statistics(s, std_floor=0.0)
+    assert std[2] == 1.0 and mean[2] == 1.0
+    pi = MLPPolicy.from_demonstrations(PolicyConfig(std_floor=0.0), s, torch_generator(0))
+    assert pi.input_std[2].item() == 1.0
+    assert torch.isfinite(pi(torch.as_tensor(s, dtype=torch.float32))).all()
+
+
+def test_initial_weights_follow_the_fan_in_law():
+    """U(-1/sqrt(fan_in), 1/sqrt(fan_in)) per layer (PyTorch's default law): every draw within the bound and the
+    largest of each layer's 128 to 1024 weights within 5 % of it (for a correct law that fails with probability
+    0.95^128 ~ 1e-3 per layer, and the seed is fixed); a bound from the fan-out (1/sqrt(32) for the first layer
+    instead of 1/4, 1/2 for the output bias instead of 1/sqrt(32)) fails one of the two sides."""
+    pi = MLPPolicy(PolicyConfig(zero_output=False), generator=torch_generator(0))
+    for layer in (m for m in pi.net if isinstance(m, torch.nn.Linear)):
+        bound = 1 / np.sqrt(layer.in_features)
+        w = layer.weight.detach().abs().max().item()
+        assert 0.95 * bound < w <= bound, (layer, w, bound)
+        assert layer.bias.detach().abs().max().item() <= bound
