@@ -120,6 +120,7 @@ def open_loop(qm, x0: np.ndarray, nstep: int, nthread: int, inputs: list[np.ndar
             done += k
     return state
 
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=256)

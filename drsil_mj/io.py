@@ -177,4 +177,3 @@ def check_cache_directory(cache: "str | os.PathLike[str]", out: Path) -> Path:
         raise ConfigError(f"--cache {c} lies inside --out {out}, which the run replaces as a whole; put the cache "
                           "elsewhere (default: <out>/../.cache/<out name>)")
     return c
-

@@ -128,7 +128,8 @@ def test_a_settings_file_seed_is_kept_without_a_seed_flag(tmp_path):
     assert np.array_equal(a.s, b.s) and not np.array_equal(a.s, c.s)  # the flag, when given, wins
 
 
-def test_more_bad_input_gets_a_message_not_a_traceback(tmp_path, capsys):
+def test_more_bad_input_gets_a_message_not_a_traceback(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # a verb given no --out that got past its check writes here, not into results/
     not_npz = tmp_path / "demos.json"
     not_npz.write_text("{}")
     run = tmp_path / "run"
@@ -320,28 +321,32 @@ def test_an_interrupt_during_an_import_and_an_os_error_are_one_line(monkeypatch,
         main(["model"])
 
 
+def _train_config(*argv):
+    """The TrainConfig that ``drsil-mj train ARGV`` builds (file < flags < --set), without training."""
+    from drsil_mj.presentation.cli import build_parser
+    from drsil_mj.presentation.cmd_train import _train_layers
+    from drsil_mj.presentation.settings import build
+
+    return build(_train_layers(build_parser().verb_parsers["train"].parse_args(list(argv))))["train"]
+
+
 def test_train_flags_name_their_fields_and_reach_them(tmp_path):
     """Every --flag is its TrainConfig field with '-' for '_' (the one exception, --lambda for safety_weight, is
     listed), a flag's value lands in that field, and a settings-file value survives when its flag is absent
     (--no-normalize not given must leave a file's normalize = false alone)."""
     from drsil_mj.presentation import cmd_train
-    from drsil_mj.presentation.cli import build_parser
-    from drsil_mj.presentation.settings import build
 
     exceptions = {"--lambda": "safety_weight"}
     for flag, field, _, _ in cmd_train._FLAGS:
         assert field == exceptions.get(flag, flag[2:].replace("-", "_")), (flag, field)
 
-    def train_config(*argv):
-        return build(cmd_train._train_layers(build_parser().parse_args(["train", *argv])))["train"]
-
-    cfg = train_config("--rho-a-initial", "5", "--rho-a-noise", "7", "--lambda", "0.3", "--ascent-steps", "2")
+    cfg = _train_config("--rho-a-initial", "5", "--rho-a-noise", "7", "--lambda", "0.3", "--ascent-steps", "2")
     assert (cfg.rho_a_initial, cfg.rho_a_noise, cfg.safety_weight, cfg.ascent_steps) == (5, 7, 0.3, 2)
     settings = tmp_path / "c.toml"
     settings.write_text("[train]\ncompile = false\n[train.policy]\nnormalize = false\n")
-    assert train_config("--config", str(settings)).policy.normalize is False
-    assert train_config("--no-normalize").policy.normalize is False
-    assert train_config().policy.normalize is True
+    assert _train_config("--config", str(settings)).policy.normalize is False
+    assert _train_config("--no-normalize").policy.normalize is False
+    assert _train_config().policy.normalize is True
 
 
 def test_a_settings_file_hessian_is_kept_without_the_flag(tmp_path):
@@ -386,7 +391,6 @@ def test_calibrate_estimates_rho_with_its_seed_and_the_settings_uncertainty(tmp_
     assert c["rho_without_l1"] != c["rho"]
 
 
-
 def test_a_set_value_may_hold_an_equals_sign():
     from drsil_mj.presentation.settings import parse_overrides
 
@@ -407,24 +411,14 @@ def test_merge_leaves_the_layers_it_merges_unchanged():
     assert base == {"train": {"policy": {"dtype": "float64"}}}
 
 
-def _train_args(*argv):
-    from drsil_mj.presentation.cli import build_parser
-
-    return build_parser().verb_parsers["train"].parse_args(list(argv))
-
-
 def test_train_flags_left_out_keep_the_settings_file_and_set_overrides_a_flag(tmp_path):
     """Precedence: settings file < flags < --set; a flag that is not given changes nothing (--no-normalize absent
     keeps the file's normalize = false)."""
-    from drsil_mj.presentation.cmd_train import _train_layers
-    from drsil_mj.presentation.settings import build
-
     cfg = tmp_path / "c.toml"
     cfg.write_text("[train]\nlr = 0.01\n[train.policy]\nnormalize = false\nhidden = [8]\n")
-    t = build(_train_layers(_train_args("--config", str(cfg))))["train"]
+    t = _train_config("--config", str(cfg))
     assert (t.lr, t.policy.normalize, t.policy.hidden, t.compile) == (0.01, False, (8,), False)
-    t = build(_train_layers(_train_args("--config", str(cfg), "--lr", "0.1", "--set", "train.lr=0.2",
-                                        "--hidden", "4", "--compile")))["train"]
+    t = _train_config("--config", str(cfg), "--lr", "0.1", "--set", "train.lr=0.2", "--hidden", "4", "--compile")
     assert (t.lr, t.policy.normalize, t.policy.hidden, t.compile) == (0.2, False, (4,), True)
 
 

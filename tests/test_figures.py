@@ -181,7 +181,6 @@ def test_the_time_figure_follows_the_median_rollout_of_the_first_uncertain_case(
         np.testing.assert_allclose(line.get_ydata(), 0.5, atol=1e-12)
 
 
-
 def test_the_paper_figure_states_the_violation_rate_and_the_gap_in_cm():
     from types import SimpleNamespace
 

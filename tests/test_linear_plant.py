@@ -221,4 +221,3 @@ def test_bad_input_is_refused_as_on_the_rigid_body():
         with pytest.raises(ValueError, match=r"U must have shape \(2, 4\)"):
             plant.step(U)
     assert plant.step(np.zeros((2, 4))).shape == (1, 2, 12)
-

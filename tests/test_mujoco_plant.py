@@ -829,15 +829,13 @@ def test_the_config_s_air_density_reaches_the_model_and_simulation_strips_both_v
     assert not set(VISUAL_GROUPS) & set(bare.geom_group.tolist())
 
 
-
-def test_a_model_without_cameras_simulates_and_the_air_density_is_written(tmp_path):
+def test_a_model_without_cameras_simulates(tmp_path):
     """Only rendering needs the cameras: a model file without them builds for simulation (visuals=False) and is
-    refused, naming the camera, for rendering. MujocoConfig.air_density reaches the model's option."""
+    refused, naming the camera, for rendering. (The air density is checked above, through MujocoConfig.)"""
     text = DEFAULT_MODEL_PATH.read_text()
     no_cameras = tmp_path / "no_cameras.xml"
     no_cameras.write_text("\n".join(line for line in text.splitlines() if "<camera " not in line))
-    qm = build_quadrotor(UAVConfig(), path=no_cameras, visuals=False, air_density=1.2)
-    assert qm.model.ncam == 0 and qm.model.opt.density == 1.2
+    assert build_quadrotor(UAVConfig(), path=no_cameras, visuals=False).model.ncam == 0
     with pytest.raises(QuadrotorModelError, match="lacks the camera 'top_down'"):
         build_quadrotor(UAVConfig(), path=no_cameras)
 

@@ -133,7 +133,6 @@ def test_torch_planner_declares_rowwise_only_when_the_module_does_and_takes_a_bu
     assert TorchPlanner(rowwise).rowwise is True
 
 
-
 def test_a_zero_std_floor_still_leaves_a_constant_component_unscaled():
     """std_floor >= 0, so 0 is allowed: every component that varies at all is scaled, but one that does not vary
     (std exactly 0, like the altitude) gets sigma = 1 ("std = 1 where std <= std_floor"), not a division by 0."""

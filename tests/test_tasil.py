@@ -12,9 +12,6 @@ from drsil_mj.learning.expert_data import ExpertData
 from drsil_mj.learning.tasil import aggregate, policy_derivatives, tasil_loss
 
 
-
-
-
 @pytest.mark.parametrize("aggregation", ["mean", "max", "smooth-max"])
 def test_order_zero_is_plain_behaviour_cloning(p2_policy, p2_data, aggregation):
     with torch.no_grad():
@@ -125,17 +122,9 @@ def test_expert_data_keeps_rollouts_and_dtype(p2_demos):
     d = ExpertData.from_demonstrations(p2_demos, 1)
     assert d.s.shape == (3, 20, 16) and d.jacobian.shape == (3, 20, 4, 16) and d.s.dtype == torch.float32
     np.testing.assert_allclose(d.a.numpy(), p2_demos.a, rtol=1e-6, atol=1e-8)
-    assert d.n_samples == 60
-
-
-def test_expert_data_shapes_dtype_and_labels(p2_demos):
-    """n rollouts x L steps (3 x 20: n != L, so an axis mix-up shows), every tensor in the requested dtype, and
-    a label order outside 0..2 refused (order -1 would have indexed the Hessians)."""
-    from drsil_mj.learning.expert_data import ExpertData
-
-    data = ExpertData.from_demonstrations(p2_demos, 2, dtype=torch.float32)
-    assert (data.n_rollouts, data.steps, data.n_samples) == (3, 20, 60)
-    assert all(t.dtype == torch.float32 for t in (data.s, data.a, data.jacobian, data.hessian))
-    for order in (-1, 3):
+    assert (d.n_rollouts, d.steps, d.n_samples) == (3, 20, 60)  # n != L, so an axis mix-up shows
+    d2 = ExpertData.from_demonstrations(p2_demos, 2, dtype=torch.float32)
+    assert all(t.dtype == torch.float32 for t in (d2.s, d2.a, d2.jacobian, d2.hessian))  # every tensor, not only s
+    for order in (-1, 3):  # order -1 would have indexed the Hessians
         with pytest.raises(ValueError, match=f"no expert label of order {order}"):
-            data.label(order)
+            d2.label(order)

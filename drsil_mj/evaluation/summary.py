@@ -19,6 +19,7 @@ from .metrics import METRIC_KEYS
 
 __all__ = ["SUMMARY_SCHEMA", "validate_summary", "summary_csv", "markdown_table"]
 
+
 def _interval(kind: str) -> dict[str, Any]:
     return {"type": "object", "required": ["value", "ci95"], "additionalProperties": False,
             "properties": {"value": {"type": kind},

@@ -473,8 +473,6 @@ def _flushing_denormals() -> bool:
     return float(torch.tensor([1e-39], dtype=torch.float32) * 1.0) == 0.0
 
 
-
-
 def write_run(out: Path, result: TrainResult, *, seed: int, device: str, model: UAVModel, task: TaskConfig,
               demos: Demonstrations, demos_source: str) -> Path:
     """policy.pt, log.csv and config.json, each written atomically; config.json, which makes the directory a

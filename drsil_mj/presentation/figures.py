@@ -219,6 +219,7 @@ def sweep_figure(rows: Sequence[Mapping[str, Any]], x_key: str, metrics: Sequenc
     if "diverged_rate" not in metrics and any(_v(r["metrics"]["diverged_rate"]) > 0 for r in rows):
         metrics = [*metrics, "diverged_rate"]
     fig, axes = plt.subplots(1, len(metrics), figsize=(5 * len(metrics), 4))
+
     def group(r: Mapping[str, Any]) -> tuple[Any, ...]:
         return (r[group_key], *(_hashable(r.get(k)) for k in group_keys))
 
