@@ -9,7 +9,7 @@ import pytest
 from drsil_mj.io import atomic_path, write_json, write_text
 
 
-@pytest.mark.parametrize("mask, mode", [(0o022, 0o644), (0o027, 0o640), (0o077, 0o600)])
+@pytest.mark.parametrize("mask, mode", [(0o022, 0o644), (0o002, 0o664), (0o027, 0o640), (0o077, 0o600)])
 def test_written_files_get_the_permissions_of_the_umask(tmp_path, mask, mode):
     old = os.umask(mask)
     try:
@@ -172,7 +172,7 @@ def test_a_run_does_not_replace_another_kind_of_runs_results(tmp_path):
         with pytest.raises(ConfigError, match=f"holds the results of `drsil-mj {made_by}`"):
             check_output_directory(paper, replaces=True, kind=other)
     for unknown in ('{"command": "python my_script.py"}', "not json", '{"no": "command"}',
-                    '{"command": "drsil-mj evaluate --out x"}'):
+                    '{"command": "drsil-mj evaluate --out x"}', '{"command": 5}', '["drsil-mj reproduce"]'):
         (paper / "provenance.json").write_text(unknown)  # no verb to go by: an earlier result all the same
         assert check_output_directory(paper, replaces=True, kind="bench") == paper
 
@@ -188,3 +188,40 @@ def test_json_keeps_numpy_scalars_kinds_and_key_order(tmp_path):
     assert json.loads(text) == {"n": 5, "rate": 0.5, "ok": True, "a": 1}
     assert '"n": 5,' in text and '"ok": true' in text
     assert list(json.loads(text)) == ["n", "rate", "ok", "a"]
+
+
+def test_a_temporary_is_never_an_existing_file(tmp_path, monkeypatch):
+    """The temporary is created exclusively: a random name that another writer holds is not shared, another is drawn."""
+    import secrets
+
+    names = iter(["aaaaaaaa", "aaaaaaaa", "bbbbbbbb"])
+    monkeypatch.setattr(secrets, "token_hex", lambda n: next(names))
+    target = tmp_path / "x.json"
+    with atomic_path(target) as a:
+        a.write_text("first")
+        with atomic_path(target) as b:  # the same name is drawn again: the next one is taken
+            assert b != a and b.read_text() == "" and a.read_text() == "first"
+            b.write_text("second")
+        assert target.read_text() == "second"
+    assert target.read_text() == "first"
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc (not writable, even by root)")
+def test_a_new_directory_is_refused_where_it_cannot_be_made():
+    """evaluate's --out is made on the way, so its nearest existing parent is probed before any work."""
+    from drsil_mj.config import ConfigError
+    from drsil_mj.io import check_output_directory
+
+    with pytest.raises(ConfigError, match=r"--out /proc/a/b: cannot write in /proc"):
+        check_output_directory("/proc/a/b")
+
+
+def test_a_folder_named_summary_json_does_not_make_an_earlier_result(tmp_path):
+    from drsil_mj.config import ConfigError
+    from drsil_mj.io import check_output_directory
+
+    mine = tmp_path / "mine"
+    (mine / "summary.json").mkdir(parents=True)
+    (mine / "notes.txt").write_text("my data")
+    with pytest.raises(ConfigError, match="without a summary.json, so not an earlier result"):
+        check_output_directory(mine, replaces=True)

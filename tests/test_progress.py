@@ -36,3 +36,12 @@ def test_a_bar_is_drawn_on_a_terminal(monkeypatch):
 def test_no_bar_goes_into_a_file_or_pipe(monkeypatch):
     assert _rollout_stderr(monkeypatch, io.StringIO()) == ""
     assert progress.progress_bar(range(3), disable=False).disable is False  # an explicit choice is kept
+
+
+def test_a_notebook_gets_its_progress_widget_without_a_terminal(monkeypatch):
+    """In an IPython kernel tqdm.autonotebook picks its widget class: the bar is shown though stderr is no tty."""
+    import tqdm.autonotebook
+
+    monkeypatch.setattr(tqdm.autonotebook, "tqdm", type("NotebookTqdm", (), {}))
+    monkeypatch.setattr("sys.stderr", io.StringIO())
+    assert progress.progress_bar(range(3)).disable is False

@@ -268,3 +268,25 @@ def test_the_markdown_table_shows_value_low_high_per_metric():
                                      columns=("seed",)).splitlines()
     assert head == "| plant | case | seed | violation_rate | tracking_rmse | max_violation |"
     assert row == "| mujoco | tasil_l1_uncertain | 2 | 0.25 [0.125, 0.5] | n/a | 0.1 [0.05, 0.2] |"
+
+
+def test_reproduce_accepts_no_bootstrap():
+    from drsil_mj.reproduce import ReproduceConfig
+
+    assert ReproduceConfig(n_bootstrap=0).n_bootstrap == 0  # documented ">= 0": point estimates, no intervals
+
+
+def test_the_plant_comparison_is_drawn_only_for_two_plants(tmp_path, monkeypatch):
+    from drsil_mj.presentation import figures
+    from drsil_mj.reproduce import ReproduceConfig, _write_report
+
+    saved = []
+    for name in ("paper_figure", "time_figure", "plant_comparison_figure"):
+        monkeypatch.setattr(figures, name, lambda *a, **kw: None)
+    monkeypatch.setattr(figures, "save", lambda fig, path: saved.append(Path(path).name))
+    summary = {"cases": [], "config": {}}
+    _write_report(tmp_path, summary, {"linear": {}}, None, ReproduceConfig(plants=("linear",)), "x", print)
+    assert "plants.png" not in saved and "fig1_linear.png" in saved
+    saved.clear()
+    _write_report(tmp_path, summary, {"linear": {}, "mujoco": {}}, None, ReproduceConfig(), "x", print)
+    assert "plants.png" in saved

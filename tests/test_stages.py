@@ -6,6 +6,8 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -378,3 +380,59 @@ def test_an_evaluation_stage_is_keyed_on_its_bootstrap_size_and_the_expert_s_gai
     for exp, n_bootstrap in ((plain, 0), (plain, 0), (plain, 20), (gains, 0)):
         exp.evaluate(exp.expert, run, PAPER_CASES[1], plant="linear", n=2, seed=0, n_bootstrap=n_bootstrap)
     assert [m.split()[1] for m in log if m.startswith("[evaluate]")] == ["done", "reusing", "done", "done"]
+
+
+def test_an_interrupt_just_after_the_second_rename_keeps_the_new_directory(tmp_path, monkeypatch):
+    """Ctrl-C delivered once the new directory is in place: it stays (the old one is not put back over it)."""
+    old, new = tmp_path / "paper", tmp_path / "new"
+    for d, text in ((old, "old"), (new, "new")):
+        d.mkdir()
+        (d / "summary.json").write_text(text)
+    replace = os.replace
+
+    def interrupted_after(src, dst):
+        replace(src, dst)
+        if Path(src) == new:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(os, "replace", interrupted_after)
+    with pytest.raises(KeyboardInterrupt):
+        replace_directory(new, old)
+    monkeypatch.setattr(os, "replace", replace)
+    assert (old / "summary.json").read_text() == "new"
+
+
+def test_the_temporaries_of_another_users_running_process_are_left_alone(tmp_path, monkeypatch):
+    """os.kill(pid, 0) raising PermissionError means the process is alive (another user's): not ours to clear."""
+    other = 999_999_999
+
+    def kill(pid, sig):
+        if pid == other:
+            raise PermissionError(1, "Operation not permitted")
+        raise ProcessLookupError
+
+    (tmp_path / f".paper.tmp-{other}").mkdir()
+    (tmp_path / "cache").mkdir()
+    (tmp_path / "cache" / f".evaluate-0123456789abcdef.tmp-{other}").mkdir()
+    stages = StageCache(tmp_path / "cache", log=lambda m: None)
+    stages.out = tmp_path / "paper"
+    monkeypatch.setattr(os, "kill", kill)
+    with stages.locked():
+        pass
+    assert (tmp_path / f".paper.tmp-{other}").is_dir()
+    assert (tmp_path / "cache" / f".evaluate-0123456789abcdef.tmp-{other}").is_dir()
+
+
+def test_the_calibration_is_keyed_on_the_tasil_run_it_measures(tmp_path, monkeypatch):
+    """rho is a Monte Carlo under one TaSIL policy: another policy (a sweep point's train.lr) is another stage."""
+    from drsil_mj.evaluation import l1_bound
+    from drsil_mj.pipeline import Experiment
+    from drsil_mj.presentation.settings import build
+
+    monkeypatch.setattr(l1_bound, "estimate_rho", lambda *a, **kw: SimpleNamespace(to_dict=lambda: {"rho": 0.1}))
+    log: list[str] = []
+    exp = Experiment(build({}), StageCache(tmp_path / "c", log=log.append), log=lambda m: None)
+    demos = (None, None, {"demos": {"seed": 0}})
+    for run in ("train-tasil-aaaa", "train-tasil-aaaa", "train-tasil-bbbb"):
+        assert exp.calibrate(None, tmp_path / run / "run", demos, 0)["rho"] == 0.1
+    assert [m.split()[1] for m in log if m.startswith("[calibrate]")] == ["done", "reusing", "done"]

@@ -3,6 +3,7 @@
 import json
 import tomllib
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -274,3 +275,77 @@ def test_a_sweep_point_leaves_the_suite_s_settings_alone_and_a_suite_file_needs_
     first, second = (suite.settings_at(p) for p in suite.points())
     assert first["train"] == {"lr": 2e-3, "weight_decay": 0.0} and second["train"] == {"lr": 2e-3, "weight_decay": 0.1}
     assert suite.settings == {"train": {"lr": 2e-3}}
+
+
+def test_overrides_of_other_fields_of_a_swept_section_are_accepted(tmp_path):
+    """Only the swept parameter itself may not be overridden: another field of its section may."""
+    from drsil_mj.suites import check_overrides
+
+    suite = load_suite(_write(tmp_path, 'name = "x"\npolicies = ["tasil"]\nplants = ["linear"]\n[sweep]\n'
+                                        '"uncertainty.amplitude_scale" = [0.5, 2.0]\n'))
+    check_overrides(suite, {"uncertainty": {"n_sinusoids": 3}})
+    with pytest.raises(ConfigError, match="which the suite sweeps"):
+        check_overrides(suite, {"uncertainty": {"amplitude_scale": 1.0}})
+
+
+def test_bench_trains_the_robust_methods_with_each_seeds_calibrated_rho(tmp_path, monkeypatch):
+    """run_suite's orchestration, on stand-in stages (no training): each training seed's TaSIL is calibrated,
+    its rho goes to the robust methods only, and the paper figure shows the first training seed's policies."""
+    from drsil_mj import pipeline, suites
+    from drsil_mj.evaluation.metrics import METRIC_KEYS
+    from drsil_mj.learning import checkpoint
+    from drsil_mj.learning.train import TrainConfig
+
+    trained, figures = [], {}
+
+    class Stages:  # Experiment's interface, recording what run_suite asks of it
+        def __init__(self, cfg, stages, log=print):
+            self.cfg = cfg
+
+        def demos(self, seed):
+            return ("demos", seed)
+
+        def train(self, train_cfg, demos, seed, name="train"):
+            assert demos == ("demos", seed)
+            trained.append((train_cfg.method, train_cfg.rho, seed))
+            return f"{train_cfg.method}@{seed}", tmp_path / f"{train_cfg.method}-{seed}" / "run"
+
+        def calibrate(self, policy, run, demos, seed, rho_config=None):
+            assert policy == f"tasil@{seed}"
+            return {"rho": 0.1 * (seed + 1)}
+
+        def evaluate(self, policy, run, case, *, plant, n, seed, **kw):
+            metrics = {**{k: {"value": 0.1, "ci95": [0.0, 0.2]} for k in METRIC_KEYS}, "n_rollouts": n,
+                       "n_diverged": 0, "seed": seed}
+            return SimpleNamespace(policy=policy, metrics=metrics)
+
+    monkeypatch.setattr(pipeline, "Experiment", Stages)
+    monkeypatch.setattr(checkpoint, "load_run_config", lambda d: {})
+    monkeypatch.setattr(suites, "_suite_figures", lambda tmp, suite, rows, first, task: figures.update(first))
+    p = _write(tmp_path, 'name = "x"\nplants = ["linear"]\nn = 2\ntraining_seeds = [0, 1]\n'
+                         'policies = ["tasil", "drs-tasil"]\nconditions = ["uncertain_l1"]\n')
+    summary = suites.run_suite(load_suite(p), out=tmp_path / "out", log=lambda m: None, command="drsil-mj bench x")
+    rho = TrainConfig().rho
+    assert trained == [("tasil", rho, 0), ("tasil", rho, 0), ("drs-tasil", 0.1, 0),  # the calibration's TaSIL first
+                       ("tasil", rho, 1), ("tasil", rho, 1), ("drs-tasil", 0.2, 1)]
+    assert [(r["case"], r["seed"]) for r in summary["cases"]] == [
+        ("tasil_uncertain_l1", 0), ("drs-tasil_uncertain_l1", 0), ("tasil_uncertain_l1", 1),
+        ("drs-tasil_uncertain_l1", 1)]
+    assert {case: ev.policy for case, ev in figures["linear"].items()} == {
+        "tasil_uncertain_l1": "tasil@0", "drs-tasil_uncertain_l1": "drs-tasil@0"}
+    assert json.loads((tmp_path / "out" / "summary.json").read_text()) == summary
+
+
+def test_a_sweep_over_one_condition_draws_a_line_per_method(tmp_path, monkeypatch):
+    """Several methods under one condition: the lines are grouped by method (by case only with several conditions)."""
+    from drsil_mj.presentation import figures
+    from drsil_mj.suites import _suite_figures
+
+    drawn = []
+    monkeypatch.setattr(figures, "sweep_figure", lambda rows, x, metrics, **kw: drawn.append(kw))
+    monkeypatch.setattr(figures, "save", lambda fig, path: None)
+    text = ('name = "x"\nplants = ["linear"]\npolicies = ["bc", "tasil"]\nconditions = ["uncertain_l1"{}]\n'
+            '[sweep]\n"uncertainty.amplitude_scale" = [0.5, 2.0]\n')
+    _suite_figures(tmp_path, load_suite(_write(tmp_path, text.format(""))), [], {}, None)
+    _suite_figures(tmp_path, load_suite(_write(tmp_path, text.format(', "uncertain"'))), [], {}, None)
+    assert [kw["group_key"] for kw in drawn] == ["method", "case"]

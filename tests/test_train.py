@@ -341,6 +341,18 @@ def test_cli_train_writes_a_run(tmp_path, capsys):
     assert load_policy(out).net[0].out_features == 16
 
 
+def test_cli_train_of_order_2_generates_the_hessians_it_matches(tmp_path, capsys):
+    """Without --demos, train --p 2 generates demonstrations that carry the expert's Hessian (the settings'
+    demos.hessian = false is not enough for p = 2); --threads 0 is refused before any work."""
+    argv = ["train", "--method", "tasil", "--p", "2", "--iterations", "2", "--set", "demos.n_rollouts=1",
+            "--set", "demos.steps=5", "--no-progress", "--seed", "0"]
+    assert main([*argv, "--out", str(tmp_path / "p2")]) == 0
+    assert "(p = 2)" in capsys.readouterr().out
+    assert main([*argv, "--out", str(tmp_path / "t0"), "--threads", "0"]) == 2
+    assert "--threads must be a positive integer, got 0" in capsys.readouterr().err
+    assert not (tmp_path / "t0").exists()
+
+
 # --- what the trained policies do -------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def trained(demos, model, task):
