@@ -12,6 +12,8 @@ H_mu(t_k) and dW_k on a background thread while the loop runs. The two sides are
 apart: that thread's work alone (every block of a rollout, on this thread), and the loop
 alone (the full rollout with the blocks left as they are instead of recomputed: the loop's
 own cost; its numbers are not a real rollout's). A 3x target needs both under 3x the bare loop.
+Last, the full rollout with and without numpy's BLAS held to one thread during the loop (what
+rollout() does), interleaved: what that setting buys on this machine.
 
     python benchmarks/bench_linear_rollout.py [--n 1000] [--repeat 7]
 """
@@ -90,6 +92,7 @@ def main() -> None:
     print(f"\nfull rollout / bare loop: {t_full / t_bare:.2f}x (target <= 3x)")
     print(f"full + L1-DRAC / full:    {t_l1 / t_full:.2f}x (target <= 1.5x)")
     breakdown(model, expert, x0, d0, args.n, args.repeat, bare)
+    blas_threads(run(cases[full]), args.repeat)
 
 
 def verified(name: str, result) -> None:
@@ -136,6 +139,29 @@ def breakdown(model, expert, x0, d0, n: int, repeat: int, bare) -> None:
           "in these rounds):")
     print(f"  background thread's work alone (H_mu + dW blocks)   {t_bg * 1e3:8.1f} ms  {t_bg / t_bare:5.2f}x")
     print(f"  the loop alone (blocks not recomputed)              {t_loop * 1e3:8.1f} ms  {t_loop / t_bare:5.2f}x")
+
+
+def blas_threads(full, repeat: int) -> None:
+    """The full rollout as rollout() runs it (numpy's BLAS on one thread) vs with OpenBLAS's default threads."""
+    import contextlib
+
+    from drsil_mj import rollout as rollout_module
+    from threadpoolctl import threadpool_info
+
+    one = rollout_module._one_blas_thread
+
+    def default_threads():
+        rollout_module._one_blas_thread = contextlib.nullcontext
+        try:
+            return full()
+        finally:
+            rollout_module._one_blas_thread = one
+
+    threads = sorted({i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"})
+    times = best_of({"one": full, "default": default_threads}, repeat)
+    print(f"\nnumpy's BLAS during the loop (full rollout): one thread {times['one'] * 1e3:.1f} ms, "
+          f"its default ({'/'.join(map(str, threads))} threads) {times['default'] * 1e3:.1f} ms: "
+          f"{times['default'] / times['one']:.2f}x")
 
 
 if __name__ == "__main__":

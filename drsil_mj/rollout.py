@@ -242,7 +242,8 @@ def rollout(
             ticks = progress_bar(ticks, desc=f"rollout ({sim.name})", unit="tick", leave=False)
         loops = [_Loop(lane, act, augmentations[i], x[r], d[r], x0[r], rec.rows(r), cfg, timing)
                  for i, (r, lane) in enumerate(lanes)]
-        _run_loops(loops, ticks, stop=getattr(sim, "stop", None))
+        with _one_blas_thread():
+            _run_loops(loops, ticks, stop=getattr(sim, "stop", None))
     finally:
         if hasattr(sim, "close"):
             sim.close()
@@ -257,6 +258,20 @@ def rollout(
         steps_per_planner=spp, substeps=sub, diverged=diverged, diverged_step=diverged_step,
         u_l1=tr(rec.U_l1), predictor_error=tr(rec.X_err), info=getattr(sim, "info", lambda: {})(),
     )
+
+
+def _one_blas_thread() -> Any:
+    """numpy's BLAS on one thread while the loop runs (threadpoolctl; process-wide, restored on exit).
+
+    The loop's products are small (N x 12 by 12 x 12, N ~ 1000): OpenBLAS's own threads gain nothing on
+    them, and they spin against the threads that run beside the loop (the linear plant's background
+    thread, the lanes). On the 2-core development machine the full linear rollout took 1.56x as long with
+    OpenBLAS's default 2 threads (benchmarks/bench_linear_rollout.py times both), with the same bits.
+    torch's intra-op threads (``torch.set_num_threads``) are not touched.
+    """
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 def _warn_non_finite_actions(A: np.ndarray, diverged_step: np.ndarray, steps_per_tick: int,

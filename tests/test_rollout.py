@@ -310,3 +310,35 @@ def test_the_readmes_planner_example_runs_as_written(tmp_path):
     # The baseline keeps its reference 0.1 m inside the safe set: no rollout violates on either plant (measured
     # 0.0 on both, imitation gap ~0.17 m), while the expert itself violates in every rollout.
     assert [float(ln.split()[-2]) for ln in lines] == [0.0, 0.0]
+
+
+def test_the_loop_runs_numpy_s_blas_on_one_thread_and_restores_it(model, expert):
+    """While the closed loop runs, numpy's BLAS has one thread (its own threads only spin against the plant's
+    background thread on products this small); the caller's setting is back afterwards, also after an error."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    def blas_threads():
+        return {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+
+    seen = []
+
+    class Watching:
+        def act(self, s):
+            seen.append(blas_threads())
+            return expert.act(s)
+
+    x0 = np.zeros((4, 12))
+    with threadpool_limits(limits=2, user_api="blas"):
+        before = blas_threads()
+        assert before and set(before.values()) == {2}
+        rollout(model, Watching(), x0, uncertainty=UncertaintyConfig())
+        assert seen and all(set(s.values()) == {1} for s in seen)
+        assert blas_threads() == before
+
+        class Failing:
+            def act(self, s):
+                raise RuntimeError("planner failed")
+
+        with pytest.raises(RuntimeError, match="planner failed"):
+            rollout(model, Failing(), x0)
+        assert blas_threads() == before
