@@ -163,6 +163,7 @@ def test_a_run_does_not_replace_another_kind_of_runs_results(tmp_path):
     assert check_output_directory(paper, replaces=True, kind="reproduce") == paper
     with pytest.raises(ConfigError, match="holds the results of `drsil-mj reproduce`"):
         check_output_directory(paper, replaces=True, kind="bench")
+    assert check_output_directory(paper, replaces=True) == paper  # a caller that names no kind compares none
     # The verb is found on reproduce's default command line (two words) and from an installed script's path.
     for command, made_by, other in (("drsil-mj reproduce", "reproduce", "bench"),
                                     ("/venv/bin/drsil-mj reproduce --n 5", "reproduce", "bench"),

@@ -290,3 +290,54 @@ def test_the_plant_comparison_is_drawn_only_for_two_plants(tmp_path, monkeypatch
     saved.clear()
     _write_report(tmp_path, summary, {"linear": {}, "mujoco": {}}, None, ReproduceConfig(), "x", print)
     assert "plants.png" in saved
+
+
+def test_reproduce_calibrates_with_its_rho_section_and_trains_drs_tasil_with_the_result(tmp_path, monkeypatch):
+    """reproduce's wiring, on stand-in stages (no training): the calibration uses reproduce.rho (not the
+    calibrate verb's rho section), its rho trains DRS-TaSIL, TaSIL keeps train.rho; with calibrate = false
+    DRS-TaSIL gets train.rho."""
+    from types import SimpleNamespace
+
+    from drsil_mj import pipeline, reproduce as reproduce_module
+    from drsil_mj.evaluation.metrics import METRIC_KEYS
+    from drsil_mj.learning import checkpoint
+    from drsil_mj.presentation.settings import build
+
+    calls = []
+
+    class Stages:
+        def __init__(self, cfg, stages, log=print):
+            self.cfg, self.task = cfg, cfg["task"]
+
+        def demos(self, seed):
+            return (None, None, {"demos": {"seed": seed}})
+
+        def train(self, train_cfg, demos, seed, name="train"):
+            calls.append(("train", train_cfg.method, train_cfg.rho))
+            return train_cfg.method, tmp_path / name / "run"
+
+        def calibrate(self, policy, run, demos, seed, rho_config=None):
+            calls.append(("calibrate", policy, rho_config))
+            return {"rho": 0.123}
+
+        def evaluate(self, policy, run, case, *, plant, n, seed, n_bootstrap=1000, name=None):
+            metrics = {**{k: {"value": 0.1, "ci95": [0.0, 0.2]} for k in METRIC_KEYS}, "n_rollouts": n,
+                       "n_diverged": 0, "seed": seed}
+            return SimpleNamespace(metrics=metrics)
+
+    monkeypatch.setattr(pipeline, "Experiment", Stages)
+    monkeypatch.setattr(checkpoint, "load_run_config", lambda d: {})
+    monkeypatch.setattr(reproduce_module, "_write_report",
+                        lambda tmp, summary, *a: (tmp / "summary.json").write_text("{}"))
+    layers = {"reproduce": {"plants": ["linear"], "rho": {"n_samples": 7}}, "rho": {"n_samples": 9},
+              "train": {"rho": 0.05}}
+    settings = build(layers)
+    summary = reproduce_module.reproduce(settings, out=tmp_path / "out", log=lambda m: None)
+    assert calls == [("train", "tasil", 0.05), ("calibrate", "tasil", settings["reproduce"].rho),
+                     ("train", "drs-tasil", 0.123)]
+    assert settings["reproduce"].rho.n_samples == 7
+    assert summary["config"]["train_drs_tasil"]["rho"] == 0.123
+    calls.clear()
+    layers["reproduce"]["calibrate"] = False
+    reproduce_module.reproduce(build(layers), out=tmp_path / "out", log=lambda m: None)
+    assert calls == [("train", "tasil", 0.05), ("train", "drs-tasil", 0.05)]

@@ -429,10 +429,62 @@ def test_the_calibration_is_keyed_on_the_tasil_run_it_measures(tmp_path, monkeyp
     from drsil_mj.pipeline import Experiment
     from drsil_mj.presentation.settings import build
 
-    monkeypatch.setattr(l1_bound, "estimate_rho", lambda *a, **kw: SimpleNamespace(to_dict=lambda: {"rho": 0.1}))
+    configs = []
+
+    def estimate_rho(*a, config, **kw):
+        configs.append(config)
+        return SimpleNamespace(to_dict=lambda: {"rho": 0.1})
+
+    monkeypatch.setattr(l1_bound, "estimate_rho", estimate_rho)
     log: list[str] = []
     exp = Experiment(build({}), StageCache(tmp_path / "c", log=log.append), log=lambda m: None)
     demos = (None, None, {"demos": {"seed": 0}})
     for run in ("train-tasil-aaaa", "train-tasil-aaaa", "train-tasil-bbbb"):
         assert exp.calibrate(None, tmp_path / run / "run", demos, 0)["rho"] == 0.1
-    assert [m.split()[1] for m in log if m.startswith("[calibrate]")] == ["done", "reusing", "done"]
+    # a rho_config given (reproduce's own rho section) sizes the Monte Carlo, and is another stage
+    smaller = l1_bound.RhoConfig(n_samples=7)
+    exp.calibrate(None, tmp_path / "train-tasil-aaaa" / "run", demos, 0, rho_config=smaller)
+    assert [m.split()[1] for m in log if m.startswith("[calibrate]")] == ["done", "reusing", "done", "done"]
+    assert configs == [exp.cfg["rho"], exp.cfg["rho"], smaller]
+
+
+def test_a_training_stage_is_keyed_on_its_seed_and_an_evaluation_on_its_plant(tmp_path, monkeypatch):
+    """Another training seed is another training run (it initializes the weights; in bench it also reaches
+    the demonstrations, but train's key must not rely on that), and another plant another evaluation."""
+    from drsil_mj.evaluation import monte_carlo
+    from drsil_mj.evaluation.cases import PAPER_CASES
+    from drsil_mj.learning import checkpoint
+    from drsil_mj.learning import train as train_module
+    from drsil_mj.pipeline import Experiment
+    from drsil_mj.presentation.settings import build
+
+    def fake_train(cfg, data, *, seed, out, **kw):
+        out.mkdir(parents=True)
+        (out / "seed").write_text(str(seed))
+
+    class FakeEvaluation:
+        def __init__(self, plant):
+            self.plant = plant
+
+        def save(self, d):
+            (d / "plant").write_text(self.plant)
+
+        @classmethod
+        def load(cls, d):
+            return cls((d / "plant").read_text())
+
+    monkeypatch.setattr(train_module, "train", fake_train)
+    monkeypatch.setattr(checkpoint, "load_policy", lambda run: (run / "seed").read_text())
+    monkeypatch.setattr(monte_carlo, "evaluate", lambda policy, *, plant, **kw: FakeEvaluation(plant))
+    monkeypatch.setattr(monte_carlo, "Evaluation", FakeEvaluation)
+    log: list[str] = []
+    exp = Experiment(build({}), StageCache(tmp_path / "c", log=log.append), log=lambda m: None)
+    demos = (None, tmp_path / "demos.npz", {"demos": {"seed": 0}})
+    cfg = exp.cfg["train"]
+    assert [exp.train(cfg, demos, seed)[0] for seed in (0, 0, 1)] == ["0", "0", "1"]
+    assert [m.split()[1] for m in log if m.startswith("[train]")] == ["done", "reusing", "done"]
+    run = tmp_path / "train-x" / "run"
+    # "mine": a plant of register_plant's, with no mujoco section in the key to tell it from the linear one
+    plants = ("linear", "mujoco", "mine")
+    assert [exp.evaluate(None, run, PAPER_CASES[0], plant=p, n=2, seed=0).plant for p in plants] == list(plants)
+    assert [m.split()[1] for m in log if m.startswith("[evaluate]")] == ["done"] * 3
