@@ -86,6 +86,7 @@ def test_what_a_killed_run_left_is_swept_and_a_moved_result_put_back(tmp_path):
     (tmp_path / ".other.tmp-1").mkdir()  # another output's: not this sweep's
     (cache / f".evaluate-0123456789abcdef.tmp-{dead}").mkdir()  # a stage being computed
     (cache / f".notes.tmp-{dead}").write_text("not a stage's")  # a --cache ~/.cache holds others' files too
+    (cache / f".train-0123456789abcdef.tmp-{dead}").write_text("")  # a file in a temporary's name goes too
     stages = StageCache(cache, log=log.append)
     stages.out = tmp_path / "paper"
     with stages.locked():

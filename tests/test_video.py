@@ -507,3 +507,12 @@ def test_a_diverging_shown_rollout_is_logged_not_a_crash(tmp_path, capsys, backe
     out = capsys.readouterr().out
     assert "imitation gap mean n/a m" in out and "diverged yes" in out
     assert _read(tmp_path / "d.gif").shape == (5, 48, 64, 3)
+
+
+def test_a_duration_beyond_the_horizon_is_refused_and_the_horizon_itself_accepted():
+    from drsil_mj.presentation.video import VideoConfig
+
+    VideoConfig(duration=15.0).check_horizon(15.0)
+    VideoConfig().check_horizon(15.0)  # no duration: the whole record
+    with pytest.raises(ConfigError, match=r"duration \(--duration\) = 15.5 s exceeds the rollout's horizon 15 s"):
+        VideoConfig(duration=15.5).check_horizon(15.0)
