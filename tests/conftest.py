@@ -57,3 +57,15 @@ def p2_policy(p2_demos):
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
+
+
+@pytest.fixture
+def valid_metrics():
+    """A builder of one case's metrics that summary.json's schema accepts (every metric 0.1 in [0, 0.2])."""
+    from drsil_mj.evaluation.metrics import METRIC_KEYS
+
+    def build(n_rollouts: int = 3, seed: int = 0) -> dict:
+        return {**{k: {"value": 0.1, "ci95": [0.0, 0.2]} for k in METRIC_KEYS}, "n_rollouts": n_rollouts,
+                "n_diverged": 0, "seed": seed}
+
+    return build

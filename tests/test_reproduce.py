@@ -93,11 +93,8 @@ def test_the_committed_reference_summary_follows_the_schema():
     jsonschema.validate(summary, SUMMARY_SCHEMA)
 
 
-def test_schema_rejects_what_it_should():
-    good = {"cases": [{"plant": "linear", "case": "x", "metrics": {
-        **{k: {"value": 0.1, "ci95": [0.0, 0.2]} for k in __import__("drsil_mj.evaluation.metrics",
-                                                                      fromlist=["METRIC_KEYS"]).METRIC_KEYS},
-        "n_rollouts": 3, "n_diverged": 0, "seed": 0}}], "config": {}}
+def test_schema_rejects_what_it_should(valid_metrics):
+    good = {"cases": [{"plant": "linear", "case": "x", "metrics": valid_metrics(3, 0)}], "config": {}}
     validate_summary(good)
     jsonschema.validate(good, SUMMARY_SCHEMA)
     bad = json.loads(json.dumps(good))
@@ -292,14 +289,14 @@ def test_the_plant_comparison_is_drawn_only_for_two_plants(tmp_path, monkeypatch
     assert "plants.png" in saved
 
 
-def test_reproduce_calibrates_with_its_rho_section_and_trains_drs_tasil_with_the_result(tmp_path, monkeypatch):
+def test_reproduce_calibrates_with_its_rho_section_and_trains_drs_tasil_with_the_result(tmp_path, monkeypatch,
+                                                                                         valid_metrics):
     """reproduce's wiring, on stand-in stages (no training): the calibration uses reproduce.rho (not the
     calibrate verb's rho section), its rho trains DRS-TaSIL, TaSIL keeps train.rho; with calibrate = false
     DRS-TaSIL gets train.rho."""
     from types import SimpleNamespace
 
     from drsil_mj import pipeline, reproduce as reproduce_module
-    from drsil_mj.evaluation.metrics import METRIC_KEYS
     from drsil_mj.learning import checkpoint
     from drsil_mj.presentation.settings import build
 
@@ -321,9 +318,7 @@ def test_reproduce_calibrates_with_its_rho_section_and_trains_drs_tasil_with_the
             return {"rho": 0.123}
 
         def evaluate(self, policy, run, case, *, plant, n, seed, n_bootstrap=1000, name=None):
-            metrics = {**{k: {"value": 0.1, "ci95": [0.0, 0.2]} for k in METRIC_KEYS}, "n_rollouts": n,
-                       "n_diverged": 0, "seed": seed}
-            return SimpleNamespace(metrics=metrics)
+            return SimpleNamespace(metrics=valid_metrics(n, seed))
 
     monkeypatch.setattr(pipeline, "Experiment", Stages)
     monkeypatch.setattr(checkpoint, "load_run_config", lambda d: {})

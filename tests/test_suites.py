@@ -288,11 +288,10 @@ def test_overrides_of_other_fields_of_a_swept_section_are_accepted(tmp_path):
         check_overrides(suite, {"uncertainty": {"amplitude_scale": 1.0}})
 
 
-def test_bench_trains_the_robust_methods_with_each_seeds_calibrated_rho(tmp_path, monkeypatch):
+def test_bench_trains_the_robust_methods_with_each_seeds_calibrated_rho(tmp_path, monkeypatch, valid_metrics):
     """run_suite's orchestration, on stand-in stages (no training): each training seed's TaSIL is calibrated,
     its rho goes to the robust methods only, and the paper figure shows the first training seed's policies."""
     from drsil_mj import pipeline, suites
-    from drsil_mj.evaluation.metrics import METRIC_KEYS
     from drsil_mj.learning import checkpoint
     from drsil_mj.learning.train import TrainConfig
 
@@ -315,9 +314,7 @@ def test_bench_trains_the_robust_methods_with_each_seeds_calibrated_rho(tmp_path
             return {"rho": 0.1 * (seed + 1)}
 
         def evaluate(self, policy, run, case, *, plant, n, seed, **kw):
-            metrics = {**{k: {"value": 0.1, "ci95": [0.0, 0.2]} for k in METRIC_KEYS}, "n_rollouts": n,
-                       "n_diverged": 0, "seed": seed}
-            return SimpleNamespace(policy=policy, metrics=metrics)
+            return SimpleNamespace(policy=policy, metrics=valid_metrics(n, seed))
 
     monkeypatch.setattr(pipeline, "Experiment", Stages)
     monkeypatch.setattr(checkpoint, "load_run_config", lambda d: {})
