@@ -67,6 +67,11 @@ def test_a_second_run_on_the_same_cache_is_refused_while_the_first_holds_it(tmp_
                 pass
 
 
+def _outcomes(log: list[str], stage: str) -> list[str]:
+    """What the cache said of each run of ``stage``, in order: "done" (computed) or "reusing"."""
+    return [m.split()[1] for m in log if m.startswith(f"[{stage}]")]
+
+
 def _dead_pid() -> int:
     p = subprocess.Popen([sys.executable, "-c", "pass"])
     p.wait()
@@ -322,7 +327,7 @@ def test_the_key_changes_with_the_computing_packages_versions_not_with_the_threa
                          StageCache(tmp_path / "c", log=log.append), log=lambda m: None)
         exp.evaluate(exp.expert, tmp_path / "expert" / "run", PAPER_CASES[0], plant="mujoco", n=2, seed=0,
                      n_bootstrap=0)
-    assert [m.split()[1] for m in log if m.startswith("[evaluate]")] == ["done", "reusing"]
+    assert _outcomes(log, "evaluate") == ["done", "reusing"]
     exp = Experiment(build({**small, "mujoco": {"block": 7}}), StageCache(tmp_path / "c", log=log.append),
                      log=lambda m: None)
     exp.evaluate(exp.expert, tmp_path / "expert" / "run", PAPER_CASES[0], plant="mujoco", n=2, seed=0, n_bootstrap=0)
@@ -361,7 +366,7 @@ def test_each_case_evaluates_its_own_system_and_each_seed_is_its_own_stage(tmp_p
         assert same_as_expert == (not case.uncertain), case.name  # the expert, on the nominal system, is its reference
     again = exp.evaluate(exp.expert, run, PAPER_CASES[1], plant="linear", n=2, seed=0, n_bootstrap=0)
     other = exp.evaluate(exp.expert, run, PAPER_CASES[1], plant="linear", n=2, seed=1, n_bootstrap=0)
-    assert [m.split()[1] for m in log if m.startswith("[evaluate]")] == ["done"] * 4 + ["reusing", "done"]
+    assert _outcomes(log, "evaluate") == ["done"] * 4 + ["reusing", "done"]
     np.testing.assert_array_equal(again.trajectory.x, evs[PAPER_CASES[1].name].trajectory.x)
     assert not np.array_equal(other.trajectory.x, again.trajectory.x)
 
@@ -380,7 +385,7 @@ def test_an_evaluation_stage_is_keyed_on_its_bootstrap_size_and_the_expert_s_gai
     gains = Experiment(build({"timing": {"horizon": 0.5}, "expert": {"radial_gain": 0.3}}), cache, log=lambda m: None)
     for exp, n_bootstrap in ((plain, 0), (plain, 0), (plain, 20), (gains, 0)):
         exp.evaluate(exp.expert, run, PAPER_CASES[1], plant="linear", n=2, seed=0, n_bootstrap=n_bootstrap)
-    assert [m.split()[1] for m in log if m.startswith("[evaluate]")] == ["done", "reusing", "done", "done"]
+    assert _outcomes(log, "evaluate") == ["done", "reusing", "done", "done"]
 
 
 def test_an_interrupt_just_after_the_second_rename_keeps_the_new_directory(tmp_path, monkeypatch):
@@ -445,7 +450,7 @@ def test_the_calibration_is_keyed_on_the_tasil_run_it_measures(tmp_path, monkeyp
     # a rho_config given (reproduce's own rho section) sizes the Monte Carlo, and is another stage
     smaller = l1_bound.RhoConfig(n_samples=7)
     exp.calibrate(None, tmp_path / "train-tasil-aaaa" / "run", demos, 0, rho_config=smaller)
-    assert [m.split()[1] for m in log if m.startswith("[calibrate]")] == ["done", "reusing", "done", "done"]
+    assert _outcomes(log, "calibrate") == ["done", "reusing", "done", "done"]
     assert configs == [exp.cfg["rho"], exp.cfg["rho"], smaller]
 
 
@@ -483,9 +488,9 @@ def test_a_training_stage_is_keyed_on_its_seed_and_an_evaluation_on_its_plant(tm
     demos = (None, tmp_path / "demos.npz", {"demos": {"seed": 0}})
     cfg = exp.cfg["train"]
     assert [exp.train(cfg, demos, seed)[0] for seed in (0, 0, 1)] == ["0", "0", "1"]
-    assert [m.split()[1] for m in log if m.startswith("[train]")] == ["done", "reusing", "done"]
+    assert _outcomes(log, "train") == ["done", "reusing", "done"]
     run = tmp_path / "train-x" / "run"
     # "mine": a plant of register_plant's, with no mujoco section in the key to tell it from the linear one
     plants = ("linear", "mujoco", "mine")
     assert [exp.evaluate(None, run, PAPER_CASES[0], plant=p, n=2, seed=0).plant for p in plants] == list(plants)
-    assert [m.split()[1] for m in log if m.startswith("[evaluate]")] == ["done"] * 3
+    assert _outcomes(log, "evaluate") == ["done"] * 3
