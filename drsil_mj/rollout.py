@@ -176,6 +176,8 @@ def rollout(
       config: divergence bounds.
       plant_options: extra keyword options for the named plant (e.g. MuJoCo's config).
       progress: show a progress bar over planner ticks.
+
+    While the loop runs, numpy's BLAS is held to one thread, process-wide (:func:`_one_blas_thread`).
     """
     cfg = config if config is not None else RolloutConfig()
     x0 = np.asarray(x0, dtype=float)
