@@ -1,5 +1,7 @@
 """Distributionally robust TaSIL (eq. 10): the Theorem at rho_L = 0, the inner ascent, the dual update."""
 
+import math
+
 import pytest
 import torch
 
@@ -135,13 +137,59 @@ def test_dual_update_meets_rho_L(p2_policy, p2_data, gamma_mode):
         assert float((res.displacement - rho_L).abs().max()) < 0.10 * rho_L
 
 
-def test_only_the_physical_state_is_perturbed_by_default(p2_policy, p2_data):
-    y = WassersteinAdversary(p2_data, 1, 0.05, gamma=10.0).maximize(p2_policy, p2_data).y
-    assert torch.equal(y[..., 12:], p2_data.s[..., 12:]) and not torch.equal(y[..., :12], p2_data.s[..., :12])
-    y_all = WassersteinAdversary(p2_data, 1, 0.05, gamma=10.0, perturb="all").maximize(p2_policy, p2_data).y
-    assert not torch.equal(y_all[..., 12:], p2_data.s[..., 12:])
-    y_p = WassersteinAdversary(p2_data, 1, 0.05, gamma=10.0, perturb="position").maximize(p2_policy, p2_data).y
-    assert torch.equal(y_p[..., 3:], p2_data.s[..., 3:]) and not torch.equal(y_p[..., :3], p2_data.s[..., :3])
+@pytest.mark.parametrize("perturb, moved", [("state", 12), ("all", 16), ("position", 3)])
+def test_the_adversary_moves_exactly_the_entries_it_perturbs(p2_policy, p2_data, perturb, moved):
+    """By default the physical state x (entries 0-11 of s), with "all" all of s, with "position" p (0-2): each of
+    those entries moves at some state (the random policy's gradient reaches every entry) and no other does."""
+    kw = {} if perturb == "state" else {"perturb": perturb}
+    y = WassersteinAdversary(p2_data, 1, 0.05, gamma=10.0, **kw).maximize(p2_policy, p2_data).y
+    entries_moved = (y != p2_data.s).flatten(0, 1).any(0)
+    assert entries_moved.tolist() == [True] * moved + [False] * (16 - moved)
+
+
+def test_a_step_that_overshoots_is_halved_until_it_gains():
+    """The safeguard of the ascent. With e_0(y) = c (1 + sin(w y_0)) (the policy's error against an expert surrogate
+    that is zero) and gamma = 0.8, the fixed-point step from x moves y_0 by c w / (2 gamma) = 0.125, past the sine's
+    crest at pi / (2 w) = 0.079, and lowers the relaxed objective; halved once (0.0625) it gains. Without the halving
+    every step would repeat the same overshoot, be undone, and the ascent would end at x."""
+    n, L, c, w, gamma = 2, 5, 0.01, 20.0, 0.8
+    s = torch.zeros(n, L, 16, dtype=torch.float64)
+    s[..., 0] = torch.arange(n * L, dtype=torch.float64).reshape(n, L) * (2 * math.pi / w)  # sin(w x_0) = 0
+    zero = ExpertData(s=s, a=torch.zeros(n, L, 4, dtype=torch.float64),
+                      jacobian=torch.zeros(n, L, 4, 16, dtype=torch.float64))
+    unit = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=torch.float64)
+
+    def policy(y):
+        return c * (1.0 + torch.sin(w * y[..., 0:1])) * unit
+
+    adversary = WassersteinAdversary(zero, 0, 0.05, gamma=gamma, dual_rate=0.0)
+    start = adversary.relaxed_objective(adversary.errors(policy, zero, s), s, s)
+    first = s.clone()
+    first[..., 0] += c * w / (2 * gamma)  # the unhalved first step
+    assert bool((adversary.relaxed_objective(adversary.errors(policy, zero, first), first, s) < start).all())
+    res = adversary.maximize(policy, zero)
+    end = adversary.relaxed_objective(adversary.errors(policy, zero, res.y), res.y, s)
+    assert bool((end > start).all()) and bool((res.displacement > 0).all())
+    assert bool((res.displacement < c * w / (2 * gamma)).all())  # a shorter step than the first one
+
+
+def test_a_dual_update_step_per_state():
+    """log gamma += dual_rate log(displacement / rho_L) per state: a state that did not move keeps its gamma, the
+    ratio is clipped to [1/2, 2] (a change of at most 2^dual_rate per update), and gamma stays within gamma_bounds."""
+    n, L, rho_L, rate = 1, 6, 0.05, 0.5
+    data = ExpertData(s=torch.zeros(n, L, 16, dtype=torch.float64), a=torch.zeros(n, L, 4, dtype=torch.float64),
+                      jacobian=torch.zeros(n, L, 4, 16, dtype=torch.float64))
+    displacement = torch.tensor([[0.0, rho_L, 1.5 * rho_L, 100 * rho_L, rho_L / 100, 4 * rho_L]],
+                                dtype=torch.float64)
+    zero = torch.zeros((), dtype=torch.float64)
+    result = AscentResult(y=data.s, displacement=displacement, transport=zero, inner_start=zero, inner_end=zero)
+    expected = 4.0 * torch.tensor([[1.0, 1.0, 1.5**rate, 2**rate, 2**-rate, 2**rate]], dtype=torch.float64)
+    adversary = WassersteinAdversary(data, 1, rho_L, gamma=4.0, dual_rate=rate)
+    adversary.update_dual(result)
+    torch.testing.assert_close(adversary.gamma, expected, rtol=1e-12, atol=0)
+    bounded = WassersteinAdversary(data, 1, rho_L, gamma=4.0, dual_rate=rate, gamma_bounds=(3.0, 5.0))
+    bounded.update_dual(result)  # 4 x 2^0.5 = 5.66 is held at 5, 4 x 2^-0.5 = 2.83 at 3
+    torch.testing.assert_close(bounded.gamma, expected.clamp(3.0, 5.0), rtol=1e-12, atol=0)
 
 
 def test_taylor_surrogate_of_the_expert(p2_demos, p2_data):

@@ -10,7 +10,7 @@ from drsil_mj.config import ConfigError
 from drsil_mj.demos import DemoConfig, generate_demonstrations
 from drsil_mj.learning.dr_tasil import WassersteinAdversary, dr_tasil_loss
 from drsil_mj.learning.expert_data import ExpertData
-from drsil_mj.learning.safety import (SafetyConstraints, penalty_function, safe_loss, safety_penalty,
+from drsil_mj.learning.safety import (SafetyConstraints, SafetyTerms, penalty_function, safe_loss, safety_penalty,
                                       tightening)
 from drsil_mj.planner.expert import ExpertPlanner
 from drsil_mj.planner.policy import MLPPolicy, PolicyConfig
@@ -90,6 +90,15 @@ def test_penalty_is_zero_deeper_inside_than_the_margin_and_positive_outside(mode
     expected = torch.relu(cons.values(z)).sum(dim=(1, 2)).mean()
     torch.testing.assert_close(full.penalty, expected, rtol=1e-14, atol=0)
     assert float(full.penalty.detach()) > 0 and full.violation_fraction == pytest.approx(float((~deep).double().mean()))
+
+
+def test_a_prediction_on_the_tightened_boundary_is_inside():
+    """Z <= 0 meets eq. (14): a prediction with Z^j = 0 exactly is inside the tightened set (its ReLU penalty is 0), so
+    it does not count as a violation; one a hair above 0 does. worst_margin is the largest Z."""
+    Z = torch.tensor([[0.0, -1.0], [1e-12, -1.0], [-1.0, -1.0], [-0.5, 0.2]], dtype=torch.float64)
+    terms = SafetyTerms(penalty=penalty_function(Z).sum(), Z=Z.reshape(1, 2, 2, 2))  # (H, n, L, n_c)
+    assert terms.violation_fraction == 0.5
+    assert terms.worst_margin == 0.2
 
 
 def test_lambda_zero_gives_the_robust_loss(model, data):
