@@ -4,7 +4,12 @@ import numpy as np
 import pytest
 
 from drsil_mj.config import ConfigError
+from drsil_mj.control.l1_drac import L1Config
 from drsil_mj.evaluation.l1_bound import RhoConfig, RhoDiverged, RhoDivergenceWarning, estimate_rho
+from drsil_mj.evaluation.wasserstein import empirical_w2
+from drsil_mj.initial_conditions import EVAL_LAW, sample_initial_conditions
+from drsil_mj.plant.uncertainty import UncertaintyConfig
+from drsil_mj.rollout import rollout
 
 
 @pytest.fixture(scope="module")
@@ -75,8 +80,6 @@ def test_fixed_realizations_estimate_the_papers_law_for_one_H_mu(model, expert, 
     """realizations = k: each true-system cloud holds one epistemic realization fixed (the paper's law, over the
     noise alone), k of them per initial condition. Its phase then does not average out over the cloud, so the
     distance is larger (measured with the expert: 0.102 against 0.046 over the mixture)."""
-    from drsil_mj.plant.uncertainty import UncertaintyConfig
-
     sizes = dict(n_samples=60, n_initial=2, every=2, n_bootstrap=0)
     mixture = estimate_rho(model, expert, task=task, seed=1, config=RhoConfig(**sizes))
     fixed = estimate_rho(model, expert, task=task, seed=1, config=RhoConfig(**sizes, realizations=3))
@@ -110,6 +113,19 @@ def test_diverged_rollouts_are_warned_about_and_a_cloud_with_none_left_is_refuse
                                                   r"of the true system without L1-DRAC, plant linear\)"):
         est = estimate_rho(model, _RunawayRollout0(), task=task, seed=0, config=cfg)
     assert est.diverged == 4 and np.isfinite(est.rho)
+    # the estimate is the largest W2 over the compared ticks between the clouds of the bounded rollouts alone
+    # (a diverged rollout's record goes on, parked at its start, so it would otherwise enter them unnoticed)
+    xi = sample_initial_conditions(EVAL_LAW, task, 1, 0, "calibrate")[0]
+
+    def bounded_cloud(**kw):
+        tr = rollout(model, _RunawayRollout0(), np.repeat(xi, 4, axis=0), seed=0, **kw)
+        return tr.s[~tr.diverged][:, ::2, :3]  # every 2nd tick, position
+
+    nominal = bounded_cloud(uncertainty=UncertaintyConfig.aleatoric_only(), purpose="calibrate_nominal")
+    true = bounded_cloud(uncertainty=UncertaintyConfig(), l1=L1Config(), purpose="calibrate")
+    assert len(nominal) == len(true) == 3
+    assert est.rho == pytest.approx(max(empirical_w2(true[:, j], nominal[:, j]) for j in range(true.shape[1])),
+                                    rel=1e-12)
 
     class RunawayAll:
         def act(self, s):
@@ -119,3 +135,12 @@ def test_diverged_rollouts_are_warned_about_and_a_cloud_with_none_left_is_refuse
 
     with pytest.raises(RhoDiverged, match=r"4 of 4 rollouts of the nominal system diverged \(plant linear"):
         estimate_rho(model, RunawayAll(), task=task, seed=0, config=cfg)
+
+    class RunawayAllButOne:
+        def act(self, s):
+            a = np.zeros((s.shape[0], 4))
+            a[1:, 0] = 5.0
+            return a
+
+    with pytest.raises(RhoDiverged, match=r"3 of 4 rollouts of the nominal system diverged"):  # one is not a cloud
+        estimate_rho(model, RunawayAllButOne(), task=task, seed=0, config=cfg)
