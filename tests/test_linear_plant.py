@@ -175,6 +175,25 @@ def test_state_and_time_dependent_uncertainty_follows_eq_8(model, rng):
     assert np.abs(xs - run(H_mu, lambda x: H_sigma(0 * x))).max() > 0.5
 
 
+def test_an_extra_drift_enters_as_dt_times_f(model, rng):
+    """Uncertainty.drift f(x, t) (e.g. an unmatched disturbance) is integrated like the rest of eq. (8), by Euler:
+    x+ = A x + B u + dt f(x, t), written out here as a direct recursion, with an f that depends on state and time."""
+    n, steps = 3, 40
+    K = rng.normal(scale=0.5, size=(12, 12))
+
+    def f(x, t):
+        return x @ K.T * np.cos(2.0 * t) + 0.2
+
+    x0 = rng.normal(scale=0.1, size=(n, 12))
+    U = rng.normal(scale=0.1, size=(n, 4))
+    xs = _run(LinearPlant(model, n, Uncertainty(drift=f, aleatoric=False)), x0, U, steps)
+    x, ref = x0.copy(), []
+    for k in range(steps):
+        x = x @ model.A.T + U @ model.B.T + model.dt * f(x, k * model.dt)
+        ref.append(x)
+    np.testing.assert_allclose(xs, np.stack(ref, 1), rtol=1e-10, atol=1e-14)
+
+
 def test_brownian_increments_blocks_equal_steps():
     a = BrownianIncrements(seed=3, n=5, n_w=6, dt=0.01, chunk=10)
     b = BrownianIncrements(seed=3, n=5, n_w=6, dt=0.01, chunk=10)

@@ -237,6 +237,16 @@ def test_a_state_one_float_step_past_a_bound_is_flagged(bound):
             assert _out_of_bounds(block, cfg).tolist() == [False, True, False] == bad_states(block, cfg).any(0).tolist()
 
 
+def test_yaw_is_not_bounded():
+    """Only position, roll and pitch have bounds (RolloutConfig): a yaw far beyond the tilt bound is not a divergence,
+    a roll just past it is."""
+    cfg = RolloutConfig()
+    block = np.zeros((2, 2, 12))
+    block[1, 0, 8] = 3.0  # yaw, rad
+    block[1, 1, 6] = np.nextafter(cfg.tilt_bound, np.inf)  # roll
+    assert bad_states(block, cfg).any(0).tolist() == [False, True] == _out_of_bounds(block, cfg).tolist()
+
+
 def test_a_stateful_planner_is_reset_before_every_rollout(model, expert, task):
     """A planner that integrates its error (state across calls) gives the same rollout twice: the loop calls its
     reset(n) first (without it the second run started from the first run's integral)."""
