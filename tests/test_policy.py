@@ -26,6 +26,20 @@ def test_default_architecture_is_the_papers(demos):
     assert all(p.dtype == torch.float32 for p in pi.parameters())
 
 
+def test_the_network_sees_standardized_inputs(demos):
+    """pi(s) = net((s - mean) / std): two policies drawn from the same generator, one from the demonstrations and
+    one from an affine image of them (per component scale and shift), agree on corresponding states."""
+    cfg = PolicyConfig(dtype="float64", zero_output=False)
+    scale, shift = np.linspace(0.5, 20.0, 16), np.linspace(-3.0, 3.0, 16)
+    pi = MLPPolicy.from_demonstrations(cfg, demos.s, torch_generator(0))
+    pi_image = MLPPolicy.from_demonstrations(cfg, demos.s * scale + shift, torch_generator(0))
+    s = torch.as_tensor(demos.s[:, :10].reshape(-1, 16))
+    with torch.no_grad():
+        out, out_image = pi(s), pi_image(s * torch.as_tensor(scale) + torch.as_tensor(shift))
+    assert float(out.abs().max()) > 0.1  # a non-trivial output
+    torch.testing.assert_close(out_image, out, rtol=1e-10, atol=1e-12)
+
+
 def test_normalization_from_demonstrations_is_a_saved_buffer(demos):
     pi = MLPPolicy.from_demonstrations(None, demos.s, torch_generator(0))
     flat = demos.s.reshape(-1, 16)

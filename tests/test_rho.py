@@ -69,6 +69,22 @@ def test_every_initial_condition_has_the_closed_form_law(model):
             assert est.per_initial_condition[i, k] == pytest.approx(exact[k], rel=0.12), (i, k)
 
 
+def test_a_diverged_rollout_makes_rho_a_infinite_and_is_counted(model):
+    """A diverged rollout is never dropped: its initial condition's curve is infinite from the flag on, so is
+    rho_a, and n_diverged counts the stochastic and the deterministic rollouts alike."""
+
+    class RunAway:
+        def act(self, s):
+            a = np.zeros((s.shape[0], 4))
+            a[:, 0] = 5.0  # the reference leaves at 50 m/s: past the 10 m bound within a second
+            return a
+
+    est = estimate_rho_a(model, RunAway(), n_initial=2, n_noise=3, seed=0)
+    assert est.n_diverged == 2 + 2 * 3
+    assert est.value == np.inf and np.isinf(est.per_initial_condition[:, -1]).all()
+    assert np.isfinite(est.curve[0])  # before the flag the distances are finite (0 at t = 0)
+
+
 def test_rho_L_is_rho_plus_rho_a(model, task, expert):
     """Proposition 1's triangle inequality, rho_L = rho + rho_a: with rho_a given, and with rho_a estimated under
     the expert (the same Monte Carlo as estimate_rho_a's, same seed and law)."""
