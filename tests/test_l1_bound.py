@@ -69,6 +69,16 @@ def test_each_initial_condition_draws_its_own_noise(model, task):
     assert np.abs(est.curves[0] - est.curves[1]).max() > 1e-6
 
 
+def test_the_floor_is_the_largest_over_the_initial_conditions(model, task):
+    """Like rho, the estimator's floor must hold for every initial condition: it is their maximum, so drawing one
+    more initial condition never lowers it (initial condition i's draws depend on i alone). Measured: 0.01083,
+    0.01083 and 0.01124 for 1, 2 and 3 initial conditions (the second's floor is below the first's)."""
+    floors = [estimate_rho(model, _HoldReference(), task=task, seed=1,
+                           config=RhoConfig(n_samples=30, n_initial=k, every=5, n_bootstrap=0)).floor
+              for k in (1, 2, 3)]
+    assert floors[0] <= floors[1] <= floors[2] and floors[0] < floors[2], floors
+
+
 def test_bad_config():
     with pytest.raises(ConfigError, match="n_samples"):
         RhoConfig(n_samples=1)
