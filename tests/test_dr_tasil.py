@@ -147,6 +147,13 @@ def test_the_adversary_moves_exactly_the_entries_it_perturbs(p2_policy, p2_data,
     assert entries_moved.tolist() == [True] * moved + [False] * (16 - moved)
 
 
+def _zero_labels(s):
+    """Expert data at the states s (n, L, 16) whose actions and Jacobians are zero: the surrogate pi~* is 0."""
+    n, L = s.shape[:2]
+    return ExpertData(s=s, a=torch.zeros(n, L, 4, dtype=s.dtype),
+                      jacobian=torch.zeros(n, L, 4, 16, dtype=s.dtype))
+
+
 def test_a_step_that_overshoots_is_halved_until_it_gains():
     """The safeguard of the ascent. With e_0(y) = c (1 + sin(w y_0)) (the policy's error against an expert surrogate
     that is zero) and gamma = 0.8, the fixed-point step from x moves y_0 by c w / (2 gamma) = 0.125, past the sine's
@@ -155,8 +162,7 @@ def test_a_step_that_overshoots_is_halved_until_it_gains():
     n, L, c, w, gamma = 2, 5, 0.01, 20.0, 0.8
     s = torch.zeros(n, L, 16, dtype=torch.float64)
     s[..., 0] = torch.arange(n * L, dtype=torch.float64).reshape(n, L) * (2 * math.pi / w)  # sin(w x_0) = 0
-    zero = ExpertData(s=s, a=torch.zeros(n, L, 4, dtype=torch.float64),
-                      jacobian=torch.zeros(n, L, 4, 16, dtype=torch.float64))
+    zero = _zero_labels(s)
     unit = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=torch.float64)
 
     def policy(y):
@@ -177,8 +183,7 @@ def test_a_dual_update_step_per_state():
     """log gamma += dual_rate log(displacement / rho_L) per state: a state that did not move keeps its gamma, the
     ratio is clipped to [1/2, 2] (a change of at most 2^dual_rate per update), and gamma stays within gamma_bounds."""
     n, L, rho_L, rate = 1, 6, 0.05, 0.5
-    data = ExpertData(s=torch.zeros(n, L, 16, dtype=torch.float64), a=torch.zeros(n, L, 4, dtype=torch.float64),
-                      jacobian=torch.zeros(n, L, 4, 16, dtype=torch.float64))
+    data = _zero_labels(torch.zeros(n, L, 16, dtype=torch.float64))
     displacement = torch.tensor([[0.0, rho_L, 1.5 * rho_L, 100 * rho_L, rho_L / 100, 4 * rho_L]],
                                 dtype=torch.float64)
     zero = torch.zeros((), dtype=torch.float64)

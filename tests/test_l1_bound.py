@@ -104,12 +104,15 @@ def test_fixed_realizations_estimate_the_papers_law_for_one_H_mu(model, expert, 
         RhoConfig(realizations=-1)
 
 
-class _RunawayRollout0:
-    """Rollout 0's reference runs away (diverges within a few seconds); the others hover."""
+class _Runaway:
+    """The reference of the rollouts ``rows`` runs away (they diverge within a few seconds); the others hover."""
+
+    def __init__(self, rows):
+        self.rows = rows
 
     def act(self, s):
         a = np.zeros((s.shape[0], 4))
-        a[0, 0] = 5.0
+        a[self.rows, 0] = 5.0
         return a
 
 
@@ -121,14 +124,14 @@ def test_diverged_rollouts_are_warned_about_and_a_cloud_with_none_left_is_refuse
     with pytest.warns(RhoDivergenceWarning, match=r"rollouts of the rho Monte Carlo diverged \(2 of 8 of the "
                                                   r"nominal system, 1 of 4 of the true system under L1-DRAC, 1 of 4 "
                                                   r"of the true system without L1-DRAC, plant linear\)"):
-        est = estimate_rho(model, _RunawayRollout0(), task=task, seed=0, config=cfg)
+        est = estimate_rho(model, _Runaway(0), task=task, seed=0, config=cfg)
     assert est.diverged == 4 and np.isfinite(est.rho)
     # the estimate is the largest W2 over the compared ticks between the clouds of the bounded rollouts alone
     # (a diverged rollout's record goes on, parked at its start, so it would otherwise enter them unnoticed)
     xi = sample_initial_conditions(EVAL_LAW, task, 1, 0, "calibrate")[0]
 
     def bounded_cloud(**kw):
-        tr = rollout(model, _RunawayRollout0(), np.repeat(xi, 4, axis=0), seed=0, **kw)
+        tr = rollout(model, _Runaway(0), np.repeat(xi, 4, axis=0), seed=0, **kw)
         return tr.s[~tr.diverged][:, ::2, :3]  # every 2nd tick, position
 
     nominal = bounded_cloud(uncertainty=UncertaintyConfig.aleatoric_only(), purpose="calibrate_nominal")
@@ -137,20 +140,7 @@ def test_diverged_rollouts_are_warned_about_and_a_cloud_with_none_left_is_refuse
     assert est.rho == pytest.approx(max(empirical_w2(true[:, j], nominal[:, j]) for j in range(true.shape[1])),
                                     rel=1e-12)
 
-    class RunawayAll:
-        def act(self, s):
-            a = np.zeros((s.shape[0], 4))
-            a[:, 0] = 5.0
-            return a
-
     with pytest.raises(RhoDiverged, match=r"4 of 4 rollouts of the nominal system diverged \(plant linear"):
-        estimate_rho(model, RunawayAll(), task=task, seed=0, config=cfg)
-
-    class RunawayAllButOne:
-        def act(self, s):
-            a = np.zeros((s.shape[0], 4))
-            a[1:, 0] = 5.0
-            return a
-
+        estimate_rho(model, _Runaway(slice(None)), task=task, seed=0, config=cfg)
     with pytest.raises(RhoDiverged, match=r"3 of 4 rollouts of the nominal system diverged"):  # one is not a cloud
-        estimate_rho(model, RunawayAllButOne(), task=task, seed=0, config=cfg)
+        estimate_rho(model, _Runaway(slice(1, None)), task=task, seed=0, config=cfg)
