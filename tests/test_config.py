@@ -133,3 +133,50 @@ def test_every_config_field_is_documented_and_refuses_a_wrong_type():
                 except Exception as e:  # noqa: BLE001 - any other exception is what this test catches
                     problems.append(f"{cls.__name__}.{f.name}: {v!r} -> {type(e).__name__}: {e}")
     assert not problems, "\n".join(problems)
+
+
+def test_periods_divide_exactly_up_to_rounding_only():
+    """0.1 / 0.01 is not exactly 10 in binary but counts as 10; a ratio 1e-4 off an integer is refused, and so is a
+    planner period so far below dt that the ratio rounds to 0 within the rounding tolerance."""
+    assert TimingConfig(dt=0.01, planner_period=0.1, horizon=15.0).control_steps == 1500
+    with pytest.raises(ConfigError, match="planner_period = 0.10001 must be a positive integer multiple of"):
+        TimingConfig(dt=0.01, planner_period=0.10001, horizon=0.10001)
+    with pytest.raises(ConfigError, match="planner_period = 1e-12 must be a positive integer multiple of"):
+        TimingConfig(dt=1.0, planner_period=1e-12, horizon=1e-12)
+
+
+def test_an_integer_for_a_real_field_becomes_a_float():
+    """mass = 2 (a TOML or JSON integer) and mass = 2.0 give the same config and the same to_dict, so the JSON that
+    keys a stage's cache does not depend on how a number was written."""
+    import json
+
+    a, b = UAVConfig.from_dict({"mass": 2}), UAVConfig.from_dict({"mass": 2.0})
+    assert type(a.mass) is float
+    assert json.dumps(a.to_dict()) == json.dumps(b.to_dict())
+
+
+def test_replace_refuses_an_unknown_field_by_name():
+    with pytest.raises(ConfigError, match=r"TaskConfig: unknown option\(s\) 'radus'; allowed: radius"):
+        TaskConfig().replace(radus=1.0)
+    assert TaskConfig().replace(radius=1.0).radius == 1.0
+
+
+def test_a_numpy_array_is_a_sequence_and_numpy_scalars_serialize():
+    """Configs built from numpy values (Q as an array, counts as np.int64) store plain tuples and give JSON-ready
+    to_dict output."""
+    import json
+
+    import numpy as np
+
+    cfg = UAVConfig(Q=np.array(UAVConfig().Q))
+    assert cfg.Q == UAVConfig().Q and type(cfg.Q) is tuple
+    d = DemoConfig(n_rollouts=np.int64(3), seed=np.int64(1))
+    assert json.loads(json.dumps(d.to_dict()))["n_rollouts"] == 3
+
+
+def test_a_list_of_the_wrong_length_is_refused_not_truncated():
+    """from_dict keeps the entries beyond a fixed-length tuple's, so the config's own check refuses them."""
+    with pytest.raises(ConfigError, match=r"TaskConfig.center must be \(x, y\)"):
+        TaskConfig.from_dict({"center": [0.0, 0.0, 1.0]})
+    with pytest.raises(ConfigError, match="InitialConditionConfig.angle_range must be"):
+        InitialConditionConfig.from_dict({"angle_range": [0.0, 1.0, 2.0]})

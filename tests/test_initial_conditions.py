@@ -64,3 +64,16 @@ def test_a_range_with_equal_ends_is_a_fixed_value():
     """frequency_range = (3.5, 3.5) fixes every frequency (low <= high, not low < high)."""
     h = SumOfSinusoids.sample(UncertaintyConfig(frequency_range=(3.5, 3.5)), seed=0, n=4, purpose="evaluate")
     np.testing.assert_array_equal(h.frequency, 3.5)
+
+
+def test_a_halfwidth_that_reaches_the_centre_and_an_empty_angle_range_are_refused():
+    """w = R would allow an initial radius of 0 (a start at the centre); low = high is no range of angles."""
+    from drsil_mj.config import ConfigError
+    from drsil_mj.initial_conditions import InitialConditionConfig
+
+    with pytest.raises(ConfigError, match="radial_halfwidth = 0.8 must be < the circle radius 0.8"):
+        sample_initial_conditions(InitialConditionConfig(radial_halfwidth=0.8), TaskConfig(), 2, 0, "evaluate")
+    x0, _ = sample_initial_conditions(InitialConditionConfig(radial_halfwidth=0.79), TaskConfig(), 2, 0, "evaluate")
+    assert np.isfinite(x0).all()
+    with pytest.raises(ConfigError, match="angle_range must have low < high"):
+        InitialConditionConfig(angle_range=(1.0, 1.0))

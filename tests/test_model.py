@@ -116,3 +116,19 @@ def test_model_dict_is_json_ready(model):
     d = json.loads(json.dumps(model.to_dict(), default=str))
     assert set(d["matrices"]) >= {"A_q", "B_q", "K", "L", "A_mu", "B_c", "A_sigma", "A", "B", "A_p", "B_p"}
     assert d["eigenvalues"]["A_spectral_radius"] < 1
+
+
+def test_the_model_s_matrices_are_read_only(model):
+    """The matrices are computed once and shared by every plant and planner: writing into one is an error, not a
+    silent change of the model everyone else uses."""
+    for name in ("A_q", "B_q", "K", "S", "L", "A_mu", "B_c", "A_sigma", "A", "B", "A_p", "B_p"):
+        with pytest.raises(ValueError, match="read-only"):
+            getattr(model, name)[0, 0] = 1.0
+
+
+def test_the_model_dict_lists_A_mu_s_eigenvalues_by_real_then_imaginary_part(model):
+    ev = model.to_dict()["eigenvalues"]["A_mu"]
+    assert ev == sorted(ev)  # (real, imag) pairs, in lexicographic order
+    assert any(im != 0 for _, im in ev)  # complex pairs: the order by imaginary part alone would differ
+    np.testing.assert_allclose([complex(re, im) for re, im in ev],
+                               sorted(np.linalg.eigvals(model.A_mu), key=lambda z: (z.real, z.imag)), rtol=1e-12)
