@@ -116,6 +116,15 @@ def test_schema_rejects_what_it_should(valid_metrics):
     with pytest.raises(jsonschema.ValidationError, match="integer"):
         jsonschema.validate(bad, SUMMARY_SCHEMA)
     bad = json.loads(json.dumps(good))
+    bad["cases"][0]["metrics"]["n_diverged"] = True  # a bool is no count (Python's bool is an int)
+    with pytest.raises(ValueError, match=r"n_diverged: must be an integer, got True"):
+        validate_summary(bad)
+    for v in (math.nan, math.inf):  # Python's json writes and reads both; JSON Schema's "number" accepts them
+        bad = json.loads(json.dumps(good))
+        bad["cases"][0]["metrics"]["tracking_rmse"]["value"] = v
+        with pytest.raises(ValueError, match="tracking_rmse: value and ci95 must be finite numbers"):
+            validate_summary(bad)
+    bad = json.loads(json.dumps(good))
     bad["cases"][0]["metrics"]["tracking_rmse"]["ci95"] = [0.3, 0.1]
     with pytest.raises(ValueError, match="low > high"):
         validate_summary(bad)
@@ -244,9 +253,12 @@ def test_the_csv_writes_a_null_metric_as_an_empty_cell_and_numbers_exactly():
 
     metrics = {k: {"value": 0.1 + (i + 1) / 3, "ci95": [0.05, 0.9 + i]} for i, k in enumerate(METRIC_KEYS)}
     metrics["tracking_rmse"] = {"value": None, "ci95": [None, None]}  # a horizon of 2 s or less
-    d = {"cases": [{"plant": "linear", "case": "tasil_nominal",
-                    "metrics": {**metrics, "n_rollouts": 3, "n_diverged": 0, "seed": 0}}]}
+    d = {"cases": [{"plant": "linear", "case": "tasil_nominal", "method": "tasil", "seed": 2,
+                    "metrics": {**metrics, "n_rollouts": 3, "n_diverged": 1, "seed": 0}}]}
     (row,) = csv.DictReader(_io.StringIO(summary_csv(d)))
+    # a case's extra keys (a suite's method and training seed) get columns; the counts and the metrics' seed follow
+    assert (row["method"], row["seed"], row["n_rollouts"], row["n_diverged"], row["eval_seed"]) == (
+        "tasil", "2", "3", "1", "0")
     assert row["tracking_rmse"] == row["tracking_rmse_ci_low"] == row["tracking_rmse_ci_high"] == ""  # was "None"
     assert float(row["imitation_gap_mean"]) == metrics["imitation_gap_mean"]["value"]  # repr: every digit
     assert all(float(row[k]) == metrics[k]["value"] for k in METRIC_KEYS if k != "tracking_rmse")
