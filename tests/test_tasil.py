@@ -51,7 +51,8 @@ def test_hessian_term_matches_finite_differences_of_the_jacobian(p2_policy, p2_d
     for k in range(16):
         e = torch.zeros(16, dtype=s.dtype)
         e[k] = h
-        fd[..., k] = (policy_derivatives(p2_policy, s + e, 1)[1] - policy_derivatives(p2_policy, s - e, 1)[1]).detach() / (2 * h)
+        plus, minus = policy_derivatives(p2_policy, s + e, 1)[1], policy_derivatives(p2_policy, s - e, 1)[1]
+        fd[..., k] = (plus - minus).detach() / (2 * h)
     torch.testing.assert_close(hess.detach(), fd, rtol=0, atol=1e-7)
     torch.testing.assert_close(hess.detach(), hess.detach().transpose(-1, -2), rtol=0, atol=1e-12)  # symmetric
 
@@ -128,3 +129,11 @@ def test_expert_data_keeps_rollouts_and_dtype(p2_demos):
     for order in (-1, 3):  # order -1 would have indexed the Hessians
         with pytest.raises(ValueError, match=f"no expert label of order {order}"):
             d2.label(order)
+
+
+def test_expert_data_checks_the_demonstrations_again():
+    """A dataset changed in place after construction (its arrays stay writable) is checked again before training."""
+    demos = generate_demonstrations(DemoConfig(n_rollouts=1, steps=5))
+    demos.jacobian[0, 2, 1, 3] = np.nan
+    with pytest.raises(ValueError, match="'jacobian' holds non-finite values"):
+        ExpertData.from_demonstrations(demos, 1)
