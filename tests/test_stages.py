@@ -494,3 +494,44 @@ def test_a_training_stage_is_keyed_on_its_seed_and_an_evaluation_on_its_plant(tm
     plants = ("linear", "mujoco", "mine")
     assert [exp.evaluate(None, run, PAPER_CASES[0], plant=p, n=2, seed=0).plant for p in plants] == list(plants)
     assert _outcomes(log, "evaluate") == ["done"] * 3
+
+
+def test_an_evaluation_is_keyed_on_its_policy_case_l1_and_timestep_and_a_calibration_on_its_laws(tmp_path,
+                                                                                                  monkeypatch):
+    """Everything that changes an evaluation's numbers is in its key: the policy's run, whether L1-DRAC runs (a
+    case of the same name without it), the L1-DRAC parameters and the rigid body's timestep; rho's Monte Carlo
+    is keyed on the uncertainty law and the L1-DRAC parameters it runs under. The same inputs again are a reuse."""
+    from drsil_mj.evaluation import l1_bound, monte_carlo
+    from drsil_mj.evaluation.cases import CASES_BY_NAME, Case
+    from drsil_mj.pipeline import Experiment
+    from drsil_mj.presentation.settings import build
+
+    class FakeEvaluation:
+        def save(self, d):
+            (d / "done").write_text("")
+
+        @classmethod
+        def load(cls, d):
+            return cls()
+
+    monkeypatch.setattr(monte_carlo, "evaluate", lambda policy, **kw: FakeEvaluation())
+    monkeypatch.setattr(monte_carlo, "Evaluation", FakeEvaluation)
+    monkeypatch.setattr(l1_bound, "estimate_rho", lambda *a, **kw: SimpleNamespace(to_dict=lambda: {"rho": 0.1}))
+    log: list[str] = []
+    cache = StageCache(tmp_path / "c", log=log.append)
+
+    def exp(**sections):
+        return Experiment(build(sections), cache, log=lambda m: None)
+
+    case = CASES_BY_NAME["tasil_l1_uncertain"]
+    a, b = tmp_path / "train-a" / "run", tmp_path / "train-b" / "run"
+    for e, run, c, plant in ((exp(), a, case, "linear"), (exp(), a, case, "linear"), (exp(), b, case, "linear"),
+                             (exp(), a, Case(case.name, case.method, uncertain=True, l1=False), "linear"),
+                             (exp(l1={"omega": 10.0}), a, case, "linear"),
+                             (exp(), a, case, "mujoco"), (exp(mujoco={"timestep": 0.001}), a, case, "mujoco")):
+        e.evaluate(None, run, c, plant=plant, n=2, seed=0, n_bootstrap=0)
+    assert _outcomes(log, "evaluate") == ["done", "reusing"] + ["done"] * 5
+    demos = (None, None, {"demos": {"seed": 0}})
+    for e in (exp(), exp(), exp(uncertainty={"amplitude_scale": 2.0}), exp(l1={"omega": 10.0})):
+        e.calibrate(None, a, demos, 0)
+    assert _outcomes(log, "calibrate") == ["done", "reusing", "done", "done"]
