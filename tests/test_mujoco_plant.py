@@ -484,6 +484,29 @@ def test_aleatoric_noise_is_the_linear_plants_brownian_path(model):
     assert np.abs(other - dv_mj).max() > 10 * np.abs(dv_mj[:, :2] - dv_lin[:, :2]).max()
 
 
+def test_the_noise_force_scales_with_the_mass_and_the_noise_torque_with_sigma_eta():
+    """With m = 2 and sigma_eta = 3 sigma_v (the defaults, m = 1 and sigma_v = sigma_eta, hide a missing mass or a
+    swapped sigma), the first control step's velocity change is sigma_v dW as on the linear plant, and the body
+    rates change by sigma_eta dW_w less what the LQR's rate feedback (K_omega / J, 26 and 32 1/s) takes back
+    within the step: the bridged increments arrive over the s = 5 substeps, so on average a fraction
+    (K_omega / J) dt (s - 1) / (2 s) = 0.10-0.13 of it (measured slopes 0.89, 0.94, 0.86 here)."""
+    model = UAVModel(UAVConfig(mass=2.0, sigma_v=0.1, sigma_eta=0.3))
+    n = 64
+    unc = Uncertainty(aleatoric=True)
+    x0 = _hover(n, np.tile([0, 0, 1, 0], (n, 1)))
+    U = x0[:, [0, 1, 2, 8]]
+    plant = MujocoPlant(model, n, unc, seed=5, purpose="test")
+    dx = _run(plant, x0, U, 1)[:, 0]
+    dW = BrownianIncrements(5, n, 6, model.dt, "test").next()
+    dv = model.uav.sigma_v * dW[:, 0:2]
+    np.testing.assert_allclose(dx[:, 3:5], dv, rtol=0, atol=2e-3 * np.abs(dv).max())
+    s = plant.substeps
+    for axis in range(3):
+        kept = 1.0 - model.K[1 + axis, 9 + axis] / model.uav.inertia[axis] * model.dt * (s - 1) / (2 * s)
+        slope = np.polyfit(model.uav.sigma_eta * dW[:, 3 + axis], dx[:, 9 + axis], 1)[0]
+        assert abs(slope - kept) < 0.08, (axis, slope, kept)
+
+
 def test_state_dependent_diffusion_enters_through_the_input_channels(model):
     """H_sigma(x) dW enters as the wrench L H_sigma dW_i / h (DESIGN.md: B_c H_sigma dW on the linear plant).
 
@@ -754,6 +777,21 @@ def test_a_flagged_rollouts_clip_counts_stop_at_its_flag():
     per = tr.info["clip_counts_per_rollout"]
     assert 0 < per[0].max() <= flown
     assert sum(tr.info["clip_counts"].values()) == per.sum()
+
+
+def test_a_command_below_the_thrust_range_is_clipped_to_zero_thrust_and_counted(model):
+    """A 3 m step down asks for a negative total thrust: the rotors give 0 N, so the body falls freely (MuJoCo's
+    semi-implicit Euler: z_n = z_0 - g h^2 n (n + 1) / 2 after n physics steps) and every physics step counts as a
+    clipped thrust command; the rollout that holds its hover counts none."""
+    n_steps = 20
+    x0 = _hover(2, np.tile([0, 0, 1, 0], (2, 1)))
+    U = x0[:, [0, 1, 2, 8]].copy()
+    U[1, 2] = -2.0
+    plant = MujocoPlant(model, 2, Uncertainty(aleatoric=False), seed=0, purpose="test")
+    z = _run(plant, x0, U, n_steps)[:, :, 2]
+    j = n_steps * plant.substeps
+    assert z[1, -1] == pytest.approx(1.0 - model.uav.g * plant.h**2 * j * (j + 1) / 2, abs=1e-9)
+    assert plant.info()["clip_counts_per_rollout"].tolist() == [[0, 0, 0, 0], [j, 0, 0, 0]]
 
 
 # --- L1-DRAC on the rigid body -------------------------------------------------------------------
