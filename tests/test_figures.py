@@ -181,6 +181,37 @@ def test_the_time_figure_follows_the_median_rollout_of_the_first_uncertain_case(
         np.testing.assert_allclose(line.get_ydata(), 0.5, atol=1e-12)
 
 
+def test_the_paper_figure_is_centred_on_the_task_s_circle():
+    """A circle centred at (2, -1) with its unsafe set moved along (x > 2.8 or y > -0.2): each panel is the square
+    of half-width 1.45 R about the centre (it was about the origin, which left this circle off the picture), the
+    dotted circle is drawn there, and the shading follows the moved half-planes."""
+    from types import SimpleNamespace
+
+    from drsil_mj.presentation.figures import paper_figure
+    from drsil_mj.task import TaskConfig
+
+    cx, cy = 2.0, -1.0
+    task = TaskConfig(center=(cx, cy), safe_halfplanes=((1.0, 0.0, cx + 0.8), (0.0, 1.0, cy + 0.8)))
+    x = np.zeros((1, 5, 12))
+    x[..., 0], x[..., 1] = cx - 0.8, cy
+    metrics = {k: {"value": 0.1, "ci95": [0.05, 0.2]} for k in METRIC_KEYS}
+    ev = SimpleNamespace(trajectory=SimpleNamespace(control_states=x), expert=SimpleNamespace(control_states=x),
+                         metrics=metrics)
+    fig = paper_figure({"tasil_nominal": ev}, task)
+    lim = 1.45 * task.radius
+    for ax in fig.axes:
+        assert ax.get_xlim() == pytest.approx((cx - lim, cx + lim))
+        assert ax.get_ylim() == pytest.approx((cy - lim, cy + lim))
+        (circle,) = [ln for ln in ax.get_lines() if ln.get_linestyle() == ":"]
+        assert np.hypot(circle.get_xdata() - cx, circle.get_ydata() - cy) == pytest.approx(task.radius)
+    ax = fig.axes[0]
+    for unsafe in ((cx + 1.05, cy - 0.3), (cx - 0.3, cy + 1.05)):
+        r, g, b = _pixel(fig, ax, unsafe)
+        assert r > g + 20 and r > b + 20, (unsafe, (r, g, b))
+    for safe in ((cx + 0.6, cy - 0.3), (cx - 0.3, cy + 0.6)):
+        assert (_pixel(fig, ax, safe) > 240).all(), safe
+
+
 def test_the_paper_figure_states_the_violation_rate_and_the_gap_in_cm():
     from types import SimpleNamespace
 

@@ -43,9 +43,9 @@ def save(fig: plt.Figure, path: "str | os.PathLike[str]", dpi: int = 130) -> Pat
 
 
 def _unsafe_region(ax: plt.Axes, task: TaskConfig, lim: float) -> None:
-    """Shade {c_j^T p > b_j for some j} on the axes' [-lim, lim]^2 window."""
-    g = np.linspace(-lim, lim, 400)
-    X, Y = np.meshgrid(g, g)
+    """Shade {c_j^T p > b_j for some j} on the axes' window, the square of half-width ``lim`` about the centre."""
+    (cx, cy), g = task.center, np.linspace(-lim, lim, 400)
+    X, Y = np.meshgrid(cx + g, cy + g)
     depth = task.violation_depth(np.stack([X, Y], -1))
     ax.contourf(X, Y, depth > 0, levels=[0.5, 1.5], colors=["tab:red"], alpha=0.18)
     ax.contour(X, Y, depth, levels=[0.0], colors=["tab:red"], linewidths=0.8)
@@ -62,8 +62,9 @@ def paper_figure(evaluations: Mapping[str, Any], task: TaskConfig, title: str = 
     """Fig. 1: a 2 x 2 grid of x-y trajectories, one panel per case.
 
     Rollouts are thin lines, the expert (nominal, from the same initial conditions) dashed, the
-    unsafe region shaded and the reference circle dotted. ``evaluations`` maps a case name of
-    :data:`PANEL_TITLES` to an :class:`~drsil_mj.evaluation.monte_carlo.Evaluation`.
+    unsafe region shaded and the reference circle dotted; each panel shows the square of half-width
+    1.45 R about the circle's centre. ``evaluations`` maps a case name of :data:`PANEL_TITLES` to an
+    :class:`~drsil_mj.evaluation.monte_carlo.Evaluation`.
     """
     fig, axes = plt.subplots(2, 2, figsize=(10, 10), sharex=True, sharey=True)
     lim = task.radius * 1.45
@@ -89,8 +90,8 @@ def paper_figure(evaluations: Mapping[str, Any], task: TaskConfig, title: str = 
         else:
             ax.text(0.5, 0.5, "not run", ha="center", transform=ax.transAxes)
         ax.set_title(caption, fontsize=11)
-        ax.set_xlim(-lim, lim)
-        ax.set_ylim(-lim, lim)
+        ax.set_xlim(task.center[0] - lim, task.center[0] + lim)
+        ax.set_ylim(task.center[1] - lim, task.center[1] + lim)
         ax.set_aspect("equal")
         ax.grid(alpha=0.2)
     for ax in axes[1]:
