@@ -145,13 +145,15 @@ def test_divergence_terminates_with_discount_zero_and_finite_observations():
     assert env.step(np.zeros(4)).first()  # a new episode, not stuck
 
 
-def test_the_reward_is_minus_the_distance_to_the_circle_with_the_altitude_error():
-    """On the circle but 0.5 m above its altitude the reward is -0.5 (not 0: the altitude error counts)."""
-    env = drsil_env.load(seed=0, time_limit=0.5)
+@pytest.mark.parametrize("task", [None, TaskConfig(center=(0.5, -0.2), altitude=2.0)])
+def test_the_reward_is_minus_the_distance_to_the_circle_with_the_altitude_error(task):
+    """On the circle but 0.5 m above its altitude the reward is -0.5 (not 0: the altitude error counts), for the
+    paper's task and for one whose centre and altitude differ from the defaults."""
+    env = drsil_env.load(seed=0, time_limit=0.5, task=task)
     env.reset()
     task = env.task.task
     x = np.zeros((1, 12))
-    x[0, 0], x[0, 2] = task.center[0] + task.radius, task.altitude + 0.5
+    x[0, 0], x[0, 1], x[0, 2] = task.center[0] + task.radius, task.center[1], task.altitude + 0.5
     env.physics._x = x  # the state the task reads (physics.state), set directly
     assert env.task.get_reward(env.physics) == pytest.approx(-0.5, abs=1e-12)
 
@@ -320,7 +322,8 @@ def test_the_readmes_snippet_runs_as_written(tmp_path):
         pytest.skip(f"no offscreen GL backend: {e}")
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     (snippet,) = [b for b in re.findall(r"```python\n(.*?)```", readme, re.S) if "drsil_mj.env" in b]
-    check = "\nassert ts.last() and frame.shape == (240, 320, 3) and frame.std() > 5\nprint('episode', env.physics.time())\n"
+    check = ("\nassert ts.last() and frame.shape == (240, 320, 3) and frame.std() > 5"
+             "\nprint('episode', env.physics.time())\n")
     r = subprocess.run([sys.executable, "-c", snippet + check], capture_output=True, text=True, timeout=300,
                        cwd=tmp_path)
     assert r.returncode == 0, r.stderr

@@ -106,3 +106,16 @@ def test_numpy_act_is_the_torch_map(expert, rng):
     a = expert.act(s)
     np.testing.assert_allclose(a, expert(torch.as_tensor(s)).numpy(), rtol=1e-14, atol=1e-15)
     assert as_planner(expert) is expert  # used as is, with no torch round trip
+
+
+def test_holds_the_task_s_altitude_and_yaw(model):
+    """A task at 1.1 m and yaw 0.1 rad (the defaults, 1 m and 0, hide a target taken from elsewhere): from starts
+    on the circle at 1 m and yaw 0, the expert brings both to the task's values. The yaw settles within 5 s
+    (measured 1e-9 rad after 5 s), the altitude more slowly (measured 4.5 mm after 10 s, 1.3 mm after 14 s)."""
+    task = TaskConfig(altitude=1.1, yaw=0.1)
+    x0 = _starts(TaskConfig(), n_angles=4, offsets=(0.0,))
+    tr = rollout(model, ExpertPlanner(task), x0)
+    assert np.abs(tr.x[:, tr.t >= 5.0, 8] - task.yaw).max() < 1e-6
+    z_err = np.abs(tr.positions[..., 2] - task.altitude)
+    assert z_err[:, tr.t >= 10.0].max() < 0.01 and z_err[:, tr.t >= 14.0].max() < 0.002
+    assert np.abs(tr.x[:, 0, 8]).max() == 0.0 and np.abs(tr.positions[:, 0, 2] - 1.0).max() == 0.0  # really moved

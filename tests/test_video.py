@@ -190,6 +190,21 @@ def test_the_overlay_shows_the_last_finite_states_distance_after_a_divergence(ta
     np.testing.assert_array_equal(frames[2], want)
 
 
+def test_the_top_down_view_is_centred_on_the_task_s_circle(backend):
+    """With the circle centred at (1, -0.5) (the default centre, the origin, hides a camera left there), a body
+    0.3 m east and 0.2 m north of the centre is drawn where the camera centred on the circle puts it."""
+    task = TaskConfig(center=(1.0, -0.5), safe_halfplanes=((1.0, 0.0, 1.8), (0.0, 1.0, 0.3)))
+    cfg = dict(width=160, height=120, trail=0.0, shadows=False, overlay=False)
+    xy = np.array([1.3, -0.3])
+    here = _line_clip((*xy, 1.0), (*xy, 1.0), 0.1)
+    away = _line_clip((50.0, 50.0, 1.0), (50.0, 50.0, 1.0), 0.1)
+    with _renderer(task, backend, **cfg) as r:
+        body = np.abs(r.render(here, 0).astype(int) - r.render(away, 0)).sum(-1) > 60
+    v, u = np.nonzero(body)
+    assert 20 < u.size < 2000, "the body must be visible, and only the body"
+    np.testing.assert_allclose((u.mean(), v.mean()), _to_pixels(xy, task, V.VideoConfig(**cfg)), atol=3.0)
+
+
 def test_replay_shows_recorded_state_and_holds_after_divergence(backend, task):
     clip = _line_clip((-0.6, -0.2, 1.0), (0.2, 0.4, 1.0), 2.0)
     x = clip.x.copy()
