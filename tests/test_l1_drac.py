@@ -172,9 +172,11 @@ def _fine_reference(model, cfg, x0, sigma, U_star, steps, fine=200):
     return np.array(out_err), np.array(out_u), x
 
 
+# omega != lambda_s as well: the defaults (both 5) hide an exponential taken from the other one
 @pytest.mark.parametrize("T_s", [0.01, 0.03])
-def test_discretized_predictor_and_filter_match_fine_integration(model, rng, T_s):
-    cfg = L1Config(T_s=T_s)
+@pytest.mark.parametrize("omega, lambda_s", [(5.0, 5.0), (8.0, 3.0)])
+def test_discretized_predictor_and_filter_match_fine_integration(model, rng, T_s, omega, lambda_s):
+    cfg = L1Config(T_s=T_s, omega=omega, lambda_s=lambda_s)
     n, steps = 3, 60
     x0 = rng.normal(scale=0.1, size=(n, 12))
     U_star = rng.normal(scale=0.1, size=(n, 4))
