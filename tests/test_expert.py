@@ -119,3 +119,21 @@ def test_holds_the_task_s_altitude_and_yaw(model):
     z_err = np.abs(tr.positions[..., 2] - task.altitude)
     assert z_err[:, tr.t >= 10.0].max() < 0.01 and z_err[:, tr.t >= 14.0].max() < 0.002
     assert np.abs(tr.x[:, 0, 8]).max() == 0.0 and np.abs(tr.positions[:, 0, 2] - 1.0).max() == 0.0  # really moved
+
+
+def test_each_gain_acts_on_its_own_channel():
+    """On the circle with the reference at the position, 0.2 m above the altitude and 0.2 rad off the yaw, the
+    expert's step is the module's closed form: the reference rotated by w T_p, and -k_z 0.2, -k_psi 0.2. The
+    gains differ here (the defaults' k_z = k_psi = 0.3 hide one used for the other)."""
+    from drsil_mj.planner.expert import ExpertConfig
+
+    task = TaskConfig()
+    cfg = ExpertConfig(radial_gain=0.2, altitude_gain=0.5, yaw_gain=0.1)
+    expert = ExpertPlanner(task, cfg)
+    s = np.zeros(16)
+    s[0:3], s[8] = (task.radius, 0.0, task.altitude + 0.2), task.yaw + 0.2
+    s[12:16] = (task.radius, 0.0, task.altitude, task.yaw)
+    a = expert.act(s[None])[0]
+    w = task.angular_speed * expert.planner_period
+    np.testing.assert_allclose(a[:2], task.radius * np.array([np.cos(w) - 1.0, np.sin(w)]), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(a[2:], [-0.5 * 0.2, -0.1 * 0.2], rtol=0, atol=1e-12)
