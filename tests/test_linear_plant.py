@@ -62,8 +62,11 @@ def _ks_uniform(u: np.ndarray) -> float:
     return float(max(np.abs(k - u).max(), np.abs(k - 1 / u.size - u).max()))
 
 
-def test_sum_of_sinusoids_law_and_per_rollout_streams():
-    cfg = UncertaintyConfig(n_sinusoids=3)
+# The paper's amplitude ranges, and four distinct ones (the paper's pairs x = y and z = psi hide swapped channels)
+@pytest.mark.parametrize("ranges", [UncertaintyConfig().amplitude_ranges,
+                                    ((0.02, 0.025), (0.03, 0.035), (0.04, 0.05), (0.06, 0.07))])
+def test_sum_of_sinusoids_law_and_per_rollout_streams(ranges):
+    cfg = UncertaintyConfig(n_sinusoids=3, amplitude_ranges=ranges)
     h = SumOfSinusoids.sample(cfg, seed=5, n=40)
     assert h.amplitude.shape == (40, 4, 3)
     assert ((h.frequency >= 3.0) & (h.frequency <= 4.0)).all()
