@@ -42,11 +42,14 @@ def save(fig: plt.Figure, path: "str | os.PathLike[str]", dpi: int = 130) -> Pat
     return path
 
 
-def _unsafe_region(ax: plt.Axes, task: TaskConfig, lim: float) -> None:
-    """Shade {c_j^T p > b_j for some j} on the axes' window, the square of half-width ``lim`` about the centre."""
-    (cx, cy), g = task.center, np.linspace(-lim, lim, 400)
-    X, Y = np.meshgrid(cx + g, cy + g)
-    depth = task.violation_depth(np.stack([X, Y], -1))
+def _unsafe_grid(task: TaskConfig, xlim: tuple[float, float], ylim: tuple[float, float]) -> tuple[np.ndarray, ...]:
+    """(X, Y, depth): the violation depth on a 400 x 400 grid over the window ``xlim`` x ``ylim``."""
+    X, Y = np.meshgrid(np.linspace(*xlim, 400), np.linspace(*ylim, 400))
+    return X, Y, task.violation_depth(np.stack([X, Y], -1))
+
+
+def _unsafe_region(ax: plt.Axes, X: np.ndarray, Y: np.ndarray, depth: np.ndarray) -> None:
+    """Shade {c_j^T p > b_j for some j} (depth > 0) and draw its boundary, from :func:`_unsafe_grid`."""
     ax.contourf(X, Y, depth > 0, levels=[0.5, 1.5], colors=["tab:red"], alpha=0.18)
     ax.contour(X, Y, depth, levels=[0.0], colors=["tab:red"], linewidths=0.8)
 
@@ -68,8 +71,10 @@ def paper_figure(evaluations: Mapping[str, Any], task: TaskConfig, title: str = 
     """
     fig, axes = plt.subplots(2, 2, figsize=(10, 10), sharex=True, sharey=True)
     lim = task.radius * 1.45
+    xlim, ylim = ((c - lim, c + lim) for c in task.center)
+    grid = _unsafe_grid(task, xlim, ylim)  # the same in every panel
     for ax, (case, caption) in zip(axes.ravel(), PANEL_TITLES.items()):
-        _unsafe_region(ax, task, lim)
+        _unsafe_region(ax, *grid)
         _circle(ax, task)
         ev = evaluations.get(case)
         if ev is not None:
@@ -90,8 +95,8 @@ def paper_figure(evaluations: Mapping[str, Any], task: TaskConfig, title: str = 
         else:
             ax.text(0.5, 0.5, "not run", ha="center", transform=ax.transAxes)
         ax.set_title(caption, fontsize=11)
-        ax.set_xlim(task.center[0] - lim, task.center[0] + lim)
-        ax.set_ylim(task.center[1] - lim, task.center[1] + lim)
+        ax.set_xlim(*xlim)
+        ax.set_ylim(*ylim)
         ax.set_aspect("equal")
         ax.grid(alpha=0.2)
     for ax in axes[1]:
