@@ -459,6 +459,15 @@ def test_the_disturbance_thrust_acts_along_the_tilted_body_z(model):
                                rtol=1e-6, atol=1e-12)
 
 
+def _first_noisy_step(plant_cls, model, seed=5, n=64):
+    """From rest in hover at (0, 0, 1): the states after one control step under the Brownian noise alone (n, 12),
+    that step's increments dW (n, 6) and the plant."""
+    x0 = _hover(n, np.tile([0, 0, 1, 0], (n, 1)))
+    plant = plant_cls(model, n, Uncertainty(aleatoric=True), seed=seed, purpose="test")
+    x1 = _run(plant, x0, x0[:, [0, 1, 2, 8]], 1)[:, 0]
+    return x1, BrownianIncrements(seed, n, 6, model.dt, "test").next(), plant
+
+
 def test_aleatoric_noise_is_the_linear_plants_brownian_path(model):
     """Same seed: the rigid body's noise force integrates to the linear plant's sigma_v dW over each dt.
 
@@ -467,20 +476,13 @@ def test_aleatoric_noise_is_the_linear_plants_brownian_path(model):
     thrust feedback K_vz / m = 4.5 / s (a few % over 0.01 s); the linear plant's change is exactly
     sigma_v dW.
     """
-    n = 64
-    unc = Uncertainty(aleatoric=True)
-    x0 = _hover(n, np.tile([0, 0, 1, 0], (n, 1)))
-    U = x0[:, [0, 1, 2, 8]]
-    mj = MujocoPlant(model, n, unc, seed=5, purpose="test")
-    lin = LinearPlant(model, n, unc, seed=5, purpose="test")
-    dv_mj = _run(mj, x0, U, 1)[:, 0, 3:6]
-    dv_lin = _run(lin, x0, U, 1)[:, 0, 3:6]
-    dW = BrownianIncrements(5, n, 6, model.dt, "test").next()
+    x_mj, dW, _ = _first_noisy_step(MujocoPlant, model)
+    dv_mj, dv_lin = x_mj[:, 3:6], _first_noisy_step(LinearPlant, model)[0][:, 3:6]  # from rest: v is the change
     np.testing.assert_allclose(dv_lin, model.uav.sigma_v * dW[:, 0:3], rtol=1e-12)
     np.testing.assert_allclose(dv_mj[:, :2], dv_lin[:, :2], rtol=0, atol=2e-3 * np.abs(dv_lin).max())
     np.testing.assert_allclose(dv_mj[:, 2], dv_lin[:, 2], rtol=0, atol=5e-2 * np.abs(dv_lin).max())
     # A different seed gives a different path.
-    other = _run(MujocoPlant(model, n, unc, seed=6, purpose="test"), x0, U, 1)[:, 0, 3:6]
+    other = _first_noisy_step(MujocoPlant, model, seed=6)[0][:, 3:6]
     assert np.abs(other - dv_mj).max() > 10 * np.abs(dv_mj[:, :2] - dv_lin[:, :2]).max()
 
 
@@ -491,13 +493,7 @@ def test_the_noise_force_scales_with_the_mass_and_the_noise_torque_with_sigma_et
     within the step: the bridged increments arrive over the s = 5 substeps, so on average a fraction
     (K_omega / J) dt (s - 1) / (2 s) = 0.10-0.13 of it (measured slopes 0.89, 0.94, 0.86 here)."""
     model = UAVModel(UAVConfig(mass=2.0, sigma_v=0.1, sigma_eta=0.3))
-    n = 64
-    unc = Uncertainty(aleatoric=True)
-    x0 = _hover(n, np.tile([0, 0, 1, 0], (n, 1)))
-    U = x0[:, [0, 1, 2, 8]]
-    plant = MujocoPlant(model, n, unc, seed=5, purpose="test")
-    dx = _run(plant, x0, U, 1)[:, 0]
-    dW = BrownianIncrements(5, n, 6, model.dt, "test").next()
+    dx, dW, plant = _first_noisy_step(MujocoPlant, model)  # from rest: its velocities and rates are the changes
     dv = model.uav.sigma_v * dW[:, 0:2]
     np.testing.assert_allclose(dx[:, 3:5], dv, rtol=0, atol=2e-3 * np.abs(dv).max())
     s = plant.substeps
