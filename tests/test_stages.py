@@ -454,10 +454,31 @@ def test_the_calibration_is_keyed_on_the_tasil_run_it_measures(tmp_path, monkeyp
     assert configs == [exp.cfg["rho"], exp.cfg["rho"], smaller]
 
 
+class _FakeEvaluation:
+    """A stand-in for monte_carlo.Evaluation that saves and loads only the plant it ran on."""
+
+    def __init__(self, plant):
+        self.plant = plant
+
+    def save(self, d):
+        (d / "plant").write_text(self.plant)
+
+    @classmethod
+    def load(cls, d):
+        return cls((d / "plant").read_text())
+
+
+def _fake_evaluations(monkeypatch):
+    """Experiment.evaluate's stages without a Monte Carlo: each writes a _FakeEvaluation of its plant."""
+    from drsil_mj.evaluation import monte_carlo
+
+    monkeypatch.setattr(monte_carlo, "evaluate", lambda policy, *, plant, **kw: _FakeEvaluation(plant))
+    monkeypatch.setattr(monte_carlo, "Evaluation", _FakeEvaluation)
+
+
 def test_a_training_stage_is_keyed_on_its_seed_and_an_evaluation_on_its_plant(tmp_path, monkeypatch):
     """Another training seed is another training run (it initializes the weights; in bench it also reaches
     the demonstrations, but train's key must not rely on that), and another plant another evaluation."""
-    from drsil_mj.evaluation import monte_carlo
     from drsil_mj.evaluation.cases import PAPER_CASES
     from drsil_mj.learning import checkpoint
     from drsil_mj.learning import train as train_module
@@ -468,21 +489,9 @@ def test_a_training_stage_is_keyed_on_its_seed_and_an_evaluation_on_its_plant(tm
         out.mkdir(parents=True)
         (out / "seed").write_text(str(seed))
 
-    class FakeEvaluation:
-        def __init__(self, plant):
-            self.plant = plant
-
-        def save(self, d):
-            (d / "plant").write_text(self.plant)
-
-        @classmethod
-        def load(cls, d):
-            return cls((d / "plant").read_text())
-
     monkeypatch.setattr(train_module, "train", fake_train)
     monkeypatch.setattr(checkpoint, "load_policy", lambda run: (run / "seed").read_text())
-    monkeypatch.setattr(monte_carlo, "evaluate", lambda policy, *, plant, **kw: FakeEvaluation(plant))
-    monkeypatch.setattr(monte_carlo, "Evaluation", FakeEvaluation)
+    _fake_evaluations(monkeypatch)
     log: list[str] = []
     exp = Experiment(build({}), StageCache(tmp_path / "c", log=log.append), log=lambda m: None)
     demos = (None, tmp_path / "demos.npz", {"demos": {"seed": 0}})
@@ -501,21 +510,12 @@ def test_an_evaluation_is_keyed_on_its_policy_case_l1_and_timestep_and_a_calibra
     """Everything that changes an evaluation's numbers is in its key: the policy's run, whether L1-DRAC runs (a
     case of the same name without it), the L1-DRAC parameters and the rigid body's timestep; rho's Monte Carlo
     is keyed on the uncertainty law and the L1-DRAC parameters it runs under. The same inputs again are a reuse."""
-    from drsil_mj.evaluation import l1_bound, monte_carlo
+    from drsil_mj.evaluation import l1_bound
     from drsil_mj.evaluation.cases import CASES_BY_NAME, Case
     from drsil_mj.pipeline import Experiment
     from drsil_mj.presentation.settings import build
 
-    class FakeEvaluation:
-        def save(self, d):
-            (d / "done").write_text("")
-
-        @classmethod
-        def load(cls, d):
-            return cls()
-
-    monkeypatch.setattr(monte_carlo, "evaluate", lambda policy, **kw: FakeEvaluation())
-    monkeypatch.setattr(monte_carlo, "Evaluation", FakeEvaluation)
+    _fake_evaluations(monkeypatch)
     monkeypatch.setattr(l1_bound, "estimate_rho", lambda *a, **kw: SimpleNamespace(to_dict=lambda: {"rho": 0.1}))
     log: list[str] = []
     cache = StageCache(tmp_path / "c", log=log.append)
