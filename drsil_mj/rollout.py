@@ -16,10 +16,10 @@ runs one closed loop per lane, each on its own thread, when the planner declares
 A failure or Ctrl-C in one loop stops the others and is raised by ``rollout``.
 
 A rollout whose state turns non-finite or leaves ``RolloutConfig``'s bounds at any
-physics step is flagged ``diverged`` (its recorded states are NaN from then on); it is never
-dropped, and every metric reports the diverged rate. Where the planner itself returned a
-non-finite action, a :class:`PlannerOutputWarning` says so (how many rollouts, the first tick),
-so that a planner's NaN is not taken for the plant's instability.
+physics step is flagged ``diverged`` (its records are NaN from then on: states, planner inputs and
+outputs, U_L1 and the predictor error); it is never dropped, and every metric reports the diverged
+rate. Where the planner itself returned a non-finite action, a :class:`PlannerOutputWarning` says so
+(how many rollouts, the first tick), so that a planner's NaN is not taken for the plant's instability.
 """
 
 from __future__ import annotations
@@ -72,9 +72,10 @@ class Trajectory:
     t_planner: np.ndarray
     """(P,) planner-tick times."""
     s: np.ndarray
-    """(N, P, 16) planner inputs s = (x, d) at each tick (d before the tick's action)."""
+    """(N, P, 16) planner inputs s = (x, d) at each tick (d before the tick's action); NaN from the first tick
+    after divergence."""
     a: np.ndarray
-    """(N, P, 4) planner outputs Delta d."""
+    """(N, P, 4) planner outputs Delta d; NaN from the first tick after divergence."""
     steps_per_planner: int
     """Control steps per planner tick."""
     substeps: int
@@ -84,9 +85,11 @@ class Trajectory:
     diverged_step: np.ndarray
     """(N,) first physics-step index at which it was out of bounds, -1 if never."""
     u_l1: Optional[np.ndarray] = None
-    """(N, C, 4) L1-DRAC input over each control step, if L1-DRAC ran."""
+    """(N, C, 4) L1-DRAC input over each control step, if L1-DRAC ran; NaN from the first control step that
+    starts at or after divergence."""
     predictor_error: Optional[np.ndarray] = None
-    """(N, C, 12) L1-DRAC predictor error X_hat - X at each control step, if L1-DRAC ran."""
+    """(N, C, 12) L1-DRAC predictor error X_hat - X at the end of each control step, if L1-DRAC ran; NaN from
+    the first that ends at or after divergence."""
     info: dict[str, Any] = dataclasses.field(default_factory=dict)
     """Plant-specific extras (e.g. MuJoCo clipping counts)."""
 
@@ -250,16 +253,33 @@ def rollout(
         if hasattr(sim, "close"):
             sim.close()
     _warn_non_finite_actions(rec.A, rec.diverged_step, spp * sub, timing.planner_period)
-    X, diverged, diverged_step = rec.X, rec.diverged, rec.diverged_step
-    for i in np.flatnonzero(diverged):
-        X[diverged_step[i]:, i] = np.nan
+    _blank_after_divergence(rec, spp, sub)
     tr = lambda v: None if v is None else v.transpose(1, 0, 2)  # noqa: E731
     return Trajectory(
-        plant=sim.name, t=np.arange(K + 1) * (model.dt / sub), x=tr(X),
+        plant=sim.name, t=np.arange(K + 1) * (model.dt / sub), x=tr(rec.X),
         t_planner=np.arange(P) * timing.planner_period, s=tr(rec.S), a=tr(rec.A),
-        steps_per_planner=spp, substeps=sub, diverged=diverged, diverged_step=diverged_step,
+        steps_per_planner=spp, substeps=sub, diverged=rec.diverged, diverged_step=rec.diverged_step,
         u_l1=tr(rec.U_l1), predictor_error=tr(rec.X_err), info=getattr(sim, "info", lambda: {})(),
     )
+
+
+def _blank_after_divergence(rec: "_Record", spp: int, sub: int) -> None:
+    """NaN in every record of a diverged rollout from what its first out-of-bounds state k reached on.
+
+    The states from physics step k; the planner's inputs and outputs from the first tick that reads a state at or
+    after k; U_L1 from the first control step that starts there, the predictor error from the first that ends
+    there. Whatever comes later was computed on the parked rollout (x0, d0), never on a real one.
+    """
+    for i in np.flatnonzero(rec.diverged):
+        k = int(rec.diverged_step[i])
+        rec.X[k:, i] = np.nan
+        tick = -(-k // (spp * sub))  # the first tick p with p * spp * sub >= k
+        rec.S[tick:, i] = np.nan
+        rec.A[tick:, i] = np.nan
+        if rec.U_l1 is not None:
+            c = -(-k // sub)  # the first control step c with c * sub >= k
+            rec.U_l1[c:, i] = np.nan
+            rec.X_err[c - 1:, i] = np.nan  # X_err[c] compares the state at (c + 1) * sub
 
 
 def _one_blas_thread() -> Any:

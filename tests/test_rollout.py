@@ -44,32 +44,45 @@ def test_planner_ticks_follow_the_planner_rate_model(model, expert, task):
 
 def test_diverging_rollouts_are_flagged_not_dropped(model):
     class Runaway:
+        def __init__(self):
+            self.seen = []
+
         def act(self, s):
+            self.seen.append(s.copy())
             a = np.zeros((s.shape[0], 4))
             a[0, 0] = 5.0  # rollout 0's reference runs away
             return a
 
     x0 = np.zeros((3, 12))
-    tr = rollout(model, Runaway(), x0)
+    planner = Runaway()
+    tr = rollout(model, planner, x0)
     assert tr.n == 3
     assert tr.diverged.tolist() == [True, False, False]
     k = tr.diverged_step[0]
     assert k > 0 and np.isnan(tr.x[0, k:]).all() and np.isfinite(tr.x[0, :k]).all()
     assert np.abs(tr.x[0, k - 1, 0]) <= 10.0
     assert not bad_states(tr.x[0, :k][:, None], RolloutConfig()).any()  # k is the first bad step: none before it
-    assert np.isfinite(tr.x[1:]).all()
+    assert np.isfinite(tr.x[1:]).all() and np.isfinite(tr.s[1:]).all() and np.isfinite(tr.a[1:]).all()
     # Flagged at the end of its planner period p, it is parked at x0 with its reference reset to d0 (so it
-    # cannot overflow): the next tick sees exactly (x0, d0), and the reference it holds is d0 + the action.
+    # cannot overflow): the next tick sees exactly (x0, d0). The record of that tick and of every later one is
+    # NaN, as the states are: it is the parked rollout's, not a real one.
     p = (k - 1) // (tr.steps_per_planner * tr.substeps)
-    np.testing.assert_array_equal(tr.s[0, p + 1], np.r_[x0[0], x0[0, [0, 1, 2, 8]]])
-    np.testing.assert_array_equal(tr.reference[0, p + 1], x0[0, [0, 1, 2, 8]] + [5.0, 0, 0, 0])
+    np.testing.assert_array_equal(planner.seen[p + 1][0], np.r_[x0[0], x0[0, [0, 1, 2, 8]]])
+    assert np.isfinite(tr.s[0, :p + 1]).all() and np.isfinite(tr.a[0, :p + 1]).all()
+    assert np.isnan(tr.s[0, p + 1:]).all() and np.isnan(tr.a[0, p + 1:]).all()
+    np.testing.assert_array_equal(tr.s[0, :p + 1], np.stack(planner.seen[:p + 1])[:, 0])
 
 
-def test_l1_drac_restarts_for_a_rollout_parked_after_a_divergence(model):
+def test_l1_drac_restarts_for_a_rollout_parked_after_a_divergence(model, monkeypatch):
     """At the quarantine L1-DRAC restarts that rollout (predictor at x0, U_L1 = 0): the first U_L1 of the next
     planner period is exactly 0 and the later ones are of the size of a healthy rollout's, not the stale
-    estimate of the runaway (uncertain system, so that L1-DRAC has something to estimate)."""
-    from drsil_mj.control.l1_drac import L1Config
+    estimate of the runaway (uncertain system, so that L1-DRAC has something to estimate). The record holds
+    none of it: U_L1 and the predictor error are NaN from the divergence on, as the states are."""
+    from drsil_mj.control.l1_drac import L1DRAC, L1Config
+
+    applied = []  # every U_L1 that L1-DRAC hands the loop, recorded or not
+    plain_input = L1DRAC.input
+    monkeypatch.setattr(L1DRAC, "input", lambda self: applied.append(plain_input(self).copy()) or applied[-1])
 
     class Runaway:
         def act(self, s):
@@ -81,9 +94,17 @@ def test_l1_drac_restarts_for_a_rollout_parked_after_a_divergence(model):
     x0[:, 2] = 1.0
     tr = rollout(model, Runaway(), x0, l1=L1Config(), uncertainty=UncertaintyConfig(), seed=3)
     assert tr.diverged.tolist() == [True, False]
-    c = ((tr.diverged_step[0] - 1) // (tr.steps_per_planner * tr.substeps) + 1) * tr.steps_per_planner
-    np.testing.assert_array_equal(tr.u_l1[0, c], 0.0)
-    assert np.abs(tr.u_l1[0, c:]).max() < 3 * np.abs(tr.u_l1[1]).max()
+    k, sub = tr.diverged_step[0], tr.substeps
+    applied = np.stack(applied)
+    assert applied.shape == tr.u_l1.transpose(1, 0, 2).shape
+    c = ((k - 1) // (tr.steps_per_planner * sub) + 1) * tr.steps_per_planner
+    np.testing.assert_array_equal(applied[c, 0], 0.0)
+    assert np.abs(applied[c:, 0]).max() < 3 * np.abs(tr.u_l1[1]).max()
+    first = -(-k // sub)  # the first control step that starts at or after the divergence
+    np.testing.assert_array_equal(tr.u_l1[0, :first], applied[:first, 0])
+    np.testing.assert_array_equal(tr.u_l1[1], applied[:, 1])
+    assert np.isnan(tr.u_l1[0, first:]).all() and np.isnan(tr.predictor_error[0, first - 1:]).all()
+    assert np.isfinite(tr.predictor_error[0, :first - 1]).all() and np.isfinite(tr.predictor_error[1]).all()
 
 
 @pytest.mark.parametrize("plant", ["linear", "mujoco"])
