@@ -42,14 +42,31 @@ def test_unknown_metric_is_an_error():
         sweep_figure(_rows(), "train.rho", ["speed"])
 
 
-def test_a_sweep_into_divergence_shows_the_divergence():
+@pytest.mark.parametrize("draw", [
+    lambda r: sweep_figure(r, "train.rho", ["violation_rate"]),
+    lambda r: seeds_figure(r, ["violation_rate"]),
+    lambda r: plant_comparison_figure(r, metrics=("violation_rate",)),
+], ids=["sweep", "seeds", "plants"])
+def test_a_run_into_divergence_shows_the_divergence(draw):
+    """A diverged rollout counts in the safety metrics only over its finite record: a case whose rollouts
+    diverge gets a diverged_rate panel beside them, in every figure of rows; a calm one does not."""
     rows = _rows()
     calm = [{**r, "metrics": {**r["metrics"], "diverged_rate": {"value": 0.0, "ci95": [0.0, 0.0]}}} for r in rows]
-    assert len(sweep_figure(calm, "train.rho", ["violation_rate"]).axes) == 1
+    assert [ax.get_title() for ax in draw(calm).axes] == ["violation_rate"]
     rows[0]["metrics"]["diverged_rate"] = {"value": 0.5, "ci95": [0.2, 0.8]}
     calm[0] = rows[0]
-    fig = sweep_figure(calm, "train.rho", ["violation_rate"])
-    assert [ax.get_title() for ax in fig.axes] == ["violation_rate", "diverged_rate"]
+    assert [ax.get_title() for ax in draw(calm).axes] == ["violation_rate", "diverged_rate"]
+
+
+def test_the_tradeoff_figure_labels_a_point_whose_rollouts_diverged():
+    rows = [{**r, "metrics": {**r["metrics"], "diverged_rate": {"value": 0.0, "ci95": [0.0, 0.0]}}} for r in _rows()]
+    for r in rows:  # both training seeds of one point: 0.5 and 0.25 of their rollouts
+        if (r["plant"], r["case"], r["train.rho"]) == ("linear", "drs_0.45", 0.04):
+            r["metrics"]["diverged_rate"] = {"value": 0.5 - 0.25 * r["seed"], "ci95": [0.0, 1.0]}
+    fig = tradeoff_figure(rows, "imitation_gap_mean", "violation_rate", ["train.safety_weight"], "train.rho")
+    labels = sorted(a.get_text() for a in fig.axes[0].texts)
+    assert labels.count("rho=0.04, diverged 38%") == 1
+    assert labels.count("rho=0.04") == 3 and labels.count("rho=0") == 4 and len(labels) == 8
 
 
 # --- what the figures show ----------------------------------------------------------------------

@@ -33,6 +33,20 @@ def _v(metric: Mapping[str, Any]) -> float:
     return float("nan") if v is None else float(v)
 
 
+def _diverged(row: Mapping[str, Any]) -> float:
+    """A row's diverged rate (0 where the row does not report it; NaN where it is null)."""
+    return _v(row["metrics"].get("diverged_rate", {"value": 0.0}))
+
+
+def _with_divergence(metrics: Sequence[str], rows: Sequence[Mapping[str, Any]]) -> list[str]:
+    """``metrics``, with a ``diverged_rate`` panel added where any row's rollouts diverged (unless asked for
+    already): the safety metrics count a diverged rollout only over its finite record and the gap and tracking
+    metrics leave it out, so without that panel a diverging case would look benign."""
+    if "diverged_rate" not in metrics and any(_diverged(r) > 0 for r in rows):
+        return [*metrics, "diverged_rate"]
+    return list(metrics)
+
+
 def save(fig: plt.Figure, path: "str | os.PathLike[str]", dpi: int = 130) -> Path:
     """Write a figure atomically (format from the suffix) and close it."""
     path = Path(path)
@@ -127,8 +141,10 @@ def plant_comparison_figure(cases: Sequence[Mapping[str, Any]],
                                                       "tracking_rmse")) -> plt.Figure:
     """Per case, the two plants' metrics side by side with their 95 % intervals.
 
-    ``cases``: summary.json's list of {"plant", "case", "metrics"}.
+    ``cases``: summary.json's list of {"plant", "case", "metrics"}. Where any rollout diverged, a
+    ``diverged_rate`` panel is added (unless asked for already), as in :func:`sweep_figure`.
     """
+    metrics = _with_divergence(metrics, cases)
     names = list(dict.fromkeys(c["case"] for c in cases))
     plants = list(dict.fromkeys(c["plant"] for c in cases))
     fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 4.2))
@@ -214,16 +230,14 @@ def sweep_figure(rows: Sequence[Mapping[str, Any]], x_key: str, metrics: Sequenc
 
     ``rows``: one per run, with keys x_key, group_key, the ``group_keys`` (the other swept parameters),
     "plant", "seed" and "metrics". The line is the mean over seeds; the band spans the seeds' minimum and
-    maximum (both over the seeds with a value). Where any rollout diverged, a
-    ``diverged_rate`` panel is added (unless asked for already): the safety metrics count a diverged
-    rollout only over its finite record and the gap and tracking metrics leave it out, so without
-    that panel a sweep into divergence would look benign.
+    maximum (both over the seeds with a value). Where any rollout diverged, a ``diverged_rate`` panel
+    is added (unless asked for already; :func:`_with_divergence`), so that a sweep into divergence does
+    not look benign.
     """
     unknown = [m for m in metrics if m not in METRIC_KEYS]
     if unknown:
         raise ValueError(f"unknown metric(s) {unknown}; allowed: {', '.join(METRIC_KEYS)}")
-    if "diverged_rate" not in metrics and any(_v(r["metrics"]["diverged_rate"]) > 0 for r in rows):
-        metrics = [*metrics, "diverged_rate"]
+    metrics = _with_divergence(metrics, rows)
     fig, axes = plt.subplots(1, len(metrics), figsize=(5 * len(metrics), 4))
 
     def group(r: Mapping[str, Any]) -> tuple[Any, ...]:
@@ -255,7 +269,9 @@ def sweep_figure(rows: Sequence[Mapping[str, Any]], x_key: str, metrics: Sequenc
 
 
 def seeds_figure(rows: Sequence[Mapping[str, Any]], metrics: Sequence[str], title: str = "") -> plt.Figure:
-    """Per case and plant, each training seed's value (dots) and their mean (bar)."""
+    """Per case and plant, each training seed's value (dots) and their mean (bar); a ``diverged_rate`` panel
+    where any rollout diverged (:func:`_with_divergence`)."""
+    metrics = _with_divergence(metrics, rows)
     cases = list(dict.fromkeys(r["case"] for r in rows))
     plants = list(dict.fromkeys(r["plant"] for r in rows))
     fig, axes = plt.subplots(1, len(metrics), figsize=(4.6 * len(metrics), 4.2))
@@ -283,7 +299,9 @@ def tradeoff_figure(rows: Sequence[Mapping[str, Any]], metric_x: str, metric_y: 
 
     Points along a line follow ``label_key`` (e.g. rho), lines differ in ``group_keys`` (e.g. lambda) and
     case (method and condition); each point is the mean over training seeds, with the seeds' range as
-    error bars (both over the seeds with a value).
+    error bars (both over the seeds with a value). A point whose rollouts diverged says so in its label
+    (the mean diverged rate over its seeds): its safety metrics count those rollouts only over their finite
+    record, so it would otherwise look safer than it is.
     """
     fig, ax = plt.subplots(figsize=(6.5, 5))
     groups = sorted({(tuple(_hashable(r.get(k)) for k in group_keys), r["plant"], r["case"]) for r in rows}, key=str)
@@ -291,8 +309,9 @@ def tradeoff_figure(rows: Sequence[Mapping[str, Any]], metric_x: str, metric_y: 
         sel = [r for r in rows if tuple(_hashable(r.get(k)) for k in group_keys) == g and r["plant"] == plant
                and r["case"] == case]
         labels = sorted({r[label_key] for r in sel})
-        xs, ys, xe, ye = [], [], [], []
+        xs, ys, xe, ye, div = [], [], [], [], []
         for lab in labels:
+            div.append(_over_seeds([_diverged(r) for r in sel if r[label_key] == lab])[0])
             mx, lx, hx = _over_seeds([_v(r["metrics"][metric_x]) for r in sel if r[label_key] == lab])
             my, ly, hy = _over_seeds([_v(r["metrics"][metric_y]) for r in sel if r[label_key] == lab])
             xs.append(mx)
@@ -303,8 +322,9 @@ def tradeoff_figure(rows: Sequence[Mapping[str, Any]], metric_x: str, metric_y: 
         line = ax.errorbar(xs, ys, xerr=np.array(xe).T, yerr=np.array(ye).T, marker="o",
                            ls="-" if plant == "linear" else "--", capsize=2,
                            label=f"{case} {name} ({plant})".strip())
-        for x, y, lab in zip(xs, ys, labels):
-            ax.annotate(f"{label_key.split('.')[-1]}={lab:g}", (x, y), fontsize=7, xytext=(3, 3),
+        for x, y, lab, dv in zip(xs, ys, labels, div):
+            note = f", diverged {dv:.0%}" if dv > 0 else ""
+            ax.annotate(f"{label_key.split('.')[-1]}={lab:g}{note}", (x, y), fontsize=7, xytext=(3, 3),
                         textcoords="offset points", color=line.lines[0].get_color())
     ax.set_xlabel(metric_x)
     ax.set_ylabel(metric_y)
