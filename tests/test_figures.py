@@ -1,11 +1,19 @@
 """Figures draw from summary rows, including metrics that are null (every rollout diverged)."""
 
 import imageio.v3 as iio3
+import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
 from drsil_mj.evaluation.metrics import METRIC_KEYS
 from drsil_mj.presentation.figures import plant_comparison_figure, save, seeds_figure, sweep_figure, tradeoff_figure
+
+
+@pytest.fixture(autouse=True)
+def _close_figures():
+    """Each test's figures closed after it (pyplot keeps them open; a file of tests would pile up past 20)."""
+    yield
+    plt.close("all")
 
 
 def _rows():
@@ -67,6 +75,19 @@ def test_the_tradeoff_figure_labels_a_point_whose_rollouts_diverged():
     labels = sorted(a.get_text() for a in fig.axes[0].texts)
     assert labels.count("rho=0.04, diverged 38%") == 1
     assert labels.count("rho=0.04") == 3 and labels.count("rho=0") == 4 and len(labels) == 8
+
+
+def test_the_tradeoff_figure_names_a_point_it_cannot_draw():
+    """Every rollout of both training seeds diverged: no imitation gap, so no point; a note names it."""
+    rows = [{**r, "metrics": {**r["metrics"], "diverged_rate": {"value": 0.0, "ci95": [0.0, 0.0]}}} for r in _rows()]
+    for r in rows:
+        if (r["plant"], r["case"], r["train.rho"]) == ("mujoco", "drs_0.45", 0.04):
+            r["metrics"]["diverged_rate"] = {"value": 1.0, "ci95": [1.0, 1.0]}
+            r["metrics"]["imitation_gap_mean"] = {"value": None, "ci95": [None, None]}
+    fig = tradeoff_figure(rows, "imitation_gap_mean", "violation_rate", ["train.safety_weight"], "train.rho")
+    texts = [a.get_text() for a in fig.axes[0].texts]
+    assert len(texts) == 8  # 7 points labelled, 1 note
+    assert "not drawn (no value of a metric):\ndrs_0.45 safety_weight=0.45 (mujoco): rho=0.04, diverged 100%" in texts
 
 
 # --- what the figures show ----------------------------------------------------------------------

@@ -301,9 +301,11 @@ def tradeoff_figure(rows: Sequence[Mapping[str, Any]], metric_x: str, metric_y: 
     case (method and condition); each point is the mean over training seeds, with the seeds' range as
     error bars (both over the seeds with a value). A point whose rollouts diverged says so in its label
     (the mean diverged rate over its seeds): its safety metrics count those rollouts only over their finite
-    record, so it would otherwise look safer than it is.
+    record, so it would otherwise look safer than it is. A point with no value to draw (e.g. an imitation gap
+    where every rollout diverged) is named in a note in the corner instead of vanishing.
     """
     fig, ax = plt.subplots(figsize=(6.5, 5))
+    missing = []
     groups = sorted({(tuple(_hashable(r.get(k)) for k in group_keys), r["plant"], r["case"]) for r in rows}, key=str)
     for g, plant, case in groups:
         sel = [r for r in rows if tuple(_hashable(r.get(k)) for k in group_keys) == g and r["plant"] == plant
@@ -323,9 +325,15 @@ def tradeoff_figure(rows: Sequence[Mapping[str, Any]], metric_x: str, metric_y: 
                            ls="-" if plant == "linear" else "--", capsize=2,
                            label=f"{case} {name} ({plant})".strip())
         for x, y, lab, dv in zip(xs, ys, labels, div):
-            note = f", diverged {dv:.0%}" if dv > 0 else ""
-            ax.annotate(f"{label_key.split('.')[-1]}={lab:g}{note}", (x, y), fontsize=7, xytext=(3, 3),
-                        textcoords="offset points", color=line.lines[0].get_color())
+            text = f"{label_key.split('.')[-1]}={lab:g}" + (f", diverged {dv:.0%}" if dv > 0 else "")
+            if np.isfinite(x) and np.isfinite(y):
+                ax.annotate(text, (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points",
+                            color=line.lines[0].get_color())
+            else:
+                missing.append(f"{case} {name} ({plant}): {text}".replace("  ", " "))
+    if missing:
+        ax.text(0.01, 0.01, "not drawn (no value of a metric):\n" + "\n".join(missing), transform=ax.transAxes,
+                fontsize=7, va="bottom", color="tab:red")
     ax.set_xlabel(metric_x)
     ax.set_ylabel(metric_y)
     ax.grid(alpha=0.3)
