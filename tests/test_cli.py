@@ -1,6 +1,7 @@
 """The command line: verbs run on defaults, bad flags give clear errors before work starts."""
 
 import json
+import shlex
 from pathlib import Path
 
 import numpy as np
@@ -211,6 +212,7 @@ def test_calibrate_gives_the_rho_a_that_training_uses(tmp_path, capsys):
                  "--set", "rho.n_samples=20", "--set", "rho.n_bootstrap=5", "--set", "timing.horizon=2.0",
                  *small]) == 0
     c = json.loads((tmp_path / "c.json").read_text())
+    printed = capsys.readouterr().out
     drs = tmp_path / "drs"
     assert main(["train", "--method", "drs-tasil", "--out", str(drs), "--iterations", "1", "--no-progress",
                  "--set", f"train.rho={c['rho']}", "--set", "timing.horizon=2.0", *small]) == 0
@@ -219,7 +221,18 @@ def test_calibrate_gives_the_rho_a_that_training_uses(tmp_path, capsys):
     assert rho["rho_a_source"] == "Monte Carlo under the expert"
     assert c["rho_a"] == rho["rho_a"] and c["rho_L"] == rho["rho_L"]
     assert c["rho_a_policy"]["rho_a"] != c["rho_a"]  # the 2-iteration policy is not the expert
-    assert f"--set train.rho_a={c['rho_a']:.6g}" in capsys.readouterr().out
+    # The printed command carries this run's overrides and seed, so it trains under the settings rho was
+    # calibrated for (here the 2 s horizon), with rho and rho_a as printed.
+    (command,) = [line[len("use: "):] for line in printed.splitlines() if line.startswith("use: ")]
+    words = shlex.split(command)
+    assert words[:4] == ["drsil-mj", "train", "--method", "drs-tasil"]
+    assert f"--set train.rho_a={c['rho_a']:.6g}" in command and "--seed 2" in command
+    printed_run = tmp_path / "printed"
+    assert main([*words[1:], "--out", str(printed_run), "--iterations", "1", "--no-progress"]) == 0
+    again = json.loads((printed_run / "config.json").read_text())
+    assert again["timing"]["horizon"] == 2.0 and again["seed"] == 2 and again["demos"]["n_rollouts"] == 2
+    assert again["rho"]["rho_a_source"] != rho["rho_a_source"]  # given, not estimated again
+    assert again["rho"]["rho_L"] == pytest.approx(c["rho_L"], rel=1e-5)  # 6 significant digits each
     # A run trained on demonstrations of another law: calibrate draws rho_a's initial conditions from the law the
     # run recorded (train does), not from the settings' (it printed another rho_a than the one train used).
     other = ["--set", "demos.initial.angle_range=[2, 3]", "--set", "demos.initial.radial_halfwidth=0"]
@@ -449,3 +462,18 @@ def test_calibrate_hands_its_plant_seed_and_uncertainty_to_the_rho_estimate(tmp_
     assert (c["rho"], c["rho_ci95"], c["rho_bias_corrected"], c["rho_without_l1"], c["rho_floor"]) == (
         0.011, [0.01, 0.012], 0.0105, 0.05, 0.001)
     assert c["rho_L"] == pytest.approx(0.011 + c["rho_a"])
+
+
+def test_calibrate_s_printed_command_keeps_the_run_s_settings_and_sets_rho_itself():
+    import argparse
+
+    from drsil_mj.presentation.cmd_calibrate import train_command
+
+    args = argparse.Namespace(config="my settings.toml", seed=0,
+                              set=["train.rho=1", "task.radius=0.7", "train.method=bc", "train.rho_a=2"])
+    assert train_command(args, 0.0123456789, 0.5) == (
+        "drsil-mj train --method drs-tasil --config 'my settings.toml' --set task.radius=0.7 "
+        "--set train.rho=0.0123457 --set train.rho_a=0.5")
+    args = argparse.Namespace(config=None, seed=3, set=[])
+    assert train_command(args, 0.1, 0.2) == "drsil-mj train --method drs-tasil --seed 3 --set train.rho=0.1 " \
+                                            "--set train.rho_a=0.2"

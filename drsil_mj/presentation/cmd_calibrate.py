@@ -8,8 +8,9 @@ rho_a sizes and the training seed (here ``--seed``), so that the printed command
 rho_L that ``reproduce`` uses. Under a policy other than the expert, its own rho_a is reported
 beside (``rho_a_policy``), for comparison. Both on the position by default (``[rho] coordinates``),
 in the W2-distance convention. The result feeds
-``drsil-mj train --method drs-tasil --set train.rho=RHO --set train.rho_a=RHO_A``
-(``reproduce`` does this step itself, under its TaSIL policy).
+``drsil-mj train --method drs-tasil --set train.rho=RHO --set train.rho_a=RHO_A``, printed with this
+run's ``--config``, ``--set`` overrides and ``--seed``, so that it trains under the settings rho was
+calibrated for (``reproduce`` does this step itself, under its TaSIL policy).
 """
 
 from __future__ import annotations
@@ -74,6 +75,26 @@ def run(args: argparse.Namespace) -> int:
     print(json.dumps({k: result[k] for k in ("rho", "rho_ci95", "rho_bias_corrected", "rho_without_l1", "rho_floor",
                                              "rho_a", "rho_L")},
                      indent=2))
-    print(f"wrote {args.out}\nuse: drsil-mj train --method drs-tasil --set train.rho={rho.rho:.6g} "
-          f"--set train.rho_a={rho_L['rho_a']:.6g}")
+    print(f"wrote {args.out}\nuse: {train_command(args, rho.rho, rho_L['rho_a'])}")
     return 0
+
+
+#: The overrides the printed training command sets itself.
+_SET_BY_COMMAND = ("train.rho", "train.rho_a", "train.method")
+
+
+def train_command(args: argparse.Namespace, rho: float, rho_a: float) -> str:
+    """The ``drsil-mj train`` command that trains DRS-TaSIL with this calibration: this run's settings file,
+    overrides and seed (rho_a was estimated with them), then rho and rho_a."""
+    import shlex
+
+    words = ["drsil-mj", "train", "--method", "drs-tasil"]
+    if args.config:
+        words += ["--config", args.config]
+    for item in args.set:
+        if item.split("=", 1)[0] not in _SET_BY_COMMAND:
+            words += ["--set", item]
+    if args.seed:
+        words += ["--seed", str(args.seed)]
+    words += ["--set", f"train.rho={rho:.6g}", "--set", f"train.rho_a={rho_a:.6g}"]
+    return shlex.join(words)
