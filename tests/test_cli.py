@@ -246,6 +246,8 @@ def test_calibrate_gives_the_rho_a_that_training_uses(tmp_path, capsys):
     c2 = json.loads((tmp_path / "c2.json").read_text())
     trained2 = json.loads((run2 / "config.json").read_text())["rho"]
     assert c2["rho_a"] == trained2["rho_a"] != c["rho_a"]
+    # its printed command trains on those demonstrations too
+    assert f"use: drsil-mj train --method drs-tasil --demos {tmp_path / 'd.npz'} " in capsys.readouterr().out
 
 
 def test_a_policy_evaluated_under_other_settings_than_its_training_says_so(tmp_path, capsys):
@@ -477,3 +479,4 @@ def test_calibrate_s_printed_command_keeps_the_run_s_settings_and_sets_rho_itsel
     args = argparse.Namespace(config=None, seed=3, set=[])
     assert train_command(args, 0.1, 0.2) == "drsil-mj train --method drs-tasil --seed 3 --set train.rho=0.1 " \
                                             "--set train.rho_a=0.2"
+    assert train_command(args, 0.1, 0.2, "d.npz").startswith("drsil-mj train --method drs-tasil --demos d.npz --seed")

@@ -75,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
     print(json.dumps({k: result[k] for k in ("rho", "rho_ci95", "rho_bias_corrected", "rho_without_l1", "rho_floor",
                                              "rho_a", "rho_L")},
                      indent=2))
-    print(f"wrote {args.out}\nuse: {train_command(args, rho.rho, rho_L['rho_a'])}")
+    print(f"wrote {args.out}\nuse: {train_command(args, rho.rho, rho_L['rho_a'], demos_file(args.policy))}")
     return 0
 
 
@@ -83,12 +83,27 @@ def run(args: argparse.Namespace) -> int:
 _SET_BY_COMMAND = ("train.rho", "train.rho_a", "train.method")
 
 
-def train_command(args: argparse.Namespace, rho: float, rho_a: float) -> str:
+def demos_file(policy: str) -> "str | None":
+    """The demonstrations file a training run was trained on, if it was one that is still there."""
+    if policy == "expert":
+        return None
+    from pathlib import Path
+
+    from ..learning.checkpoint import load_run_config
+
+    source = load_run_config(policy).get("demos", {}).get("source")
+    return source if isinstance(source, str) and Path(source).is_file() else None
+
+
+def train_command(args: argparse.Namespace, rho: float, rho_a: float, demos: "str | None" = None) -> str:
     """The ``drsil-mj train`` command that trains DRS-TaSIL with this calibration: this run's settings file,
-    overrides and seed (rho_a was estimated with them), then rho and rho_a."""
+    overrides and seed (rho_a was estimated with them), the calibrated policy's demonstrations file if it
+    had one, then rho and rho_a."""
     import shlex
 
     words = ["drsil-mj", "train", "--method", "drs-tasil"]
+    if demos is not None:
+        words += ["--demos", demos]
     if args.config:
         words += ["--config", args.config]
     for item in args.set:
