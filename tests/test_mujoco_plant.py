@@ -260,6 +260,29 @@ def test_state_mapping_matches_mujoco_conventions(rng):
     assert state_from_qpos_qvel(qp, qv)[0, 8] == pytest.approx(3.0, abs=1e-12)
 
 
+def test_a_start_far_from_the_linearization_heading_is_warned_about():
+    """The LQR is designed at psi_0: a rigid body started 0.5 rad away is warned about (it diverges there), a
+    start within the tolerance is not, nor one a full turn away (the heading that matters is wrapped)."""
+    import warnings
+
+    from drsil_mj.plant.mujoco import HEADING_TOLERANCE, HeadingWarning
+
+    plant = MujocoPlant(UAVModel(UAVConfig(psi_0=0.5)), 3)
+    x0 = np.zeros((3, 12))
+    x0[:, 2] = 1.0
+    x0[:, 8] = [0.5, 0.5 + 2 * math.pi, 0.5 - 0.9 * HEADING_TOLERANCE]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", HeadingWarning)
+        plant.reset(x0)
+    x0[1, 8] = 0.0
+    with pytest.warns(HeadingWarning, match=r"up to 0\.5 rad from uav\.psi_0 = 0\.5 rad.*set task\.yaw = uav\.psi_0"):
+        plant.reset(x0)
+    x0[1, 8] = 0.5 - 1.1 * HEADING_TOLERANCE
+    with pytest.warns(HeadingWarning, match=r"up to 0\.11 rad"):
+        plant.reset(x0)
+
+
+@pytest.mark.filterwarnings("ignore::drsil_mj.plant.mujoco.HeadingWarning")  # it starts 0.15 rad from psi_0
 def test_yaw_is_unwrapped_through_pi():
     model = UAVModel(UAVConfig(psi_0=3.2))
     plant = MujocoPlant(model, 1)
@@ -268,6 +291,7 @@ def test_yaw_is_unwrapped_through_pi():
     assert psi[-1] == pytest.approx(3.35, abs=1e-4) and np.abs(np.diff(psi)).max() < 0.05
 
 
+@pytest.mark.filterwarnings("ignore::drsil_mj.plant.mujoco.HeadingWarning")  # it starts at yaw ~3 rad
 def test_the_loops_measured_state_is_the_state_mapping_of_the_simulation(model):
     # MujocoPlant._measure is a component-major fast path of state_from_qpos_qvel: the two agree.
     n = 16
@@ -432,6 +456,7 @@ def test_constant_epistemic_uncertainty_is_a_reference_offset_on_the_rigid_body(
         np.testing.assert_allclose(xs[:, -1][:, [0, 1, 2, 8]], d + H, atol=2e-4)
 
 
+@pytest.mark.filterwarnings("ignore::drsil_mj.plant.mujoco.HeadingWarning")  # it starts at yaw 0.7 rad
 def test_the_disturbance_thrust_acts_along_the_tilted_body_z(model):
     """At a tilted attitude the thrust part of L H acts along body z in world, R e_3, not along R^T e_3.
 

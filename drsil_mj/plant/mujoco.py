@@ -61,6 +61,7 @@ import importlib.util
 import math
 import os
 import threading
+import warnings
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
@@ -78,12 +79,26 @@ from .uncertainty import SinusoidGrid, SumOfSinusoids, Uncertainty
 
 __all__ = ["MujocoConfig", "MujocoPlant", "MujocoLanes", "DisturbanceStream", "check_backend", "has_mujoco_batch",
            "lane_count", "euler_to_quat", "quat_to_euler", "state_from_qpos_qvel", "qpos_qvel_from_state",
-           "refine_increments", "WARNING_NAMES"]
+           "refine_increments", "WARNING_NAMES", "HeadingWarning", "HEADING_TOLERANCE"]
 
 BACKENDS = ("batch", "serial")
 WARNING_NAMES = tuple(n for n in mujoco.mjtWarning.__members__ if n != "mjNWARNING")
 ACTUATOR_NAMES = ("thrust", "roll", "pitch", "yaw")  # the model's actuator order (checked at construction)
 _TWO_PI = 2.0 * math.pi
+
+
+#: A start heading farther than this (rad, wrapped) from uav.psi_0 is warned about (HeadingWarning).
+HEADING_TOLERANCE = 0.1
+
+
+class HeadingWarning(UserWarning):
+    """The rigid body starts far from the heading psi_0 about which the model, and so its LQR, is linearized.
+
+    The linear model's tilt-to-acceleration block A_23 holds at psi_0 only; the rigid body's turns with its
+    heading, so at a heading psi the LQR's roll and pitch commands act rotated by psi - psi_0. Expert
+    evaluations (N = 20, seed 0, task yaw 0): imitation gap 1.15 cm at psi_0 = 0, 1.22 at 0.1 rad, 1.71 at
+    0.2, 2.85 at 0.3, and every rollout diverged at 0.5 and beyond. The linear plant is unaffected.
+    """
 
 
 def has_mujoco_batch() -> bool:
@@ -706,6 +721,13 @@ class MujocoPlant:
             raise ValueError(f"x0 must have shape ({self.n}, 12), got {x0.shape}")
         if not np.isfinite(x0).all():
             raise ValueError("x0 must be finite")
+        psi_0 = self.model.uav.psi_0
+        off = np.abs((x0[:, 8] - psi_0 + math.pi) % _TWO_PI - math.pi)  # wrapped to [0, pi]
+        if off.max() > HEADING_TOLERANCE:
+            warnings.warn(f"the rigid body starts up to {off.max():.3g} rad from uav.psi_0 = {psi_0:.4g} rad, the "
+                          "heading its LQR is linearized about: its tilt commands act rotated by that angle (beyond "
+                          "~0.2 rad the tracking degrades, from ~0.5 rad the loop diverges); set task.yaw = "
+                          "uav.psi_0", HeadingWarning, stacklevel=2)
         self._sim.reset(None)
         self._write_state(x0, None)
         self.x = self._xbuf[1]
