@@ -405,6 +405,8 @@ def test_bad_video_options_name_the_option_and_range(field, value, message):
     (["--policy", "no/such/run"], "--policy must be 'expert' or an existing training run directory"),
     (["--seed", "-1"], "--seed"),
     (["--view-span", "0"], "view_span (--view-span) must be"),
+    (["--rollout", "1,0,1", "--n", "3"], "--rollout names a rollout twice"),
+    (["--mosaic", "--robust-policy", "no/such/run"], "--robust-policy must be 'expert' or an existing training run"),
 ])
 def test_bad_cli_options_fail_before_any_work(tmp_path, capsys, monkeypatch, args, message):
     import drsil_mj.evaluation.monte_carlo as mc
@@ -531,3 +533,97 @@ def test_a_duration_beyond_the_horizon_is_refused_and_the_horizon_itself_accepte
     VideoConfig().check_horizon(15.0)  # no duration: the whole record
     with pytest.raises(ConfigError, match=r"duration \(--duration\) = 15.5 s exceeds the rollout's horizon 15 s"):
         VideoConfig(duration=15.5).check_horizon(15.0)
+
+
+class _RenderWiring:
+    """``drsil-mj render`` with its evaluation, its policies, its GL set-up and its renderer stood in: what it
+    asks of each (the evaluations' conditions, policies and sizes; the clips, captions and grid it renders)."""
+
+    def __init__(self, monkeypatch, tmp_path):
+        import types
+
+        import drsil_mj.evaluation.monte_carlo as mc
+        from drsil_mj.presentation import cmd_render
+
+        self.evaluations, self.rendered = [], []
+        self.runs = {name: tmp_path / name for name in ("tasil", "drs")}
+        for d in self.runs.values():
+            d.mkdir()
+
+        def evaluate(planner, **kw):
+            self.evaluations.append({"planner": planner, **kw})
+            n, label = kw["n"], f"trajectory {len(self.evaluations) - 1}"
+            metrics = {k: {"value": 0.1} for k in ("violation_rate", "imitation_gap_mean", "max_violation",
+                                                     "diverged_rate")}
+            stats = types.SimpleNamespace(imitation_gap=np.zeros(n), max_violation=np.zeros(n),
+                                          violation_time_fraction=np.zeros(n), diverged=np.zeros(n, bool))
+            return types.SimpleNamespace(metrics=metrics, stats=stats, trajectory=label)
+
+        def render_video(clips, out, **kw):
+            self.rendered.append({"clips": clips, "out": out, **kw})
+            return types.SimpleNamespace(seconds=dict(render=0.0, overlay=0.0, encode=0.0), path=out, frames=1,
+                                         width=2, height=2, fps=1, backend="stand-in")
+
+        monkeypatch.setattr(mc, "evaluate", evaluate)
+        monkeypatch.setattr(cmd_render, "render_video", render_video)
+        monkeypatch.setattr(cmd_render, "select_gl_backend", lambda: None)
+        monkeypatch.setattr(cmd_render, "_planner", lambda spec, cfg: f"planner {Path(spec).name}")
+        monkeypatch.setattr(cmd_render.Clip, "from_trajectory",
+                            classmethod(lambda cls, tr, i, caption=None: (tr, i, caption)))
+
+
+def test_render_evaluates_each_case_under_its_conditions_and_captions_its_panel(tmp_path, monkeypatch):
+    """The mosaic: the four cases' evaluations (uncertainty, L1-DRAC, TaSIL or the robust policy, from
+    CASE_CONDITIONS), each with --n, --seed, the settings' expert and MuJoCo configuration; one clip per case of
+    the chosen rollout, captioned with the paper's panel title, in a 2 x 2 grid of 320 x 240 panels."""
+    from drsil_mj.control.l1_drac import L1Config
+    from drsil_mj.presentation.cmd_render import CASE_CONDITIONS
+
+    w = _RenderWiring(monkeypatch, tmp_path)
+    settings = ["--set", "expert.radial_gain=0.35", "--set", "mujoco.lanes=1", "--set", "l1.omega=7"]
+    assert main(["render", "--mosaic", "--policy", str(w.runs["tasil"]), "--robust-policy", str(w.runs["drs"]),
+                 "--n", "3", "--rollout", "2", "--seed", "5", "--out", str(tmp_path / "m.mp4"), *settings]) == 0
+    assert len(w.evaluations) == 4
+    for case, ev in zip(V.MOSAIC_CASES, w.evaluations):
+        uncertain, l1, robust = CASE_CONDITIONS[case]
+        assert ev["planner"] == ("planner drs" if robust else "planner tasil"), case
+        assert (ev["uncertainty"] == UncertaintyConfig()) if uncertain else ev["uncertainty"] is None, case
+        assert (ev["l1"] == L1Config(omega=7.0)) if l1 else ev["l1"] is None, case
+        assert (ev["n"], ev["seed"], ev["plant"]) == (3, 5, "mujoco")
+        assert ev["plant_options"] == {"config": MujocoConfig(lanes=1)}
+        assert ev["expert"].config.radial_gain == 0.35
+    assert [c for c, *_ in CASE_CONDITIONS.values()] == [False, True, True, True]  # all four conditions seen
+    (r,) = w.rendered
+    assert r["clips"] == [(f"trajectory {k}", 2, V.PANEL_TITLES[case]) for k, case in enumerate(V.MOSAIC_CASES)]
+    assert r["columns"] == 2 and (r["config"].width, r["config"].height) == (320, 240)
+    assert r["mujoco_config"] == MujocoConfig(lanes=1) and r["out"] == tmp_path / "m.mp4"
+
+
+def test_render_without_a_robust_policy_names_what_each_panel_ran(tmp_path, monkeypatch):
+    """Without --robust-policy, DRS-TaSIL's panel runs --policy: the captions say what ran, not the paper's
+    titles. One case, or --uncertain / --l1: one evaluation; several rollouts are tiled, each captioned."""
+    w = _RenderWiring(monkeypatch, tmp_path)
+    tasil = str(w.runs["tasil"])
+    assert main(["render", "--mosaic", "--policy", tasil, "--out", str(tmp_path / "m.mp4")]) == 0
+    assert [ev["planner"] for ev in w.evaluations] == ["planner tasil"] * 4
+    assert [c for _, _, c in w.rendered[-1]["clips"]] == [
+        "tasil, no uncertainty", "tasil, with uncertainty", "tasil + L1-DRAC, with uncertainty",
+        "tasil + L1-DRAC, with uncertainty"]
+    w.evaluations.clear()
+    assert main(["render", "--policy", tasil, "--uncertain", "--n", "3", "--rollout", "0,2",
+                 "--out", str(tmp_path / "v.mp4")]) == 0
+    (ev,) = w.evaluations
+    assert ev["uncertainty"] == UncertaintyConfig() and ev["l1"] is None and ev["seed"] == 0
+    r = w.rendered[-1]
+    assert r["clips"] == [("trajectory 0", 0, "tasil, with uncertainty, rollout 0"),
+                          ("trajectory 0", 2, "tasil, with uncertainty, rollout 2")]
+    assert r["columns"] is None and (r["config"].width, r["config"].height) == (640, 480)
+    w.evaluations.clear()
+    assert main(["render", "--case", "drs_tasil_l1_uncertain", "--robust-policy", str(w.runs["drs"]),
+                 "--out", str(tmp_path / "d.mp4")]) == 0
+    (ev,) = w.evaluations
+    assert ev["planner"] == "planner drs" and ev["l1"] is not None and ev["uncertainty"] is not None
+    assert w.rendered[-1]["clips"] == [("trajectory 0", 0, None)]  # one rollout, one case: no caption
+    a_file = tmp_path / "policy.pt"
+    a_file.write_bytes(b"")
+    assert main(["render", "--policy", str(a_file), "--out", str(tmp_path / "f.mp4")]) == 2  # a file, not a run
