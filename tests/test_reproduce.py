@@ -348,3 +348,28 @@ def test_reproduce_calibrates_with_its_rho_section_and_trains_drs_tasil_with_the
     layers["reproduce"]["calibrate"] = False
     reproduce_module.reproduce(build(layers), out=tmp_path / "out", log=lambda m: None)
     assert calls == [("train", "tasil", 0.05), ("train", "drs-tasil", 0.05)]
+
+
+def test_the_reproduce_verb_hands_its_flags_to_reproduce(tmp_path, monkeypatch):
+    """`drsil-mj reproduce`'s flags reach reproduce() (itself stood in): --n, --plants, --video and --no-calibrate
+    as the [reproduce] settings, --seed, --out, --cache and the command line; with --no-calibrate, train.rho is
+    the run's rho, and is accepted."""
+    import drsil_mj.reproduce as rp
+
+    calls = []
+    monkeypatch.setattr(rp, "reproduce", lambda settings, **kw: calls.append((settings, kw)))
+    args = ["reproduce", "--n", "7", "--plants", "mujoco", "--video", "--no-calibrate", "--seed", "4",
+            "--out", str(tmp_path / "o"), "--cache", str(tmp_path / "c"), "--set", "train.rho=0.05"]
+    assert main(args) == 0
+    ((settings, kw),) = calls
+    r = settings["reproduce"]
+    assert (r.n, r.plants, r.video, r.calibrate) == (7, ("mujoco",), True, False)
+    assert settings["train"].rho == 0.05
+    assert kw["seed"] == 4 and kw["out"] == str(tmp_path / "o") and kw["cache"] == str(tmp_path / "c")
+    assert kw["command"] == "drsil-mj " + " ".join(args)
+    calls.clear()
+    assert main(["reproduce"]) == 0  # the defaults: the reference run
+    ((settings, kw),) = calls
+    r = settings["reproduce"]
+    assert (r.n, r.plants, r.video, r.calibrate) == (100, ("linear", "mujoco"), False, True)
+    assert kw["seed"] == 0 and kw["out"] == "results/paper" and kw["cache"] is None

@@ -130,6 +130,7 @@ def test_bench_cli_errors_before_work(tmp_path, capsys):
     assert main(["bench", str(p), "--out", str(tmp_path / "out")]) == 2
     assert "positive integer" in capsys.readouterr().err and not (tmp_path / "out").exists()
     assert main(["bench", "paper", "--out", str(tmp_path / "out"), "--n", "0"]) == 2
+    assert "--n must be a positive integer, got 0" in capsys.readouterr().err
     assert main(["bench", "paper", "--out", str(tmp_path / "out"), "--set", "train.lr=-1"]) == 2
     assert main(["bench", "paper", "--out", str(tmp_path / "out"), "--seed", "-1"]) == 2
     assert "--seed must be a non-negative integer" in capsys.readouterr().err
@@ -174,16 +175,17 @@ demos = { n_rollouts = 2, steps = 20 }
     drawn = []
     real = figures.sweep_figure
     monkeypatch.setattr(figures, "sweep_figure", lambda rows, x, m, **kw: drawn.append(kw) or real(rows, x, m, **kw))
-    assert main(["bench", str(p), "--out", str(out), "--seed", "0", "--set", "train.lr=0.002"]) == 0
+    assert main(["bench", str(p), "--out", str(out), "--seed", "0", "--n", "3", "--set", "train.lr=0.002"]) == 0
     assert drawn[0]["group_key"] == "case"  # two conditions: a line per (method, condition), not one per method
     summary = json.loads((out / "summary.json").read_text())
     rows = summary["cases"]
     assert len(rows) == 2 * 2 * 2 * 2  # points x seeds x (method, condition) pairs x plants(1)
     assert {r["uncertainty.amplitude_scale"] for r in rows} == {0.5, 2.0} and {r["seed"] for r in rows} == {0, 1}
     assert {r["metrics"]["seed"] for r in rows} == {0}  # --seed 0 replaced the suite's eval_seed = 3
+    assert {r["metrics"]["n_rollouts"] for r in rows} == {3}  # and --n 3 the suite's n = 4
     assert summary["config"]["eval_seed"] == 0 and summary["config"]["overrides"] == {"train": {"lr": 0.002}}
     command = json.loads((out / "provenance.json").read_text())["command"]
-    assert command.startswith("drsil-mj bench ") and command.endswith("--seed 0 --set train.lr=0.002")
+    assert command.startswith("drsil-mj bench ") and command.endswith("--seed 0 --n 3 --set train.lr=0.002")
     assert (out / "tiny.png").is_file() and (out / "summary.csv").is_file()
     # Each table row says which training seed and sweep point it is; the CSV's columns are unique.
     head = (out / "summary.md").read_text().splitlines()[0]
@@ -346,3 +348,27 @@ def test_a_sweep_over_one_condition_draws_a_line_per_method(tmp_path, monkeypatc
     _suite_figures(tmp_path, load_suite(_write(tmp_path, text.format(""))), [], {}, None)
     _suite_figures(tmp_path, load_suite(_write(tmp_path, text.format(', "uncertain"'))), [], {}, None)
     assert [kw["group_key"] for kw in drawn] == ["method", "case"]
+
+
+def test_the_bench_verb_hands_its_flags_to_run_suite(tmp_path, monkeypatch):
+    """`drsil-mj bench`'s flags reach run_suite() (itself stood in): --n and --seed replace the suite's n and
+    eval_seed, --config and --set are merged into its overrides, --out defaults to results/bench/<suite name>,
+    --cache and the command line are passed on."""
+    import drsil_mj.suites as su
+
+    calls = []
+    monkeypatch.setattr(su, "run_suite", lambda suite, **kw: calls.append((suite, kw)))
+    cfg = tmp_path / "s.toml"
+    cfg.write_text("[train]\nlr = 0.002\n[timing]\nhorizon = 2.0\n")
+    args = ["bench", "paper", "--n", "3", "--seed", "9", "--config", str(cfg), "--set", "timing.horizon=3.0",
+            "--cache", str(tmp_path / "c")]
+    assert main(args) == 0
+    ((suite, kw),) = calls
+    assert suite.name == "paper" and (suite.n, suite.eval_seed) == (3, 9)
+    assert kw["overrides"] == {"train": {"lr": 0.002}, "timing": {"horizon": 3.0}}  # --set over --config
+    assert kw["out"] == "results/bench/paper" and kw["cache"] == str(tmp_path / "c")
+    assert kw["command"] == "drsil-mj " + " ".join(args)
+    calls.clear()
+    assert main(["bench", "rho_sweep", "--out", str(tmp_path / "o")]) == 0
+    ((suite, kw),) = calls
+    assert suite == su.load_suite("rho_sweep") and kw["out"] == str(tmp_path / "o") and kw["cache"] is None
