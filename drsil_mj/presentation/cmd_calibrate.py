@@ -51,10 +51,12 @@ def run(args: argparse.Namespace) -> int:
     # rho_a's initial conditions: the law of the demonstrations the run was trained on (as train draws them),
     # or the settings' demonstration law for the expert
     law = cfg["demos"].initial
+    run_demos = None  # the run's record of its demonstrations (None for the expert)
     if args.policy != "expert":
         from ..learning.checkpoint import load_run_config
 
-        law = demonstrations_law(load_run_config(args.policy).get("demos", {}).get("generating_config"))
+        run_demos = load_run_config(args.policy).get("demos", {})
+        law = demonstrations_law(run_demos.get("generating_config"))
     rho_L = resolve_rho(train_cfg.replace(rho=rho.rho, rho_a=None), model, cfg["task"], _load_planner("expert", cfg),
                         seed, law)  # train's own estimate (expert, [train] sizes, the seed, the law; a diverged
     # one refused)
@@ -75,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
     print(json.dumps({k: result[k] for k in ("rho", "rho_ci95", "rho_bias_corrected", "rho_without_l1", "rho_floor",
                                              "rho_a", "rho_L")},
                      indent=2))
-    print(f"wrote {args.out}\nuse: {train_command(args, rho.rho, rho_L['rho_a'], demos_file(args.policy))}")
+    print(f"wrote {args.out}\nuse: {train_command(args, rho.rho, rho_L['rho_a'], demos_file(run_demos))}")
     return 0
 
 
@@ -83,15 +85,12 @@ def run(args: argparse.Namespace) -> int:
 _SET_BY_COMMAND = ("train.rho", "train.rho_a", "train.method")
 
 
-def demos_file(policy: str) -> "str | None":
-    """The demonstrations file a training run was trained on, if it was one that is still there."""
-    if policy == "expert":
-        return None
+def demos_file(run_demos: "dict | None") -> "str | None":
+    """The demonstrations file a training run was trained on (from its config.json's ``demos`` record), if it
+    was one that is still there."""
     from pathlib import Path
 
-    from ..learning.checkpoint import load_run_config
-
-    source = load_run_config(policy).get("demos", {}).get("source")
+    source = (run_demos or {}).get("source")
     return source if isinstance(source, str) and Path(source).is_file() else None
 
 
