@@ -142,6 +142,10 @@ def test_divergence_terminates_with_discount_zero_and_finite_observations():
     assert all(np.isfinite(v).all() for v in ts.observation.values())
     assert env.physics.diverged
     assert env.task.get_termination(env.physics) == 0.0  # the task's own answer, whatever wraps it
+    # Stepping the physics itself after the divergence changes nothing: it stays at the last finite state.
+    t, x = env.physics.time(), env.physics.state.copy()
+    env.physics.step()
+    assert env.physics.time() == t and np.array_equal(env.physics.state, x)
     assert env.step(np.zeros(4)).first()  # a new episode, not stuck
 
 
@@ -302,6 +306,48 @@ def test_renders_through_physics_render(camera):
     frame = env.physics.render(48, 64, camera_id=camera)
     assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8
     assert frame.std() > 5  # not blank
+
+
+def test_the_rendered_kinematics_are_those_of_the_current_state():
+    """After a reset and after each step, MjData's body and camera poses (the chase camera tracks the body) are
+    those of the current qpos, as mj_forward computes them: mj_step leaves them one physics step behind."""
+    import mujoco
+
+    env = drsil_env.load(seed=0, time_limit=0.5)
+    m, d = env.physics.model.ptr, env.physics.data.ptr
+    fresh = mujoco.MjData(m)
+    env.reset()
+    for k in range(3):
+        if k:
+            env.step(np.array([0.05, 0.0, 0.02, 0.0]))
+        fresh.qpos[:], fresh.qvel[:] = d.qpos, d.qvel
+        mujoco.mj_forward(m, fresh)
+        for field in ("xpos", "xmat", "cam_xpos", "cam_xmat"):
+            np.testing.assert_allclose(getattr(d, field), getattr(fresh, field), rtol=0, atol=1e-12, err_msg=field)
+
+
+def test_a_new_episode_drops_the_last_ones_loop():
+    """Each episode builds its own loop: the last episode's disturbance worker thread is stopped (not one more
+    thread per reset), and a Physics reused for an episode without L1-DRAC drops the last one's L1-DRAC."""
+    import threading
+
+    from drsil_mj.plant.uncertainty import Uncertainty
+
+    def workers():
+        return sum(t.name == "mujoco-disturbance" and t.is_alive() for t in threading.enumerate())
+
+    before = workers()
+    env = drsil_env.load(uncertainty=UncertaintyConfig(), l1=L1Config(), seed=0, time_limit=0.5,
+                         mujoco_config=MujocoConfig(background=True))
+    for _ in range(3):
+        env.reset()
+        env.step(np.zeros(4))
+        assert workers() == before + 1
+    assert env.physics.l1 is not None
+    env.physics.start_episode(env.physics.state, env.physics.reference, Uncertainty(aleatoric=False), None, 0,
+                              "evaluate")
+    assert env.physics.l1 is None and workers() == before
+    env.physics.plant.close()
 
 
 def test_the_readmes_snippet_runs_as_written(tmp_path):
