@@ -362,6 +362,10 @@ def test_train_flags_name_their_fields_and_reach_them(tmp_path):
     assert _train_config("--config", str(settings)).policy.normalize is False
     assert _train_config("--no-normalize").policy.normalize is False
     assert _train_config().policy.normalize is True
+    net = _train_config("--hidden", "8", "4", "--activation", "tanh", "--dtype", "float64").policy
+    assert (net.hidden, net.activation, net.dtype) == ((8, 4), "tanh", "float64")
+    net = _train_config("--config", str(settings), "--activation", "silu").policy  # the file's normalize stays
+    assert (net.activation, net.normalize, net.hidden, net.dtype) == ("silu", False, (32, 32), "float32")
 
 
 def test_a_settings_file_hessian_is_kept_without_the_flag(tmp_path):

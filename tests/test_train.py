@@ -127,11 +127,20 @@ def test_bad_datasets_are_rejected_before_training(small_demos, tmp_path):
             train(TrainConfig(rho_a=0.0), small_demos, device="cuda", progress=False)
 
 
-def test_cli_rejects_bad_flags_before_work(tmp_path, capsys):
+def test_cli_rejects_bad_flags_before_work(tmp_path, capsys, monkeypatch):
+    """Each bad flag is refused before the demonstrations are generated (train() also checks its seed and device,
+    but only after that work)."""
+    import drsil_mj.demos
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("the demonstrations were generated before the flags were checked")
+
+    monkeypatch.setattr(drsil_mj.demos, "generate_demonstrations", no_work)
     out = tmp_path / "run"
     with pytest.raises(SystemExit):
         main(["train", "--method", "gail", "--out", str(out)])
     for flags, message in [(["--p", "3"], "p must be one of 0, 1, 2"),
+                           (["--seed", "-1"], "--seed must be a non-negative integer, got -1"),
                            (["--delta-s", "1.5"], "delta_s must lie in (0.0, 1.0)"),
                            (["--lambda", "-1"], "safety_weight (lambda) must be >= 0"),
                            (["--rho", "-0.1"], "rho must be >= 0"),
@@ -351,6 +360,14 @@ def test_cli_train_of_order_2_generates_the_hessians_it_matches(tmp_path, capsys
     assert main([*argv, "--out", str(tmp_path / "t0"), "--threads", "0"]) == 2
     assert "--threads must be a positive integer, got 0" in capsys.readouterr().err
     assert not (tmp_path / "t0").exists()
+
+
+def test_cli_train_threads_sets_torchs_intra_op_threads(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(torch, "set_num_threads", calls.append)  # (the module runs on one thread: left alone)
+    assert main(["train", "--iterations", "1", "--set", "demos.n_rollouts=1", "--set", "demos.steps=3",
+                 "--no-progress", "--threads", "3", "--out", str(tmp_path / "run")]) == 0
+    assert calls == [3]
 
 
 # --- what the trained policies do -------------------------------------------------------------------
