@@ -22,6 +22,7 @@ from drsil_mj.timing import TimingConfig
         (lambda: TimingConfig(dt=0.0), ["dt", "> 0"]),
         (lambda: DemoConfig(n_rollouts=0), ["n_rollouts", ">= 1"]),
         (lambda: DemoConfig(steps=-3), ["steps", ">= 1"]),
+        (lambda: DemoConfig(seed=-1), ["DemoConfig.seed", ">= 0"]),
         (lambda: UncertaintyConfig(n_sinusoids=0), ["n_sinusoids", ">= 1"]),
         (lambda: UAVConfig(psi_0=math.inf), ["psi_0", "finite"]),
         (lambda: UAVConfig(J_x=math.nan), ["J_x", "finite"]),

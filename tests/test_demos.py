@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from drsil_mj.demos import DemoConfig, Demonstrations, generate_demonstrations
-from drsil_mj.initial_conditions import DEMO_LAW, sample_initial_conditions
+from drsil_mj.initial_conditions import DEMO_LAW, InitialConditionConfig, sample_initial_conditions
 from drsil_mj.planner.derivatives import batched_hessian, batched_jacobian
 from drsil_mj.planner.expert import ExpertPlanner
 from drsil_mj.task import TaskConfig
@@ -75,6 +75,14 @@ def test_demonstrations_start_from_the_demonstration_law_at_the_planner_times():
     np.testing.assert_array_equal(d.s[:, 0, :12], x0)
     np.testing.assert_array_equal(d.s[:, 0, 12:], d0)
     np.testing.assert_allclose(d.t, np.arange(5) * TimingConfig().planner_period, rtol=0, atol=1e-12)
+    # another law: on the circle exactly (no radial spread), at angles in [2, 3] rad only
+    law = InitialConditionConfig(radial_halfwidth=0.0, angle_range=(2.0, 3.0))
+    d = generate_demonstrations(DemoConfig(n_rollouts=4, steps=2, seed=7, initial=law))
+    p0 = d.s[:, 0, :2]
+    np.testing.assert_allclose(np.linalg.norm(p0, axis=1), TaskConfig().radius, rtol=0, atol=1e-12)
+    angles = np.arctan2(p0[:, 1], p0[:, 0])
+    assert ((angles >= 2.0) & (angles <= 3.0)).all(), angles
+    assert d.config["demos"]["initial"]["angle_range"] == [2.0, 3.0]
 
 
 def test_bad_files_are_clear_errors(demos, tmp_path):
@@ -90,3 +98,36 @@ def test_bad_files_are_clear_errors(demos, tmp_path):
         Demonstrations.load(partial)
     with pytest.raises(ValueError, match="'a' must have shape"):
         Demonstrations(s=demos.s, a=demos.a[:, :5], jacobian=demos.jacobian, x=demos.x, t=demos.t, config={})
+
+
+def test_each_field_is_checked_on_construction_and_load(tmp_path):
+    """Every array's shape is checked against s's (n, L), each with a message naming the field; a file lacking
+    any field lists it, and a file of another format is refused."""
+    d = generate_demonstrations(DemoConfig(n_rollouts=2, steps=3, hessian=True))
+    fields = dict(s=d.s, a=d.a, jacobian=d.jacobian, x=d.x, t=d.t, config={}, hessian=d.hessian)
+    for key, bad, message in [("s", d.s[..., :12], r"'s' must have shape \(n, L, 16\)"),
+                              ("a", d.a[:1], r"'a' must have shape \(2, 3, 4\)"),
+                              ("jacobian", d.jacobian[..., :12], r"'jacobian' must have shape \(2, 3, 4, 16\)"),
+                              ("t", d.t[:2], r"'t' must have shape \(3,\)"),
+                              ("hessian", d.hessian[:, :2], r"'hessian' must have shape \(2, 3, 4, 16, 16\)"),
+                              ("x", d.x[:1], r"'x' must have shape \(2, K, 12\)"),
+                              ("x", d.x[..., :9], r"'x' must have shape \(2, K, 12\)")]:
+        with pytest.raises(ValueError, match=message):
+            Demonstrations(**{**fields, key: bad})
+    path = d.save(tmp_path / "d.npz")
+    with np.load(path) as f:
+        arrays = {k: f[k] for k in f.files}
+    for key in ("format", "s", "a", "jacobian", "x", "t", "config"):
+        np.savez(tmp_path / "partial.npz", **{k: v for k, v in arrays.items() if k != key})
+        with pytest.raises(ValueError, match=f"lacks the demonstrations field\\(s\\) {key}$"):
+            Demonstrations.load(tmp_path / "partial.npz")
+    np.savez(tmp_path / "v0.npz", **{**arrays, "format": np.array("drsil-mj/demonstrations/v0")})
+    with pytest.raises(ValueError, match="has format 'drsil-mj/demonstrations/v0', expected "
+                                         "'drsil-mj/demonstrations/v1'"):
+        Demonstrations.load(tmp_path / "v0.npz")
+
+
+def test_diverged_demonstrations_are_an_error_not_a_dataset():
+    """A circle beyond the rollout's position bound (10 m): every expert rollout starts out of bounds."""
+    with pytest.raises(RuntimeError, match="2 expert demonstration\\(s\\) diverged; check the configuration"):
+        generate_demonstrations(DemoConfig(n_rollouts=2, steps=3), task=TaskConfig(radius=12.0))

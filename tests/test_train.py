@@ -356,10 +356,34 @@ def test_cli_train_of_order_2_generates_the_hessians_it_matches(tmp_path, capsys
     argv = ["train", "--method", "tasil", "--p", "2", "--iterations", "2", "--set", "demos.n_rollouts=1",
             "--set", "demos.steps=5", "--no-progress", "--seed", "0"]
     assert main([*argv, "--out", str(tmp_path / "p2")]) == 0
-    assert "(p = 2)" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "(p = 2)" in out
+    (final,) = [line for line in out.splitlines() if line.startswith("final: ")]  # the loss terms, not the lr
+    assert final.startswith("final: loss ") and "order_2 " in final and "lr" not in final and "iteration" not in final
     assert main([*argv, "--out", str(tmp_path / "t0"), "--threads", "0"]) == 2
     assert "--threads must be a positive integer, got 0" in capsys.readouterr().err
     assert not (tmp_path / "t0").exists()
+
+
+def test_cli_train_hands_train_the_runs_settings(tmp_path, monkeypatch):
+    """What drsil-mj train hands train() (stood in): the progress bar unless --no-progress, the seed, and the
+    expert, model and task of the settings (a planner period of 0.2 s here, not the default 0.1 s)."""
+    import drsil_mj.learning.train as train_module
+
+    calls = []
+
+    def recording(cfg, demos, **kwargs):
+        calls.append(kwargs)
+        raise ConfigError("stood in")
+
+    monkeypatch.setattr(train_module, "train", recording)
+    argv = ["train", "--iterations", "1", "--set", "demos.n_rollouts=1", "--set", "demos.steps=3", "--seed", "4",
+            "--set", "timing.planner_period=0.2", "--set", "task.radius=0.7", "--out", str(tmp_path / "run")]
+    assert main(argv) == 2 and main([*argv, "--no-progress"]) == 2
+    assert [c["progress"] for c in calls] == [True, False]
+    (kw, _) = calls
+    assert kw["seed"] == 4 and kw["expert"].planner_period == 0.2 and kw["model"].timing.planner_period == 0.2
+    assert kw["task"].radius == 0.7 and kw["expert"].task.radius == 0.7
 
 
 def test_cli_train_threads_sets_torchs_intra_op_threads(tmp_path, monkeypatch):
