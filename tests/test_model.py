@@ -70,6 +70,12 @@ def test_reference_is_the_closed_loop_equilibrium(model, rng):
     x_eq = model.S @ d
     np.testing.assert_allclose(model.A_mu @ x_eq + model.B_c @ d, 0.0, atol=1e-12)
     np.testing.assert_allclose(model.A @ x_eq + model.B @ d, x_eq, atol=1e-12)
+    # ... and it is the state at the reference: position d[:3] and yaw d[3], at rest (x = -S d would be an
+    # equilibrium of its own gains too). The closed loop settles there from anywhere: -A_mu^-1 B_c = S.
+    expected = np.zeros(12)
+    expected[[0, 1, 2, 8]] = d
+    np.testing.assert_array_equal(x_eq, expected)
+    np.testing.assert_allclose(-np.linalg.solve(model.A_mu, model.B_c), model.S, rtol=0, atol=1e-9)
 
 
 def test_euler_discretization(model):

@@ -323,6 +323,15 @@ def test_corrupted_or_missing_checkpoints_are_clear_errors(run_dir, tmp_path):
     torch.save({"policy": Exploit()}, bad / "policy.pt")  # an arbitrary pickled object
     with pytest.raises(ValueError, match="not a readable policy checkpoint"):
         load_policy(bad)
+    for not_tensors in ({**state, "input_std": [1.0] * 16}, list(state.values())):  # plain data weights_only reads
+        torch.save(not_tensors, bad / "policy.pt")
+        with pytest.raises(ValueError, match="does not hold a state_dict of tensors"):
+            load_policy(bad)
+    torch.save(state, bad / "policy.pt")
+    for meta in ({"train": {"method": "tasil"}}, {"train": {"policy": [32, 32]}}, {"uav": {}}, [1]):
+        (bad / "config.json").write_text(json.dumps(meta))
+        with pytest.raises(ValueError, match="lacks the train.policy table that describes the network"):
+            load_policy(bad)
     (bad / "config.json").write_text("{not json")
     with pytest.raises(ValueError, match="corrupted"):
         load_policy(bad)
