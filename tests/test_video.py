@@ -150,6 +150,8 @@ def test_frames_sample_the_record_at_the_video_fps():
     np.testing.assert_array_equal(k[:4], [0, 17, 33, 50])  # nearest physics sample to i / 30 s
     assert np.abs(t[k] - np.arange(450) / 30).max() <= 0.001 + 1e-12
     assert V.VideoConfig(fps=30).n_frames(15.0) == 450 and V.VideoConfig(fps=10, duration=2.0).n_frames(15.0) == 20
+    # 4.1 s x 30 fps is 122.99999999999999 in floating point: 123 frames, not 122
+    assert V.VideoConfig(fps=30, duration=4.1).n_frames(15.0) == 123 and V.VideoConfig(fps=30).n_frames(4.1) == 123
     # a frame half-way between two samples shows the earlier one
     assert V.frame_indices(np.array([0.0, 1.0, 2.0]), np.array([0.5, 1.5, 1.4999, 1.5001])).tolist() == [0, 1, 1, 2]
 
