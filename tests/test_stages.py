@@ -498,6 +498,11 @@ def test_a_training_stage_is_keyed_on_its_seed_and_an_evaluation_on_its_plant(tm
     cfg = exp.cfg["train"]
     assert [exp.train(cfg, demos, seed)[0] for seed in (0, 0, 1)] == ["0", "0", "1"]
     assert _outcomes(log, "train") == ["done", "reusing", "done"]
+    # another training configuration (the method, lambda, the network) is another run too
+    for other in (cfg.replace(method="drs-tasil"), cfg.replace(safety_weight=2.0),
+                  cfg.replace(policy=cfg.policy.replace(hidden=(8,)))):
+        exp.train(other, demos, 0)
+    assert _outcomes(log, "train")[3:] == ["done"] * 3
     run = tmp_path / "train-x" / "run"
     # "mine": a plant of register_plant's, with no mujoco section in the key to tell it from the linear one
     plants = ("linear", "mujoco", "mine")

@@ -7,6 +7,7 @@ backend works AND DRSIL_MJ_REQUIRE_GL is unset; CI sets it (.ci/run), so there t
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -457,6 +458,36 @@ def test_a_gif_above_50_fps_is_refused_before_any_work(tmp_path, capsys):
     assert V.check_output_path(tmp_path / "v.gif", V.VideoConfig(fps=50)).name == "v.gif"
     assert V.check_output_path(tmp_path / "v.mp4", V.VideoConfig(fps=120)).name == "v.mp4"
     assert list(tmp_path.iterdir()) == []
+
+
+def test_an_mp4_needs_an_even_width_and_height_and_names_the_odd_one(tmp_path):
+    for size, odd in (((97, 64), "width (--width) = 97 is odd"), ((64, 97), "height (--height) = 97 is odd"),
+                      ((97, 65), "width (--width) = 97 and height (--height) = 65 is odd")):
+        config = V.VideoConfig(width=size[0], height=size[1])
+        with pytest.raises(ConfigError, match=re.escape(odd)):
+            V.check_output_path(tmp_path / "v.mp4", config)
+        assert V.check_output_path(tmp_path / "v.gif", config).name == "v.gif"  # a GIF takes any size
+
+
+def test_a_clip_refuses_records_it_cannot_replay():
+    """A NaN first state (nothing to show), times that do not increase, and a rollout index past the evaluation's
+    (the last valid one is n - 1) are clear errors."""
+    x = np.zeros((3, 12))
+    for t, bad_x, message in ((np.array([0.0, 0.1, 0.2]), np.vstack([np.full(12, np.nan), x[1:]]),
+                               "first recorded state must be finite"),
+                              (np.array([0.0, 0.1, 0.1]), x, "record times must increase"),
+                              (np.array([0.0, 0.2, 0.1]), x, "record times must increase")):
+        with pytest.raises(ValueError, match=message):
+            V.Clip(t=t, x=bad_x)
+    assert V.Clip(t=np.array([0.0, 0.1, 0.2]), x=np.vstack([x[:2], np.full(12, np.nan)])).diverged_at == 0.2
+
+    class Record:  # a Trajectory's t and x, 2 rollouts
+        t, x = np.array([0.0, 0.1, 0.2]), np.zeros((2, 3, 12))
+
+    assert V.Clip.from_trajectory(Record, 1).horizon == 0.2
+    for index in (2, -1, 1.0, True):
+        with pytest.raises(ConfigError, match=r"rollout index \(--rollout\) must be an integer in \[0, 1\]"):
+            V.Clip.from_trajectory(Record, index)
 
 
 def test_the_view_span_option_reaches_the_video_config():
