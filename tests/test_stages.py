@@ -510,6 +510,57 @@ def test_a_training_stage_is_keyed_on_its_seed_and_an_evaluation_on_its_plant(tm
     assert _outcomes(log, "evaluate") == ["done"] * 3
 
 
+def test_the_stages_hand_their_work_the_experiments_settings(tmp_path, monkeypatch):
+    """What each stage asks of train(), estimate_rho() and evaluate() (stood in): the demonstrations file as the
+    run's demos source; the calibration's seed, sizes and laws; the settings' expert as the imitation gap's
+    reference, the rigid body's config, and a progress bar on the rigid body only."""
+    from drsil_mj.evaluation import l1_bound, monte_carlo
+    from drsil_mj.evaluation.cases import CASES_BY_NAME
+    from drsil_mj.learning import checkpoint
+    from drsil_mj.learning import train as train_module
+    from drsil_mj.pipeline import Experiment
+    from drsil_mj.presentation.settings import build
+
+    calls: dict[str, list] = {"train": [], "rho": [], "evaluate": []}
+
+    def fake_train(cfg, data, *, seed, out, **kw):
+        calls["train"].append(kw)
+        out.mkdir(parents=True)
+
+    def fake_rho(model, policy, **kw):
+        calls["rho"].append(kw)
+        return SimpleNamespace(to_dict=lambda: {"rho": 0.1})
+
+    def fake_evaluate(policy, **kw):
+        calls["evaluate"].append(kw)
+        return _FakeEvaluation(kw["plant"])
+
+    monkeypatch.setattr(train_module, "train", fake_train)
+    monkeypatch.setattr(checkpoint, "load_policy", lambda run: "policy")
+    monkeypatch.setattr(l1_bound, "estimate_rho", fake_rho)
+    monkeypatch.setattr(monte_carlo, "evaluate", fake_evaluate)
+    monkeypatch.setattr(monte_carlo, "Evaluation", _FakeEvaluation)
+    exp = Experiment(build({"expert": {"radial_gain": 0.3}, "rho": {"n_samples": 7}, "mujoco": {"nthread": 1}}),
+                     StageCache(tmp_path / "c", log=lambda m: None), log=lambda m: None)
+    demos = (None, tmp_path / "demos.npz", {"demos": {"seed": 0}})
+    _, run = exp.train(exp.cfg["train"], demos, 0)
+    (kw,) = calls["train"]
+    assert kw["demos_source"] == str(tmp_path / "demos.npz") and kw["expert"] is exp.expert
+    exp.calibrate("policy", run, demos, 3)
+    (kw,) = calls["rho"]
+    assert kw["seed"] == 3 and kw["config"].n_samples == 7
+    assert kw["uncertainty"] == exp.cfg["uncertainty"] and kw["l1"] == exp.cfg["l1"]
+    case = CASES_BY_NAME["tasil_l1_uncertain"]
+    for plant in ("linear", "mujoco"):
+        exp.evaluate("policy", run, case, plant=plant, n=4, seed=2, n_bootstrap=9)
+    linear, rigid = calls["evaluate"]
+    assert linear["expert"] is exp.expert and exp.expert.config.radial_gain == 0.3
+    assert (linear["n"], linear["seed"], linear["n_bootstrap"]) == (4, 2, 9)
+    assert linear["uncertainty"] == exp.cfg["uncertainty"] and linear["l1"] == exp.cfg["l1"]
+    assert (linear["progress"], rigid["progress"]) == (False, True)
+    assert linear["plant_options"] is None and rigid["plant_options"]["config"].nthread == 1
+
+
 def test_an_evaluation_is_keyed_on_its_policy_case_l1_and_timestep_and_a_calibration_on_its_laws(tmp_path,
                                                                                                   monkeypatch):
     """Everything that changes an evaluation's numbers is in its key: the policy's run, whether L1-DRAC runs (a

@@ -6,6 +6,7 @@ backend works AND DRSIL_MJ_REQUIRE_GL is unset; CI sets it (.ci/run), so there t
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import subprocess
@@ -467,6 +468,20 @@ def test_an_mp4_needs_an_even_width_and_height_and_names_the_odd_one(tmp_path):
         with pytest.raises(ConfigError, match=re.escape(odd)):
             V.check_output_path(tmp_path / "v.mp4", config)
         assert V.check_output_path(tmp_path / "v.gif", config).name == "v.gif"  # a GIF takes any size
+
+
+def test_captions_split_in_two_where_one_line_would_touch_the_edges():
+    """Text sizes follow the frame height (9 px up to 150 px, 24 px from 432 px); a caption keeps one line only
+    where it fits inside the bar's padding, and a split drops the comma it was made after."""
+    assert [V._font_size(h) for h in (72, 150, 208, 216, 432, 1080)] == [9, 9, 12, 12, 24, 24]  # 208 / 18 = 11.6
+    text = V.PANEL_TITLES["tasil_nominal"]
+    assert text == "Standard TaSIL, no uncertainty"
+    assert V.caption_lines(text, 96, 72) == ["Standard TaSIL", "no uncertainty"]
+    length = V._font(V._caption_size(72)).getlength(text)
+    pad = max(2, V._font_size(72) // 4)
+    assert V.caption_lines(text, math.ceil(length) + 2 * pad, 72) == [text]
+    assert len(V.caption_lines(text, math.ceil(length) + 1, 72)) == 2  # it would fit only without the padding
+    assert V.caption_lines("Expert planner nominal", 60, 72) == ["Expert planner", "nominal"]  # no comma: a space
 
 
 def test_a_clip_refuses_records_it_cannot_replay():
