@@ -9,6 +9,7 @@ import pytest
 
 import drsil_mj
 from drsil_mj.config import ConfigError
+from drsil_mj.control.l1_drac import L1Config
 from drsil_mj.demos import Demonstrations
 from drsil_mj.presentation.cli import main
 
@@ -32,12 +33,57 @@ def test_demos_writes_dataset(tmp_path, capsys):
     assert d.s.shape == (2, 10, 16) and d.config["demos"]["seed"] == 2
 
 
+def test_demos_flags_reach_the_dataset_and_zero_sizes_are_refused(tmp_path, capsys):
+    """--hessian stores the expert Hessians (TaSIL p = 2); --n-rollouts 0 and --steps 0 are the settings' range
+    errors, by field, before any file is written (0 is a value given, not a flag left out)."""
+    out = tmp_path / "h.npz"
+    assert main(["demos", "--out", str(out), "--n-rollouts", "1", "--steps", "3", "--hessian"]) == 0
+    d = Demonstrations.load(out)
+    assert d.hessian is not None and d.hessian.shape[:2] == (1, 3) and d.config["demos"]["hessian"] is True
+    for flag, field in (("--n-rollouts", "n_rollouts"), ("--steps", "steps")):
+        assert main(["demos", "--out", str(tmp_path / "zero.npz"), flag, "0"]) == 2
+        assert f"DemoConfig.{field} must be an integer >= 1, got 0" in capsys.readouterr().err
+    assert not (tmp_path / "zero.npz").exists()
+
+
 def test_evaluate_expert_nominal(tmp_path, capsys):
     assert main(["evaluate", "--n", "4", "--out", str(tmp_path / "ev"), "--set", "timing.horizon=3.0"]) == 0
     m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
     assert m["n_rollouts"] == 4 and m["imitation_gap_mean"]["value"] < 1e-12
     with np.load(tmp_path / "ev" / "trajectories.npz") as f:
         assert f["positions"].shape == (4, 301, 3)
+
+
+def test_evaluate_s_uncertain_and_l1_flags_choose_the_system_they_name(tmp_path, capsys):
+    """--uncertain flies the true system (the expert's gap to its nominal self is then > 0, it is 0 without);
+    --l1 adds L1-DRAC (its input is saved and the gap shrinks); both are recorded with the run (the flag's "l1" was
+    overwritten by the settings' l1 section, recorded whether or not L1-DRAC ran)."""
+    base = ["evaluate", "--n", "2", "--set", "timing.horizon=2.0"]
+    gaps = {}
+    for flags in ((), ("--uncertain",), ("--uncertain", "--l1")):
+        out = tmp_path / ("ev" + "".join(flags).replace("-", "_"))
+        assert main([*base, *flags, "--out", str(out)]) == 0
+        m = json.loads((out / "metrics.json").read_text())
+        assert m["config"]["uncertain"] == ("--uncertain" in flags)
+        assert m["config"]["l1"] == (L1Config().to_dict() if "--l1" in flags else None)  # not the unused section
+        with np.load(out / "trajectories.npz") as f:
+            assert ("u_l1" in f.files) == ("--l1" in flags)
+        gaps[flags] = m["imitation_gap_mean"]["value"]
+        row = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| imitation_gap_mean |"))
+        v, ci = m["imitation_gap_mean"]["value"], m["imitation_gap_mean"]["ci95"]
+        assert row == f"| imitation_gap_mean | {v:.4g} | [{ci[0]:.4g}, {ci[1]:.4g}] |" and ci[0] <= ci[1]
+    assert gaps[()] < 1e-12 < gaps[("--uncertain",)]
+    assert gaps[("--uncertain", "--l1")] < 0.8 * gaps[("--uncertain",)]  # 7.0 cm against 10.7 cm in 2 s
+
+
+def test_demos_generates_on_the_settings_task(tmp_path):
+    """The demonstrations start about the settings' circle (radius 0.6 m, centre (0.4, -0.3)), not the default."""
+    out = tmp_path / "d.npz"
+    assert main(["demos", "--out", str(out), "--n-rollouts", "3", "--steps", "2", "--set", "task.radius=0.6",
+                 "--set", "task.center=[0.4, -0.3]", "--set", "demos.initial.radial_halfwidth=0"]) == 0
+    d = Demonstrations.load(out)
+    assert d.config["task"]["radius"] == 0.6
+    np.testing.assert_allclose(np.hypot(d.s[:, 0, 0] - 0.4, d.s[:, 0, 1] + 0.3), 0.6, atol=1e-9)
 
 
 def test_evaluate_measures_the_gap_against_the_settings_expert(tmp_path, capsys):
@@ -278,6 +324,10 @@ def test_an_unknown_option_is_reported_with_its_verbs_usage(capsys):
         main(["--n", "4", "evaluate"])  # a verb's option before it (argparse took "4" for the verb)
     err = capsys.readouterr().err
     assert "--n is an option of the verb: write it after the verb, e.g. drsil-mj evaluate --n 4" in err
+    for help_flag in ("-h", "--help"):  # every verb has it too, but before the verb it is the top level's help
+        with pytest.raises(SystemExit) as e:
+            main([help_flag, "evaluate"])
+        assert e.value.code == 0 and capsys.readouterr().out.startswith("usage: drsil-mj [-h]")
     with pytest.raises(SystemExit) as e:
         main(["--version"])
     assert e.value.code == 0 and capsys.readouterr().out.strip() == f"drsil-mj {drsil_mj.__version__}"

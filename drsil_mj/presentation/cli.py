@@ -181,8 +181,10 @@ def _evaluate_run(args: argparse.Namespace) -> int:
     ev = evaluate(planner, model=model, task=cfg["task"], plant=args.plant,
                   uncertainty=cfg["uncertainty"] if args.uncertain else None, l1=l1, n=args.n, seed=seed,
                   expert=_expert(cfg), plant_options=plant_options, progress=True)
+    # The run's flags, then every settings section; "l1" is the L1-DRAC config that ran, null without --l1 (as
+    # a pipeline evaluation records it): the section of that name would otherwise overwrite the flag.
     ev.metrics["config"] = {"policy": args.policy, "plant": args.plant, "uncertain": args.uncertain,
-                            "l1": args.l1, **{k: v.to_dict() for k, v in cfg.items()}}
+                            **{k: v.to_dict() for k, v in cfg.items()}, "l1": l1.to_dict() if l1 is not None else None}
     plant_info = {k: v for k, v in ev.trajectory.info.items() if not isinstance(v, np.ndarray)}
     if plant_info:  # the MuJoCo plant's actuator clipping and MuJoCo warnings
         ev.metrics["plant_info"] = plant_info
