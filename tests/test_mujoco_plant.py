@@ -1,6 +1,7 @@
 """The rigid-body plant (issue 5): model patching, linearization, hover, steps, expert, pairing, batching, errors."""
 
 import math
+import re
 import threading
 from pathlib import Path
 
@@ -16,9 +17,9 @@ from drsil_mj.evaluation.monte_carlo import evaluate, expert_reference
 from drsil_mj.initial_conditions import EVAL_LAW, sample_initial_conditions
 from drsil_mj.model import UAVModel
 from drsil_mj.plant.linear import LinearPlant
-from drsil_mj.plant.mujoco import (DisturbanceStream, MujocoConfig, MujocoLanes, MujocoPlant, euler_to_quat,
-                                   lane_count, quat_to_euler, qpos_qvel_from_state, refine_increments,
-                                   state_from_qpos_qvel)
+from drsil_mj.plant.mujoco import (DisturbanceStream, HeadingWarning, MujocoConfig, MujocoLanes, MujocoPlant,
+                                   euler_to_quat, lane_count, quat_to_euler, qpos_qvel_from_state,
+                                   refine_increments, state_from_qpos_qvel)
 from drsil_mj.plant.noise import BrownianIncrements
 from drsil_mj.plant.quadrotor_model import DEFAULT_MODEL_PATH, QuadrotorModelError, build_quadrotor, default_model_path
 from drsil_mj.plant.uav import UAVConfig
@@ -149,6 +150,70 @@ def test_bad_model_files_are_rejected_naming_what_is_missing(tmp_path):
     with pytest.raises(QuadrotorModelError, match="lacks the actuator 'yaw'"):
         rollout(UAVModel(), Hold(), _hover(1, [[0, 0, 1, 0]]), plant="mujoco",
                 plant_options={"config": MujocoConfig(model_path=str(no_yaw))})
+
+
+_SITE = '<site name="imu" pos="0 0 0" size="0.01" group="4"/>'
+_YAW = '<general name="yaw" site="imu" gear="0 0 0 0 0 1" ctrlrange="-1 1"/>'
+
+
+@pytest.mark.parametrize("edits, message", [
+    ([('<freejoint name="root"/>', '<joint name="a" type="hinge"/><joint name="b" type="slide"/>')],
+     "body 'quadrotor' must have exactly one joint (a free joint), has 2"),
+    ([('<freejoint name="root"/>', "")], "body 'quadrotor' must have exactly one joint (a free joint), has 0"),
+    ([('<freejoint name="root"/>', '<freejoint name="base"/>')], "body 'quadrotor' must carry the free joint 'root'"),
+    ([('<freejoint name="root"/>', '<joint name="root" type="ball"/>')], "must carry the free joint 'root'"),
+    ([(_SITE, ""), ("<worldbody>", "<worldbody>" + _SITE)], "site 'imu' must be on body 'quadrotor'"),
+    ([(_SITE, _SITE.replace("/>", ' quat="0.7071068 0 0 0.7071068"/>'))], "site 'imu' must be aligned with the body"),
+    ([(_YAW, _YAW + '<general name="extra" site="imu" gear="1 0 0 0 0 0"/>')],
+     "expected exactly the actuators thrust, roll, pitch, yaw; found 5"),
+    ([(_SITE, _SITE + '<site name="tip" pos="0 0 0"/>'), ('name="thrust" site="imu"', 'name="thrust" site="tip"')],
+     "actuator 'thrust' must act on site 'imu'"),
+    ([(_YAW, _YAW.replace("/>", ' biastype="affine"/>'))], "actuator 'yaw' must be a unit-gain actuator without bias"),
+    ([(_YAW, _YAW.replace("/>", ' dyntype="filter" dynprm="0.02"/>'))], "actuator 'yaw' must be a unit-gain"),
+    ([(_YAW, _YAW.replace("/>", ' gainprm="2"/>'))], "actuator 'yaw' must be a unit-gain"),
+])
+def test_a_model_file_the_plant_cannot_drive_is_refused_saying_why(tmp_path, edits, message):
+    """Each structural requirement of the plant (quadrotor_model._validate), broken alone in the shipped file."""
+    text = DEFAULT_MODEL_PATH.read_text()
+    for old, new in edits:
+        assert text.count(old) == 1
+        text = text.replace(old, new)
+    path = tmp_path / "variant.xml"
+    path.write_text(text)
+    with pytest.raises(QuadrotorModelError, match=re.escape(message)):
+        build_quadrotor(UAVConfig(), path=path)
+
+
+def test_the_file_s_own_inertial_is_replaced_by_the_uav_s(tmp_path):
+    """An off-centre, non-diagonal <inertial> in the file: the compiled body has the UAVConfig's diagonal
+    inertia about its origin, in the body frame (the site at the centre of mass passes its check)."""
+    text = DEFAULT_MODEL_PATH.read_text()
+    old = '<inertial pos="0 0 0" mass="1" diaginertia="0.01 0.01 0.02"/>'
+    assert old in text
+    path = tmp_path / "offset.xml"
+    offset = '<inertial pos="0.02 0 0.01" mass="1" fullinertia="0.01 0.012 0.02 0.001 0.0005 0"/>'
+    path.write_text(text.replace(old, offset))
+    qm = build_quadrotor(ODD_UAV, path=path)
+    m, b = qm.model, qm.body_id
+    np.testing.assert_array_equal(m.body_ipos[b], 0.0)
+    np.testing.assert_array_equal(m.body_iquat[b], [1, 0, 0, 0])
+    np.testing.assert_array_equal(m.body_inertia[b], [0.012, 0.011, 0.021])
+    assert m.body_mass[b] == 1.3
+
+
+def test_actuators_declared_in_another_order_are_found_by_name_and_refused_by_the_plant(tmp_path):
+    """QuadrotorModel lists ids and ranges in the input's order (thrust, roll, pitch, yaw) whatever the file's
+    order; the plant, which writes ctrl as that vector, refuses a file that declares them otherwise."""
+    text = DEFAULT_MODEL_PATH.read_text()
+    thrust = '<general name="thrust" site="imu" gear="0 0 1 0 0 0" ctrlrange="0 19.62"/>'
+    assert text.count(thrust) == 1 and text.count(_YAW) == 1
+    path = tmp_path / "yaw_first.xml"
+    path.write_text(text.replace(thrust, "@").replace(_YAW, thrust).replace("@", _YAW))
+    qm = build_quadrotor(UAVConfig(), path=path)
+    assert qm.actuator_ids == (3, 1, 2, 0)
+    np.testing.assert_allclose(qm.ctrl_range, [[0, 2 * 9.81], [-1.4, 1.4], [-1.4, 1.4], [-1, 1]])
+    with pytest.raises(ConfigError, match=r"declared in the order thrust, roll, pitch, yaw \(ids \(3, 1, 2, 0\)\)"):
+        MujocoPlant(UAVModel(), 2, config=MujocoConfig(model_path=str(path)))
 
 
 def test_config_is_validated_naming_the_field_and_range(model):
@@ -752,9 +817,78 @@ def test_a_failing_lane_stops_the_others_and_its_error_is_raised(task, expert):
     assert threading.active_count() == 1 or not any(t.name.startswith("rollout-lane") for t in threading.enumerate())
 
 
+def test_a_plant_refuses_inconsistent_lane_wiring_before_any_step(model):
+    """Its own MjData of another count; a shared stream's rows that are strided, or the stream's H_mu a callable
+    (it would see one lane's rows only), or its physics step not the plant's: each a clear error."""
+    zero = Uncertainty(aleatoric=False)
+
+    def stream(unc=zero, h=0.002):
+        return DisturbanceStream(model, 4, unc, seed=0, purpose="test", substeps=5, h=h, block=4,
+                                 external_force=np.zeros(3))
+
+    qm = MujocoConfig().build(model.uav)
+    with pytest.raises(ValueError, match="the serial backend needs 2 MjData, got 3"):
+        MujocoPlant(model, 2, datas=[mujoco.MjData(qm.model) for _ in range(3)], quadrotor=qm)
+    with pytest.raises(ValueError, match=r"must be a contiguous range of 2 of the stream's 4 rollouts"):
+        MujocoPlant(model, 2, zero, stream=stream(), rows=slice(0, 4, 2))
+    callable_mu = Uncertainty(H_mu=lambda x, t: np.zeros((x.shape[0], 4)), aleatoric=False)
+    with pytest.raises(ConfigError, match="lanes of a shared disturbance stream need a time-only H_mu"):
+        MujocoPlant(model, 2, callable_mu, stream=stream(callable_mu), rows=slice(0, 2))
+    with pytest.raises(ValueError, match="the shared disturbance stream has another physics grid"):
+        MujocoPlant(model, 2, zero, stream=stream(h=0.001), rows=slice(2, 4))
+    MujocoPlant(model, 2, zero, stream=stream(), rows=slice(2, 4)).close()  # the consistent wiring builds
+
+
+def test_the_external_torque_acts_alike_with_and_without_a_disturbance_wrench(model):
+    """MujocoConfig.external_torque is added on the path that writes the uncertainty's wrench too (a callable
+    H_mu of zero takes it) and on the path without one: the same flight, to rounding."""
+    cfg = MujocoConfig(external_torque=(0.02, -0.01, 0.1), backend="serial")
+    x0 = _hover(2, np.array([[0.0, 0.0, 1.0, 0.0], [0.3, -0.4, 1.2, 0.0]]))
+    U = np.zeros((2, 4))
+    runs = []
+    for unc in (Uncertainty(aleatoric=False), Uncertainty(H_mu=lambda x, t: np.zeros((x.shape[0], 4)),
+                                                          aleatoric=False)):
+        plant = MujocoPlant(model, 2, unc, config=cfg)
+        plant.reset(x0)
+        runs.append(np.concatenate([plant.step(U) for _ in range(50)]))
+        plant.close()
+    assert np.abs(runs[0][-1, :, 9:12]).max() > 1e-2  # the torque turned the body
+    np.testing.assert_allclose(runs[1], runs[0], rtol=0, atol=1e-12)
+
+
+def test_a_vertical_pitch_is_measured_not_nan(model):
+    """At theta = pi/2 the rotation's R_31 = -sin(theta) rounds past -1 for some headings and rolls; the measured
+    pitch is then pi/2, not arcsin's NaN. (The start is far from psi_0: the heading warning is expected.)"""
+    rng = np.random.default_rng(0)
+    eta = np.column_stack([rng.uniform(-3, 3, 400), np.full(400, math.pi / 2), rng.uniform(-3, 3, 400)])
+    q = euler_to_quat(eta)
+    r31 = 2 * (q[:, 1] * q[:, 3] - q[:, 0] * q[:, 2])
+    past = np.flatnonzero(np.abs(r31) > 1)
+    assert past.size >= 4, "the rounding case must be exercised"
+    x0 = np.zeros((4, 12))
+    x0[:, 2], x0[:, 6:9] = 1.0, eta[past[:4]]
+    plant = MujocoPlant(model, 4)
+    with pytest.warns(HeadingWarning):
+        x = plant.reset(x0)
+    np.testing.assert_allclose(x[:, 7], math.pi / 2, atol=1e-7)
+    plant.close()
+
+
+def test_info_before_the_first_step_reports_no_clipping():
+    """Zero physics steps: clip fractions of 0, not 0 / 0."""
+    plant = MujocoPlant(UAVModel(), 2)
+    plant.reset(_hover(2, np.array([[0.0, 0.0, 1.0, 0.0]] * 2)))
+    info = plant.info()
+    assert info["clip_fraction"] == {"thrust": 0.0, "roll": 0.0, "pitch": 0.0, "yaw": 0.0}
+    assert info["clip_counts"] == {"thrust": 0, "roll": 0, "pitch": 0, "yaw": 0}
+    plant.close()
+
+
 # --- divergence ----------------------------------------------------------------------------------
-def test_diverging_rollouts_are_flagged_not_hidden(model, tmp_path, monkeypatch):
-    """A MuJoCo warning (NaN wrench: MuJoCo resets that simulation) and a runaway are flagged diverged."""
+@pytest.mark.parametrize("backend", ["batch", "serial"])
+def test_diverging_rollouts_are_flagged_not_hidden(model, tmp_path, monkeypatch, backend):
+    """A MuJoCo warning (NaN wrench: MuJoCo resets that simulation) and a runaway are flagged diverged, on either
+    backend (the serial one reads each MjData's warning counters after its step)."""
     monkeypatch.chdir(tmp_path)  # MuJoCo logs its warnings to ./MUJOCO_LOG.TXT
 
     def poisoned(x, t):
@@ -770,7 +904,8 @@ def test_diverging_rollouts_are_flagged_not_hidden(model, tmp_path, monkeypatch)
             return a
 
     x0 = _hover(4, np.tile([0, 0, 1, 0], (4, 1)))
-    tr = rollout(model, Runaway(), x0, plant="mujoco", uncertainty=Uncertainty(H_mu=poisoned, aleatoric=False))
+    tr = rollout(model, Runaway(), x0, plant="mujoco", uncertainty=Uncertainty(H_mu=poisoned, aleatoric=False),
+                 plant_options={"config": MujocoConfig(backend=backend)})
     assert tr.n == 4 and tr.diverged.tolist() == [False, True, True, False]
     k = tr.diverged_step[1]
     assert tr.t[k] == pytest.approx(0.5 + 0.002, abs=1e-12)  # the first state after the poisoned step
@@ -798,6 +933,35 @@ def test_a_flagged_rollouts_clip_counts_stop_at_its_flag():
     per = tr.info["clip_counts_per_rollout"]
     assert 0 < per[0].max() <= flown
     assert sum(tr.info["clip_counts"].values()) == per.sum()
+
+
+def test_a_quarantined_rollout_is_held_at_its_start_and_its_counts_stop(model):
+    """MujocoPlant.quarantine(mask, x0): the masked rows restart at x0 (yaw as x0 gives it, not unwrapped against
+    the diverged state's wound yaw), are held there unsimulated and never reported NaN again; their clip counts
+    stay those of the divergence, also when a later call's mask names them again."""
+    two_pi = 2 * math.pi
+    start = _hover(2, np.array([[0.0, 0.0, 1.0, two_pi + 0.05], [0.0, 0.0, 1.0, 0.0]]))
+    U = start[:, [0, 1, 2, 8]].copy()
+    U[0, 0], U[1, 0] = 5.0, 0.1  # rollout 0's reference runs away (its commands clip); rollout 1 moves 10 cm
+    plant = MujocoPlant(model, 2, Uncertainty(aleatoric=False), seed=0, purpose="test")
+    plant.reset(start)
+    for _ in range(20):
+        plant.step(U)
+    assert plant.x[0, 8] > 6.0  # its yaw is continuous from the wound start
+    frozen = plant.info()["clip_counts_per_rollout"][0].copy()
+    assert frozen.sum() > 0
+    park = _hover(2, np.array([[0.0, 0.0, 1.0, 0.05], [0.0, 0.0, 1.0, 0.0]]))
+    before = plant.x[1].copy()
+    x = plant.quarantine(np.array([True, False]), park)
+    np.testing.assert_allclose(x[0], park[0], atol=1e-12)
+    np.testing.assert_array_equal(x[1], before)
+    for _ in range(5):
+        out = plant.step(U)
+        np.testing.assert_allclose(out[:, 0], np.broadcast_to(park[0], out[:, 0].shape), atol=1e-12)
+    assert np.abs(out[-1, 1] - before).max() > 0  # the other one flies on
+    plant.quarantine(np.array([True, True]), park)
+    np.testing.assert_array_equal(plant.info()["clip_counts_per_rollout"][0], frozen)
+    plant.close()
 
 
 def test_a_command_below_the_thrust_range_is_clipped_to_zero_thrust_and_counted(model):
@@ -897,6 +1061,34 @@ def test_a_model_without_cameras_simulates(tmp_path):
     assert build_quadrotor(UAVConfig(), path=no_cameras, visuals=False).model.ncam == 0
     with pytest.raises(QuadrotorModelError, match="lacks the camera 'top_down'"):
         build_quadrotor(UAVConfig(), path=no_cameras)
+
+
+def test_the_task_markers_are_those_of_the_task_that_runs():
+    """Off the defaults (centre (0.4, -0.3), a third, oblique half-plane 2x - y <= 1 given unnormalized), the
+    circle is about the task's centre and each unsafe half-plane {a . p > b} gets a wall on its boundary
+    (n . p = b / |a|, n = a / |a|), turned to face n, and a floor patch from the boundary out to the floor's
+    edge (3 m); the file's own markers are all replaced."""
+    task = TaskConfig(radius=0.6, center=(0.4, -0.3), altitude=1.6,
+                      safe_halfplanes=((1.0, 0.0, 0.8), (0.0, 1.0, 0.8), (2.0, -1.0, 1.0)))
+    m = build_quadrotor(UAVConfig(), task=task).model
+    seg = [i for i in range(m.ngeom) if m.geom(i).name.startswith("reference_circle")]
+    assert len(seg) == 64
+    np.testing.assert_allclose(np.hypot(m.geom_pos[seg, 0] - 0.4, m.geom_pos[seg, 1] + 0.3), 0.6, rtol=1e-12)
+    unsafe = sorted(m.geom(i).name for i in range(m.ngeom) if m.geom(i).name.startswith("unsafe_"))
+    assert unsafe == [f"unsafe_{j}_{part}" for j in range(3) for part in ("floor", "wall")]
+    for j, (a_x, a_y, b) in enumerate(task.safe_halfplanes):
+        n = np.array([a_x, a_y]) / math.hypot(a_x, a_y)
+        off = b / math.hypot(a_x, a_y)
+        wall, floor = m.geom(f"unsafe_{j}_wall"), m.geom(f"unsafe_{j}_floor")
+        np.testing.assert_allclose(wall.pos, [*(off * n), 1.0], atol=1e-12)
+        depth = (3.0 - off) / 2
+        np.testing.assert_allclose(floor.pos[:2], (off + depth) * n, atol=1e-12)
+        np.testing.assert_allclose(floor.size[0], depth, rtol=1e-12)
+        for g in (wall, floor):  # the box's local x axis is the half-plane's normal
+            R = np.empty(9)
+            mujoco.mju_quat2Mat(R, g.quat)
+            np.testing.assert_allclose(R.reshape(3, 3)[:2, 0], n, atol=1e-12)
+            assert g.group == 2 and g.contype == 0 and g.conaffinity == 0
 
 
 def test_the_circle_markers_close_into_a_polygon():

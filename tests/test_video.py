@@ -484,6 +484,47 @@ def test_captions_split_in_two_where_one_line_would_touch_the_edges():
     assert V.caption_lines("Expert planner nominal", 60, 72) == ["Expert planner", "nominal"]  # no comma: a space
 
 
+def _lit(img: np.ndarray, threshold: int = 120) -> tuple[np.ndarray, np.ndarray]:
+    """Rows and columns holding text pixels (brighter than the dark bar or strip)."""
+    lit = img.max(-1) > threshold
+    return np.flatnonzero(lit.any(1)), np.flatnonzero(lit.any(0))
+
+
+def test_grids_are_as_square_as_possible_and_wider_than_tall():
+    assert [V.grid_shape(n) for n in (1, 2, 3, 4, 5, 6, 7, 9, 10)] == [
+        (1, 1), (1, 2), (2, 2), (2, 2), (2, 3), (2, 3), (3, 3), (3, 3), (3, 4)]
+
+
+def test_the_overlay_puts_the_time_left_and_the_status_right_red_from_the_divergence_on():
+    """The status ends one padding from the right edge and the time starts one padding from the left; a frame
+    at the divergence time itself already says DIVERGED; on the boundary (depth 0) is inside the safe set."""
+    h, w = 120, 320
+    bh, pad = V.overlay_height(h), max(2, V._font_size(h) // 4)
+
+    def strip(t, depth, diverged_at):
+        frame = np.zeros((h, w, 3), np.uint8)
+        V._draw_overlay(frame, t, depth, diverged_at)
+        return frame[h - bh:]
+
+    _, cols = _lit(strip(0.5, -0.2, None))
+    assert pad <= cols[0] <= pad + 2 and w - pad - 3 <= cols[-1] < w - pad
+    assert _red_text(strip(1.2, -0.2, 1.2)) > 10  # DIVERGED at 1.20 s
+    assert _red_text(strip(1.19, -0.2, 1.2)) == 0
+    assert _red_text(strip(0.5, 0.0, None)) == 0 and _red_text(strip(0.5, 1e-6, None)) > 10
+
+
+def test_a_caption_is_centred_in_its_bar():
+    """Both ways, to the pixel (glyph ascent and descent leave at most 1 px of asymmetry), also where a one-line
+    caption sits in a two-line bar beside captions that need two."""
+    title = V.PANEL_TITLES["tasil_nominal"]
+    for w, h, lines, text in ((96, 72, 1, "TaSIL"), (96, 72, 2, title), (320, 240, 1, "TaSIL"), (320, 240, 2, title)):
+        bar = V._caption_bar(text, w, h, lines)
+        rows, cols = _lit(bar)
+        assert bar.shape[:2] == (V.caption_height(h, lines), w)
+        assert abs(cols[0] - (w - 1 - cols[-1])) <= 2, (w, lines, cols[0], cols[-1])
+        assert abs(rows[0] - (bar.shape[0] - 1 - rows[-1])) <= 1, (w, lines, rows[0], rows[-1])
+
+
 def test_a_clip_refuses_records_it_cannot_replay():
     """A NaN first state (nothing to show), times that do not increase, and a rollout index past the evaluation's
     (the last valid one is n - 1) are clear errors."""
