@@ -935,18 +935,28 @@ def test_a_flagged_rollouts_clip_counts_stop_at_its_flag():
     assert sum(tr.info["clip_counts"].values()) == per.sum()
 
 
-def test_a_quarantined_rollout_is_held_at_its_start_and_its_counts_stop(model):
+def test_a_quarantined_rollout_is_held_at_its_start_and_its_counts_stop(model, tmp_path, monkeypatch):
     """MujocoPlant.quarantine(mask, x0): the masked rows restart at x0 (yaw as x0 gives it, not unwrapped against
-    the diverged state's wound yaw), are held there unsimulated and never reported NaN again; their clip counts
-    stay those of the divergence, also when a later call's mask names them again."""
+    the diverged state's wound yaw), are held there unsimulated and never reported NaN again (here rollout 0
+    is also flagged by MuJoCo: a NaN wrench from 0.1 s); their clip counts stay those of the divergence, also
+    when a later call's mask names them again."""
+    monkeypatch.chdir(tmp_path)  # MuJoCo logs its warnings to ./MUJOCO_LOG.TXT
     two_pi = 2 * math.pi
+
+    def poisoned(x, t):
+        H = np.zeros((x.shape[0], 4))
+        if t >= 0.1:
+            H[0] = np.nan
+        return H
+
     start = _hover(2, np.array([[0.0, 0.0, 1.0, two_pi + 0.05], [0.0, 0.0, 1.0, 0.0]]))
     U = start[:, [0, 1, 2, 8]].copy()
     U[0, 0], U[1, 0] = 5.0, 0.1  # rollout 0's reference runs away (its commands clip); rollout 1 moves 10 cm
-    plant = MujocoPlant(model, 2, Uncertainty(aleatoric=False), seed=0, purpose="test")
+    plant = MujocoPlant(model, 2, Uncertainty(H_mu=poisoned, aleatoric=False), seed=0, purpose="test")
     plant.reset(start)
     for _ in range(20):
-        plant.step(U)
+        out = plant.step(U)
+    assert np.isnan(out[:, 0]).all() and plant.info()["flagged_by_mujoco"] == 1
     assert plant.x[0, 8] > 6.0  # its yaw is continuous from the wound start
     frozen = plant.info()["clip_counts_per_rollout"][0].copy()
     assert frozen.sum() > 0
