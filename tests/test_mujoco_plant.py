@@ -115,11 +115,14 @@ def test_the_model_file_is_found_with_or_without_the_source_tree(tmp_path):
     assert default_model_path(source, installed) == source
 
 
-def _variant(tmp_path, old, new):
+def _variant(tmp_path, *edits):
+    """A copy of the shipped model file with each (old, new) edit applied in turn (old must occur once)."""
     text = DEFAULT_MODEL_PATH.read_text()
-    assert old in text
+    for old, new in edits:
+        assert text.count(old) == 1, old
+        text = text.replace(old, new)
     p = tmp_path / f"variant{len(list(tmp_path.iterdir()))}.xml"
-    p.write_text(text.replace(old, new))
+    p.write_text(text)
     return p
 
 
@@ -128,20 +131,20 @@ def test_bad_model_files_are_rejected_naming_what_is_missing(tmp_path):
     garbage.write_text("<mujoco><worldbody><body name='quadrotor'></worldbody>")
     with pytest.raises(QuadrotorModelError, match="garbage.xml does not parse as MJCF"):
         build_quadrotor(UAVConfig(), path=garbage)
-    no_yaw = _variant(tmp_path, '<general name="yaw" site="imu" gear="0 0 0 0 0 1" ctrlrange="-1 1"/>', "")
+    no_yaw = _variant(tmp_path, ('<general name="yaw" site="imu" gear="0 0 0 0 0 1" ctrlrange="-1 1"/>', ""))
     with pytest.raises(QuadrotorModelError, match="lacks the actuator 'yaw'"):
         build_quadrotor(UAVConfig(), path=no_yaw)
-    no_site = _variant(tmp_path, '<site name="imu"', '<site name="gps"')
+    no_site = _variant(tmp_path, ('<site name="imu"', '<site name="gps"'))
     with pytest.raises(QuadrotorModelError, match="lacks the site 'imu'"):
         build_quadrotor(UAVConfig(), path=no_site)
-    no_body = _variant(tmp_path, 'name="quadrotor"', 'name="drone"')
+    no_body = _variant(tmp_path, ('name="quadrotor"', 'name="drone"'))
     with pytest.raises(QuadrotorModelError, match="lacks the body 'quadrotor'"):
         build_quadrotor(UAVConfig(), path=no_body)
-    bad_gear = _variant(tmp_path, 'name="roll" site="imu" gear="0 0 0 1 0 0"',
-                        'name="roll" site="imu" gear="0 0 0 0 1 0"')
+    bad_gear = _variant(tmp_path, ('name="roll" site="imu" gear="0 0 0 1 0 0"',
+                                   'name="roll" site="imu" gear="0 0 0 0 1 0"'))
     with pytest.raises(QuadrotorModelError, match="actuator 'roll' must have gear 0 0 0 1 0 0"):
         build_quadrotor(UAVConfig(), path=bad_gear)
-    off_com = _variant(tmp_path, '<site name="imu" pos="0 0 0"', '<site name="imu" pos="0.05 0 0"')
+    off_com = _variant(tmp_path, ('<site name="imu" pos="0 0 0"', '<site name="imu" pos="0.05 0 0"'))
     with pytest.raises(QuadrotorModelError, match="must sit at the centre of mass"):
         build_quadrotor(UAVConfig(), path=off_com)
     with pytest.raises(ConfigError, match="MujocoConfig.model_path = .* is not an existing file"):
@@ -174,25 +177,15 @@ _YAW = '<general name="yaw" site="imu" gear="0 0 0 0 0 1" ctrlrange="-1 1"/>'
 ])
 def test_a_model_file_the_plant_cannot_drive_is_refused_saying_why(tmp_path, edits, message):
     """Each structural requirement of the plant (quadrotor_model._validate), broken alone in the shipped file."""
-    text = DEFAULT_MODEL_PATH.read_text()
-    for old, new in edits:
-        assert text.count(old) == 1
-        text = text.replace(old, new)
-    path = tmp_path / "variant.xml"
-    path.write_text(text)
     with pytest.raises(QuadrotorModelError, match=re.escape(message)):
-        build_quadrotor(UAVConfig(), path=path)
+        build_quadrotor(UAVConfig(), path=_variant(tmp_path, *edits))
 
 
 def test_the_file_s_own_inertial_is_replaced_by_the_uav_s(tmp_path):
     """An off-centre, non-diagonal <inertial> in the file: the compiled body has the UAVConfig's diagonal
     inertia about its origin, in the body frame (the site at the centre of mass passes its check)."""
-    text = DEFAULT_MODEL_PATH.read_text()
-    old = '<inertial pos="0 0 0" mass="1" diaginertia="0.01 0.01 0.02"/>'
-    assert old in text
-    path = tmp_path / "offset.xml"
-    offset = '<inertial pos="0.02 0 0.01" mass="1" fullinertia="0.01 0.012 0.02 0.001 0.0005 0"/>'
-    path.write_text(text.replace(old, offset))
+    path = _variant(tmp_path, ('<inertial pos="0 0 0" mass="1" diaginertia="0.01 0.01 0.02"/>',
+                               '<inertial pos="0.02 0 0.01" mass="1" fullinertia="0.01 0.012 0.02 0.001 0.0005 0"/>'))
     qm = build_quadrotor(ODD_UAV, path=path)
     m, b = qm.model, qm.body_id
     np.testing.assert_array_equal(m.body_ipos[b], 0.0)
@@ -204,11 +197,8 @@ def test_the_file_s_own_inertial_is_replaced_by_the_uav_s(tmp_path):
 def test_actuators_declared_in_another_order_are_found_by_name_and_refused_by_the_plant(tmp_path):
     """QuadrotorModel lists ids and ranges in the input's order (thrust, roll, pitch, yaw) whatever the file's
     order; the plant, which writes ctrl as that vector, refuses a file that declares them otherwise."""
-    text = DEFAULT_MODEL_PATH.read_text()
     thrust = '<general name="thrust" site="imu" gear="0 0 1 0 0 0" ctrlrange="0 19.62"/>'
-    assert text.count(thrust) == 1 and text.count(_YAW) == 1
-    path = tmp_path / "yaw_first.xml"
-    path.write_text(text.replace(thrust, "@").replace(_YAW, thrust).replace("@", _YAW))
+    path = _variant(tmp_path, (thrust, "@"), (_YAW, thrust), ("@", _YAW))  # the two swapped
     qm = build_quadrotor(UAVConfig(), path=path)
     assert qm.actuator_ids == (3, 1, 2, 0)
     np.testing.assert_allclose(qm.ctrl_range, [[0, 2 * 9.81], [-1.4, 1.4], [-1.4, 1.4], [-1, 1]])
