@@ -478,7 +478,7 @@ def test_captions_split_in_two_where_one_line_would_touch_the_edges():
     assert text == "Standard TaSIL, no uncertainty"
     assert V.caption_lines(text, 96, 72) == ["Standard TaSIL", "no uncertainty"]
     length = V._font(V._caption_size(72)).getlength(text)
-    pad = max(2, V._font_size(72) // 4)
+    pad = V._pad(72)
     assert V.caption_lines(text, math.ceil(length) + 2 * pad, 72) == [text]
     assert len(V.caption_lines(text, math.ceil(length) + 1, 72)) == 2  # it would fit only without the padding
     assert V.caption_lines("Expert planner nominal", 60, 72) == ["Expert planner", "nominal"]  # no comma: a space
@@ -499,7 +499,7 @@ def test_the_overlay_puts_the_time_left_and_the_status_right_red_from_the_diverg
     """The status ends one padding from the right edge and the time starts one padding from the left; a frame
     at the divergence time itself already says DIVERGED; on the boundary (depth 0) is inside the safe set."""
     h, w = 120, 320
-    bh, pad = V.overlay_height(h), max(2, V._font_size(h) // 4)
+    bh, pad = V.overlay_height(h), V._pad(h)
 
     def strip(t, depth, diverged_at):
         frame = np.zeros((h, w, 3), np.uint8)

@@ -370,9 +370,14 @@ def _font_size(height: int) -> int:
     return int(min(24, max(9, round(height / 18))))
 
 
+def _pad(height: int) -> int:
+    """Text padding in pixels of the overlay strip and the caption bar, for frames of ``height`` pixels."""
+    return max(2, _font_size(height) // 4)
+
+
 def overlay_height(height: int) -> int:
     """Height in pixels of the overlay strip at the bottom of a frame of ``height`` pixels."""
-    return _font_size(height) + 2 * max(2, _font_size(height) // 4)
+    return _font_size(height) + 2 * _pad(height)
 
 
 def _caption_size(height: int) -> int:
@@ -381,7 +386,7 @@ def _caption_size(height: int) -> int:
 
 def caption_lines(text: str, width: int, height: int) -> list[str]:
     """The caption in one line, or in two (split after a comma or space) when one line would need a smaller font."""
-    pad = max(2, _font_size(height) // 4)
+    pad = _pad(height)
     font = _font(_caption_size(height))
     if font.getlength(text) <= width - 2 * pad:
         return [text]
@@ -395,7 +400,7 @@ def caption_lines(text: str, width: int, height: int) -> list[str]:
 def caption_height(height: int, lines: int = 1) -> int:
     """Height in pixels (even) of a caption bar of ``lines`` lines above panels of ``height`` pixels."""
     size = _caption_size(height)
-    h = lines * int(math.ceil(1.15 * size)) + 2 * max(2, _font_size(height) // 4)
+    h = lines * int(math.ceil(1.15 * size)) + 2 * _pad(height)
     return h + h % 2
 
 
@@ -412,7 +417,7 @@ def _draw_overlay(frame: np.ndarray, t: float, depth: float, diverged_at: Option
     strip[...] = (strip.astype(np.uint16) * 2 // 5).astype(np.uint8)  # darken: text stays readable on any scene
     img = Image.fromarray(strip)
     draw = ImageDraw.Draw(img)
-    pad = max(2, _font_size(h) // 4)
+    pad = _pad(h)
     left = f"t {t:5.2f} s"
     if diverged_at is not None and t >= diverged_at:
         right, colour = f"DIVERGED at {diverged_at:.2f} s", _RED
@@ -432,7 +437,7 @@ def _caption_bar(text: str, width: int, panel_height: int, lines: int) -> np.nda
 
     bh = caption_height(panel_height, lines)
     img = Image.new("RGB", (width, bh), (24, 26, 30))
-    pad = max(2, _font_size(panel_height) // 4)
+    pad = _pad(panel_height)
     rows = caption_lines(text, width, panel_height)
     font = _fit_font(max(rows, key=len), _caption_size(panel_height), width - 2 * pad)
     draw = ImageDraw.Draw(img)
