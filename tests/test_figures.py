@@ -173,6 +173,17 @@ def test_a_lines_sweep_draws_one_line_per_other_swept_value_and_skips_null_seeds
     np.testing.assert_allclose(_line(reordered, "=0.6").get_ydata(), [0.105, 0.14])
 
 
+def test_the_tradeoff_figure_labels_its_lines_with_or_without_group_keys():
+    """Each line's legend entry names its case, group and plant, one space apart (no group keys: no gap)."""
+    rows = [r for r in _rows() if r["train.safety_weight"] == 0.45]
+    grouped = tradeoff_figure(rows, "imitation_gap_mean", "violation_rate", ["train.safety_weight"], "train.rho")
+    assert sorted(t.get_text() for t in grouped.axes[0].get_legend().get_texts()) == [
+        "drs_0.45 safety_weight=0.45 (linear)", "drs_0.45 safety_weight=0.45 (mujoco)"]
+    plain = tradeoff_figure(rows, "imitation_gap_mean", "violation_rate", [], "train.rho")
+    assert sorted(t.get_text() for t in plain.axes[0].get_legend().get_texts()) == [
+        "drs_0.45 (linear)", "drs_0.45 (mujoco)"]
+
+
 def test_the_tradeoff_figure_keeps_conditions_apart():
     rows = [r for r in _rows() if r["plant"] == "linear" and r["train.safety_weight"] == 0.45]
     other = [{**r, "case": "drs_l1", "metrics": {**r["metrics"], "imitation_gap_mean": {"value": 1.0, "ci95": [1, 1]}}}

@@ -80,7 +80,8 @@ def _model_run(args: argparse.Namespace) -> int:
     for name in ("A_q", "B_q", "K", "L", "A_mu", "B_c", "A_sigma", "A_p", "B_p"):
         print(f"\n{name} {getattr(model, name).shape}:\n{getattr(model, name)}")
     eig = np.linalg.eigvals(model.A_mu)
-    print(f"\nA_mu eigenvalues (max real part {eig.real.max():.4f}, Hurwitz: {eig.real.max() < 0}):\n{np.sort_complex(eig)}")
+    print(f"\nA_mu eigenvalues (max real part {eig.real.max():.4f}, Hurwitz: {eig.real.max() < 0}):\n"
+          f"{np.sort_complex(eig)}")
     rho = max(abs(np.linalg.eigvals(model.A)))
     print(f"Euler A = I + A_mu dt: spectral radius {rho:.6f} (Schur: {rho < 1})")
     return 0

@@ -321,16 +321,17 @@ def tradeoff_figure(rows: Sequence[Mapping[str, Any]], metric_x: str, metric_y: 
             xe.append([mx - lx, hx - mx])
             ye.append([my - ly, hy - my])
         name = ", ".join(f"{k.split('.')[-1]}={v}" for k, v in zip(group_keys, g))
+        series = " ".join(part for part in (case, name, f"({plant})") if part)  # no group keys: no empty gap
         line = ax.errorbar(xs, ys, xerr=np.array(xe).T, yerr=np.array(ye).T, marker="o",
                            ls="-" if plant == "linear" else "--", capsize=2,
-                           label=f"{case} {name} ({plant})".strip())
+                           label=series)
         for x, y, lab, dv in zip(xs, ys, labels, div):
             text = f"{label_key.split('.')[-1]}={lab:g}" + (f", diverged {dv:.0%}" if dv > 0 else "")
             if np.isfinite(x) and np.isfinite(y):
                 ax.annotate(text, (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points",
                             color=line.lines[0].get_color())
             else:
-                missing.append(f"{case} {name} ({plant}): {text}".replace("  ", " "))
+                missing.append(f"{series}: {text}")
     if missing:
         ax.text(0.01, 0.01, "not drawn (no value of a metric):\n" + "\n".join(missing), transform=ax.transAxes,
                 fontsize=7, va="bottom", color="tab:red")
