@@ -337,6 +337,29 @@ def test_a_start_far_from_the_linearization_heading_is_warned_about():
         plant.reset(x0)
 
 
+def test_lanes_warn_about_the_start_heading_once_over_all_their_rows():
+    """Two lanes: one HeadingWarning with the largest offset of all rows (each lane warned with its own before),
+    attributed to the caller of reset(), as a single plant's is."""
+    import warnings
+
+    x0 = np.zeros((4, 12))
+    x0[:, 2] = 1.0
+    x0[:, 8] = [0.3, 0.0, 0.0, 0.5]  # one far start in each lane
+    lanes = MujocoLanes(UAVModel(), 4, lanes=2)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        lanes.reset(x0)
+    lanes.close()
+    heading = [w for w in caught if issubclass(w.category, HeadingWarning)]
+    assert [str(w.message)[:38] for w in heading] == ["the rigid body starts up to 0.5 rad fr"]
+    assert heading[0].filename == __file__
+    single = MujocoPlant(UAVModel(), 4)
+    with pytest.warns(HeadingWarning, match=r"up to 0\.5 rad") as record:
+        single.reset(x0)
+    single.close()
+    assert [w.filename for w in record] == [__file__]
+
+
 @pytest.mark.filterwarnings("ignore::drsil_mj.plant.mujoco.HeadingWarning")  # it starts 0.15 rad from psi_0
 def test_yaw_is_unwrapped_through_pi():
     model = UAVModel(UAVConfig(psi_0=3.2))

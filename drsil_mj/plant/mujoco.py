@@ -101,6 +101,16 @@ class HeadingWarning(UserWarning):
     """
 
 
+def _warn_heading(x0: np.ndarray, psi_0: float) -> None:
+    """Warn (HeadingWarning, at reset()'s caller) if any start heading is farther than HEADING_TOLERANCE from psi_0."""
+    off = np.abs((x0[:, 8] - psi_0 + math.pi) % _TWO_PI - math.pi)  # wrapped to [0, pi]
+    if off.max() > HEADING_TOLERANCE:
+        warnings.warn(f"the rigid body starts up to {off.max():.3g} rad from uav.psi_0 = {psi_0:.4g} rad, the "
+                      "heading its LQR is linearized about: its tilt commands act rotated by that angle (beyond "
+                      "~0.2 rad the tracking degrades, from ~0.5 rad the loop diverges); set task.yaw = "
+                      "uav.psi_0", HeadingWarning, stacklevel=3)
+
+
 def has_mujoco_batch() -> bool:
     """Whether the installed MuJoCo has ``mujoco.batch`` (3.17 and later; pyproject.toml asks for it)."""
     return importlib.util.find_spec("mujoco.batch") is not None
@@ -721,13 +731,8 @@ class MujocoPlant:
             raise ValueError(f"x0 must have shape ({self.n}, 12), got {x0.shape}")
         if not np.isfinite(x0).all():
             raise ValueError("x0 must be finite")
-        psi_0 = self.model.uav.psi_0
-        off = np.abs((x0[:, 8] - psi_0 + math.pi) % _TWO_PI - math.pi)  # wrapped to [0, pi]
-        if off.max() > HEADING_TOLERANCE:
-            warnings.warn(f"the rigid body starts up to {off.max():.3g} rad from uav.psi_0 = {psi_0:.4g} rad, the "
-                          "heading its LQR is linearized about: its tilt commands act rotated by that angle (beyond "
-                          "~0.2 rad the tracking degrades, from ~0.5 rad the loop diverges); set task.yaw = "
-                          "uav.psi_0", HeadingWarning, stacklevel=2)
+        if self._owns_stream:  # a lane's rows are checked with all the others' by its MujocoLanes: one warning
+            _warn_heading(x0, self.model.uav.psi_0)
         self._sim.reset(None)
         self._write_state(x0, None)
         self.x = self._xbuf[1]
@@ -989,6 +994,7 @@ class MujocoLanes:
         x0 = np.asarray(x0, dtype=float)
         if x0.shape != (self.n, 12):
             raise ValueError(f"x0 must have shape ({self.n}, 12), got {x0.shape}")
+        _warn_heading(x0, self.model.uav.psi_0)  # once over all rows (a lane's reset leaves it to this)
         self.stream.reset()
         return np.concatenate([plant.reset(x0[r]) for r, plant in self.lanes])
 
