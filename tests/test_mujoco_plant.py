@@ -1049,12 +1049,21 @@ def test_cli_evaluates_on_the_rigid_body_with_its_settings_section(tmp_path, cap
 
 
 def test_the_rigid_body_lanes_refuse_a_u_of_another_shape():
-    """The default rigid-body plant for N >= 4 is MujocoLanes: it sliced U per lane and dropped extra rows."""
+    """The default rigid-body plant for N >= 4 is MujocoLanes: it sliced U per lane and dropped extra rows.
+    An x0 of another shape or not finite is refused by both rigid-body plants, before any lane is reset."""
     from drsil_mj.plant.mujoco import MujocoLanes
 
     plant = MujocoLanes(UAVModel(), 4, lanes=2)
     x0 = np.zeros((4, 12))
     x0[:, 2] = 1.0
+    single = MujocoPlant(UAVModel(), 4)
+    for bad, message in ((x0[:3], r"x0 must have shape \(4, 12\), got \(3, 12\)"),
+                         (np.where(np.arange(4)[:, None] == 3, np.nan, x0), "x0 must be finite")):
+        for p in (plant, single):
+            with pytest.raises(ValueError, match=message):
+                p.reset(bad)
+    single.close()
+    assert not plant.lanes[0][1]._ready  # the first lane was not reset before the second's rows were checked
     plant.reset(x0)
     for U in (np.zeros((5, 4)), np.zeros(4), np.zeros((4, 3))):
         with pytest.raises(ValueError, match=r"U must have shape \(4, 4\)"):

@@ -21,13 +21,23 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Plant", "check_input"]
+__all__ = ["Plant", "check_input", "check_initial_state"]
 
 
 def check_input(U: np.ndarray, n: int) -> None:
     """A plant's step takes one held input per rollout: U of shape (n, 4) (a (4,) input is not broadcast)."""
     if np.shape(U) != (n, 4):
         raise ValueError(f"U must have shape ({n}, 4), got {np.shape(U)}")
+
+
+def check_initial_state(x0: np.ndarray, n: int) -> np.ndarray:
+    """A plant's reset takes one finite 12-state per rollout: x0 of shape (n, 12), as floats."""
+    x0 = np.asarray(x0, dtype=float)
+    if x0.shape != (n, 12):
+        raise ValueError(f"x0 must have shape ({n}, 12), got {x0.shape}")
+    if not np.isfinite(x0).all():
+        raise ValueError("x0 must be finite")
+    return x0
 
 
 @runtime_checkable

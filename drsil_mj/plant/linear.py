@@ -31,7 +31,7 @@ import numpy as np
 
 from ..config import check_int
 from ..model import UAVModel
-from .base import check_input
+from .base import check_initial_state, check_input
 from .noise import BrownianIncrements
 from .uncertainty import SinusoidGrid, Uncertainty
 
@@ -99,11 +99,7 @@ class LinearPlant:
         return self._row[:, :12] if self._fast else self._x
 
     def reset(self, x0: np.ndarray) -> np.ndarray:
-        x0 = np.asarray(x0, dtype=float)
-        if x0.shape != (self.n, 12):
-            raise ValueError(f"x0 must have shape ({self.n}, 12), got {x0.shape}")
-        if not np.isfinite(x0).all():
-            raise ValueError("x0 must be finite")
+        x0 = check_initial_state(x0, self.n)
         self.close()
         self._ready = True
         self.t = 0.0

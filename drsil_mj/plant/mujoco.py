@@ -72,7 +72,7 @@ from ..config import (Config, ConfigError, check_bool, check_choice, check_finit
                       check_range, periods_ratio)
 from ..model import UAVModel
 from ..task import TaskConfig
-from .base import check_input
+from .base import check_initial_state, check_input
 from .noise import BrownianIncrements
 from .quadrotor_model import INTEGRATORS, QuadrotorModel, build_quadrotor
 from .uncertainty import SinusoidGrid, SumOfSinusoids, Uncertainty
@@ -726,11 +726,7 @@ class MujocoPlant:
         self._sim.commit(ids)
 
     def reset(self, x0: np.ndarray) -> np.ndarray:
-        x0 = np.asarray(x0, dtype=float)
-        if x0.shape != (self.n, 12):
-            raise ValueError(f"x0 must have shape ({self.n}, 12), got {x0.shape}")
-        if not np.isfinite(x0).all():
-            raise ValueError("x0 must be finite")
+        x0 = check_initial_state(x0, self.n)
         if self._owns_stream:  # a lane's rows are checked with all the others' by its MujocoLanes: one warning
             _warn_heading(x0, self.model.uav.psi_0)
         self._sim.reset(None)
@@ -991,9 +987,7 @@ class MujocoLanes:
         return self.lanes[0][1].t
 
     def reset(self, x0: np.ndarray) -> np.ndarray:
-        x0 = np.asarray(x0, dtype=float)
-        if x0.shape != (self.n, 12):
-            raise ValueError(f"x0 must have shape ({self.n}, 12), got {x0.shape}")
+        x0 = check_initial_state(x0, self.n)
         _warn_heading(x0, self.model.uav.psi_0)  # once over all rows (a lane's reset leaves it to this)
         self.stream.reset()
         return np.concatenate([plant.reset(x0[r]) for r, plant in self.lanes])
