@@ -171,3 +171,8 @@ def test_initial_weights_follow_the_fan_in_law():
         w = layer.weight.detach().abs().max().item()
         assert 0.95 * bound < w <= bound, (layer, w, bound)
         assert layer.bias.detach().abs().max().item() <= bound
+        # symmetric about 0: the most negative weight is also near -bound (fails with probability 0.95^128 per layer)
+        assert -bound <= layer.weight.detach().min().item() < -0.9 * bound, layer
+    # the 68 biases in units of their bounds: both tails reached (each missed with probability 0.9^68 ~ 1e-3)
+    biases = torch.cat([m.bias.detach() * np.sqrt(m.in_features) for m in pi.net if isinstance(m, torch.nn.Linear)])
+    assert biases.numel() == 68 and biases.min() < -0.8 and biases.max() > 0.8

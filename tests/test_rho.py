@@ -55,6 +55,7 @@ def test_worst_initial_condition_and_determinism(model, expert):
     full = estimate_rho_a(model, expert, n_initial=4, n_noise=8, seed=0, components="state")
     assert 0 < a.value < full.value  # the position marginal's W2 is at most the state's
     assert 0.0 < a.argmax_time <= model.timing.horizon
+    assert a.curve[a.t == a.argmax_time].max() == a.value == a.to_dict()["rho_a"]  # the time of the peak
 
 
 def test_every_initial_condition_has_the_closed_form_law(model):

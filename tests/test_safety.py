@@ -124,9 +124,67 @@ def test_multi_step_horizon_and_smooth_penalties(model, data):
     Z = torch.linspace(-0.1, 0.1, 11, dtype=torch.float64)
     torch.testing.assert_close(penalty_function(Z, "elu", 50.0), torch.nn.functional.elu(50 * Z) / 50)
     torch.testing.assert_close(penalty_function(Z, "softplus", 50.0), torch.log1p(torch.exp(50 * Z)) / 50)
-    assert float(penalty_function(torch.tensor(0.3, dtype=torch.float64), "softplus", 1e3)) == pytest.approx(0.3, abs=1e-12)
+    far = torch.tensor(0.3, dtype=torch.float64)
+    assert float(penalty_function(far, "softplus", 1e3)) == pytest.approx(0.3, abs=1e-12)
+    # the default sharpness is 100 / m, TrainConfig's and the CLI's default
+    torch.testing.assert_close(penalty_function(Z, "softplus"), torch.log1p(torch.exp(100 * Z)) / 100)
     with pytest.raises(ConfigError, match="penalty"):
         penalty_function(Z, "gelu")
+
+
+def test_multi_step_penalty_gradient_follows_the_policy_through_its_own_predictions(model, data):
+    """With H > 1 the policy acts on its own predictions, z^(h+1) = A_p z^(h) + B_p pi(z^(h)), so the penalty's
+    gradient in the weights includes the path through pi's input z^(h): it matches central differences (a smooth
+    penalty; float64) only if that path is kept."""
+    cons = SafetyConstraints.build(model, TaskConfig(), 0.02, 0.1, dtype=torch.float64)
+    policy = MLPPolicy.from_demonstrations(PolicyConfig(dtype="float64", zero_output=False), data.s.numpy(),
+                                           torch_generator(2))
+    params = list(policy.parameters())
+
+    def loss() -> torch.Tensor:
+        return safety_penalty(policy, data.s, cons, penalty="softplus", sharpness=20.0, horizon=3).penalty
+
+    policy.zero_grad()
+    loss().backward()
+    g = torch.Generator().manual_seed(0)
+    v = [torch.randn(prm.shape, generator=g, dtype=prm.dtype) for prm in params]
+    analytic = sum((prm.grad * vi).sum() for prm, vi in zip(params, v))
+    saved = [prm.detach().clone() for prm in params]
+    eps = 1e-6
+
+    def loss_at(sign: float) -> torch.Tensor:
+        with torch.no_grad():
+            for prm, vi in zip(params, v):
+                prm.add_(sign * eps * vi)
+            value = loss()
+            for prm, w in zip(params, saved):
+                prm.copy_(w)
+        return value
+
+    numeric = (loss_at(1.0) - loss_at(-1.0)) / (2 * eps)
+    assert abs(float(analytic)) > 1e-3  # a non-trivial directional derivative
+    torch.testing.assert_close(analytic.detach(), numeric, rtol=1e-5, atol=1e-9)
+
+
+def test_expert_inside_fraction_counts_predictions_inside_every_tightened_constraint():
+    """The fraction of one-step predictions z = A_p s + B_p a with Z^j <= 0 for every j: on a model with A_p = I and
+    B_p moving x by a_0, and the half-planes x, y <= 0.75 tightened by 0.25 (exact binary values), a prediction on
+    the tightened boundary (Z = 0) is inside, one outside on a single constraint is not, and it is the prediction
+    (not the state) that counts."""
+    B_p = torch.zeros(16, 4, dtype=torch.float64)
+    B_p[0, 0] = 1.0
+    cons = SafetyConstraints(A_p=torch.eye(16, dtype=torch.float64), B_p=B_p,
+                             C=torch.eye(2, 16, dtype=torch.float64), d=torch.full((2,), 0.75, dtype=torch.float64),
+                             margin=torch.full((2,), 0.25, dtype=torch.float64))
+    s = torch.zeros(5, 16, dtype=torch.float64)
+    a = torch.zeros(5, 4, dtype=torch.float64)
+    s[0, :2] = torch.tensor([0.5, 0.0])  # Z = (0, -0.5): on the boundary, inside
+    s[1, :2], a[1, 0] = torch.tensor([0.25, 0.0]), 0.5  # the state is inside, its prediction x = 0.75 is not
+    s[2, :2] = torch.tensor([0.0, 0.75])  # outside on y only
+    s[3, :2] = torch.tensor([0.25, 0.25])  # inside
+    assert cons.expert_inside_fraction(s, a) == 0.6  # rows 0, 3, 4
+    assert cons.expert_inside_fraction(s[None, [0, 3, 4]], a[None, [0, 3, 4]]) == 1.0
+    assert cons.expert_inside_fraction(s[1:3], a[1:3]) == 0.0
 
 
 @pytest.mark.parametrize("delta_s", [0.0, 1.0, 1.5, -0.1])

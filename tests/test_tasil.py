@@ -94,6 +94,18 @@ def test_gradients_reach_every_weight_and_match_finite_differences(p2_policy, p2
     p2_policy.zero_grad()
 
 
+def test_loss_sums_the_orders_and_the_hessian_term_is_its_frobenius_norm(p2_policy, p2_data):
+    """Eq. (3) sums the aggregated orders j = 0..p: l_2 = l_1 + (Hessian term), with the lower orders unchanged, and
+    the Hessian term is the max over time of || d^2 pi - d^2 pi* ||_F over the whole (4, 16, 16) tensor."""
+    two = tasil_loss(p2_policy, p2_data, 2, "max")
+    one = tasil_loss(p2_policy, p2_data, 1, "max")
+    torch.testing.assert_close(two.per_order[:2].detach(), one.per_order.detach(), rtol=1e-14, atol=0)
+    torch.testing.assert_close(two.total.detach(), (one.total + two.per_order[2]).detach(), rtol=1e-14, atol=0)
+    H = policy_derivatives(p2_policy, p2_data.s, 2)[2].detach()
+    frobenius = (H - p2_data.hessian).pow(2).sum(dim=(-3, -2, -1)).sqrt()  # (n, L)
+    torch.testing.assert_close(two.per_order[2].detach(), frobenius.max(dim=1).values.mean(), rtol=1e-12, atol=0)
+
+
 def test_smooth_max_upper_bounds_the_papers_max():
     g = torch.Generator().manual_seed(1)
     e = torch.rand(2, 4, 150, generator=g, dtype=torch.float64) * 1e-2
