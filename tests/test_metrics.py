@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from drsil_mj.evaluation.metrics import METRIC_KEYS, PerRollout, evaluate_metrics, summarize
+from drsil_mj.evaluation.metrics import METRIC_KEYS, PerRollout, evaluate_metrics, per_rollout, summarize
 from drsil_mj.rollout import Trajectory
 from drsil_mj.task import TaskConfig
 
@@ -73,6 +73,39 @@ def test_a_start_outside_the_safe_set_counts_as_a_violation_but_not_as_time_outs
     assert m["violation_rate"]["value"] == 1.0
     assert m["max_violation"]["value"] == pytest.approx(0.05, abs=1e-15)
     assert m["violation_time_fraction"]["value"] == 0.0
+
+
+def test_the_edge_is_safe_and_a_safe_evaluation_has_no_violation(task):
+    """The safe set is closed (x <= 0.8): a rollout that runs along the edge x = 0.8 (depth exactly 0) has not
+    violated it. Where no rollout was ever outside, the largest violation is 0, not the (negative) largest
+    signed depth. A rollout that diverged at its first step flew no finite step after t = 0: its fraction of
+    time outside is 0 (it stays in the mean: diverged rollouts are never dropped), not 0 / 0."""
+    p = np.tile(EXPERT, (3, K + 1, 1))
+    p[0, 20:30] = [0.8, 0.0, 0.0]
+    p[2, 1:] = np.nan
+    traj = _trajectory(p, np.array([-1, -1, 1]))
+    stats = per_rollout(traj, _trajectory(np.tile(EXPERT, (3, K + 1, 1)), np.full(3, -1)), task)
+    assert stats.violated.tolist() == [0.0, 0.0, 0.0]
+    assert stats.violation_time_fraction.tolist() == [0.0, 0.0, 0.0]
+    assert stats.max_violation.tolist() == [0.0, 0.0, 0.0]
+    m = summarize(stats, seed=0, n_bootstrap=0)
+    assert m["violation_rate"]["value"] == m["max_violation"]["value"] == m["violation_time_fraction"]["value"] == 0
+
+
+def test_per_rollout_s_defaults_are_the_documented_windows(task):
+    """evaluate() calls per_rollout with its defaults: the tracking window is t > 2 s and "far" is at least
+    R = 0.8 m from the unsafe set, the closed bottom-left quadrant x <= 0, y <= 0 (its edge x = 0 is exactly
+    0.8 m from x > 0.8). Rollout 0 sits on that edge 0.2 m outside the circle; rollout 1 0.1 m right of it (0.7 m
+    from the unsafe set, not far); rollout 2 is 0.1 m outside the circle up to t = 2 s (step 40), on it after."""
+    p = np.tile(EXPERT, (3, K + 1, 1))
+    p[0] = [0.0, -1.0, 0.0]
+    p[1] = [0.1, -0.9, 0.0]
+    p[2, :41] = 0.9 / 0.8 * EXPERT
+    expert = _trajectory(np.tile(EXPERT, (3, K + 1, 1)), np.full(3, -1))
+    stats = per_rollout(_trajectory(p, np.full(3, -1)), expert, task)
+    e1 = math.hypot(0.1, 0.9) - 0.8
+    np.testing.assert_allclose(stats.tracking_mse, [0.2**2, e1**2, 0.0], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(stats.tracking_mse_far, [0.2**2, np.nan, 0.0], rtol=1e-12, atol=1e-15)
 
 
 def test_the_depth_outside_is_a_distance_whatever_the_normal_s_length():

@@ -17,6 +17,18 @@ def test_gaussian_closed_form_special_cases():
     assert gaussian_w2([0, 0], S1, [0.3, -0.4], S1) == pytest.approx(0.5, rel=1e-9)  # pure translation
     # Scalars: W2 = sqrt((m1 - m2)^2 + (s1 - s2)^2).
     assert gaussian_w2([1.0], np.array([[4.0]]), [0.0], np.array([[1.0]])) == pytest.approx(np.sqrt(2.0))
+    # the same with neither mean at the origin: the distance is that of their difference, not of their sum
+    assert gaussian_w2([1.0, 2.0], S1, [1.3, 1.6], S1) == pytest.approx(0.5, rel=1e-9)
+    assert gaussian_w2([3.0], np.array([[4.0]]), [2.0], np.array([[1.0]])) == pytest.approx(np.sqrt(2.0))
+
+
+def test_a_gaussian_is_at_distance_zero_from_itself():
+    """tr(S + S - 2 (S^1/2 S S^1/2)^1/2) is 0 only to rounding, and for these random covariances it rounds below
+    0 (by 4e-16 to 3e-13, measured): the distance is 0 to sqrt(3e-13) ~ 5e-7, never the NaN of a negative root."""
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        A, m = rng.normal(size=(3, 3)), rng.normal(size=3)
+        assert gaussian_w2(m, A @ A.T, m, A @ A.T) == pytest.approx(0.0, abs=1e-5)
 
 
 def test_gaussian_closed_form_equals_the_cost_of_the_optimal_map():
@@ -74,6 +86,8 @@ def test_bad_inputs_and_unconverged_solver():
         empirical_w2(np.zeros((3, 2)), np.zeros((3, 3)))
     with pytest.raises(ValueError, match="finite"):
         empirical_w2(np.full((3, 2), np.nan), np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="finite"):  # in either sample (the solver calls it infeasible)
+        empirical_w2(np.zeros((3, 2)), np.array([[0.0, 0.0], [np.inf, 0.0], [0.0, 0.0]]))
     rng = np.random.default_rng(2)
     with pytest.raises(RuntimeError, match="optimality"):
         empirical_w2(rng.normal(size=(200, 2)), rng.normal(size=(200, 2)), num_itermax=5)
