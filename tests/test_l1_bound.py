@@ -139,8 +139,62 @@ def test_diverged_rollouts_are_warned_about_and_a_cloud_with_none_left_is_refuse
     assert len(nominal) == len(true) == 3
     assert est.rho == pytest.approx(max(empirical_w2(true[:, j], nominal[:, j]) for j in range(true.shape[1])),
                                     rel=1e-12)
+    # and the floor the largest over the ticks between the nominal cloud and a second, independent one
+    floor_cloud = bounded_cloud(uncertainty=UncertaintyConfig.aleatoric_only(), purpose="calibrate_floor")
+    assert est.floor == pytest.approx(max(empirical_w2(floor_cloud[:, j], nominal[:, j])
+                                          for j in range(nominal.shape[1])), rel=1e-12)
 
     with pytest.raises(RhoDiverged, match=r"4 of 4 rollouts of the nominal system diverged \(plant linear"):
         estimate_rho(model, _Runaway(slice(None)), task=task, seed=0, config=cfg)
     with pytest.raises(RhoDiverged, match=r"3 of 4 rollouts of the nominal system diverged"):  # one is not a cloud
         estimate_rho(model, _Runaway(slice(1, None)), task=task, seed=0, config=cfg)
+
+
+def test_the_interval_is_the_basic_bootstrap_of_the_largest_curve_points(monkeypatch, task):
+    """On synthetic clouds (the rollouts replaced by Gaussian samples whose distance grows with t), the interval is
+    the documented basic bootstrap, replicate for replicate: each replicate resamples the two clouds of every
+    initial condition independently (the L1 cloud's indices, then the nominal's) from the stream
+    generator(seed, "calibrate", 3_000_000) and takes the max W2 over the bootstrap_times largest points of each
+    curve; ci95 = (2 rho - q97.5, 2 rho - q2.5) of the replicates, rho_bias_corrected = 2 rho - their mean."""
+    from drsil_mj.evaluation import l1_bound
+    from drsil_mj.seeding import generator
+
+    T, n, made = 6, 25, {}
+
+    def fake_clouds(model, planner, xi, n_samples, *, seed, l1, what, **_):
+        shift = 0.0 if what == "the nominal system" else 0.05 if l1 is not None else 0.1
+        cloud = np.random.default_rng([seed, len(made.get(seed, []))]).normal(0.0, 0.1, (n_samples, T, 2))
+        made.setdefault(seed, []).append(cloud + shift * np.arange(T)[None, :, None])
+        return made[seed][-1], 0, 0.1 * np.arange(T)
+
+    monkeypatch.setattr(l1_bound, "_clouds", fake_clouds)
+    est = estimate_rho(None, None, task=task, seed=4, config=RhoConfig(n_samples=n, n_initial=2, n_bootstrap=40,
+                                                                       bootstrap_times=2))
+    # per initial condition (seed 4000 + i) the clouds in call order: nominal, floor, under L1-DRAC, without
+    pairs = [(made[s][2], made[s][0]) for s in (4000, 4001)]
+    curves = np.array([[empirical_w2(a[:, j], b[:, j]) for j in range(T)] for a, b in pairs])
+    assert est.rho == curves.max()
+    rng, tops, boot = generator(4, "calibrate", 3_000_000), [np.argsort(c)[-2:] for c in curves], []
+    for _ in range(40):
+        best = 0.0
+        for (a, b), top in zip(pairs, tops):
+            ia, ib = rng.integers(0, n, n), rng.integers(0, n, n)
+            best = max([best] + [empirical_w2(a[ia, j], b[ib, j]) for j in top])
+        boot.append(best)
+    q_lo, q_hi = np.percentile(boot, [2.5, 97.5])
+    assert est.ci95 == pytest.approx((2 * est.rho - q_hi, 2 * est.rho - q_lo), rel=1e-12)
+    assert est.rho_bias_corrected == pytest.approx(2 * est.rho - np.mean(boot), rel=1e-12)
+    assert est.ci95[0] > 0 and est.rho_bias_corrected > 0  # the clamps at 0 do not act here
+
+
+def test_the_interval_of_identical_laws_is_zero(monkeypatch, task):
+    """Every cloud the same sample: rho = 0, and the resampled distances are all >= 0, so the basic interval's
+    2 rho - q would be negative at both ends. A distance is never negative: the interval is (0, 0), with the
+    bias-corrected estimate inside it (the upper end was left unclamped, below the corrected estimate)."""
+    from drsil_mj.evaluation import l1_bound
+
+    cloud = np.random.default_rng(0).normal(0.0, 0.1, (60, 4, 2))
+    monkeypatch.setattr(l1_bound, "_clouds", lambda *a, **k: (cloud, 0, 0.1 * np.arange(4)))
+    est = estimate_rho(None, None, task=task, config=RhoConfig(n_samples=60, n_initial=1, n_bootstrap=50))
+    assert est.rho == pytest.approx(0.0, abs=1e-8)  # the exact transport of a sample onto itself, up to rounding
+    assert est.ci95 == (0.0, 0.0) and est.rho_bias_corrected == 0.0

@@ -107,7 +107,7 @@ class RhoEstimate:
     rho: float
     """The empirical estimate (biased upward at finite sample size: conservative; what training uses)."""
     ci95: tuple[float, float]
-    """Basic-bootstrap 95 % interval for the true rho; it can lie wholly below ``rho``."""
+    """Basic-bootstrap 95 % interval for the true rho, both ends clamped at 0; it can lie wholly below ``rho``."""
     rho_bias_corrected: float
     """2 rho - mean of the bootstrap replicates: the bias-corrected estimate, inside ``ci95``."""
     t: np.ndarray
@@ -241,7 +241,7 @@ def estimate_rho(
         # Basic (pivotal) interval: resampling duplicates points, which biases the empirical W2
         # of a resample upward, so the percentile interval would sit above the estimate.
         q_lo, q_hi = np.percentile(boot, [2.5, 97.5])
-        ci = (float(max(2 * rho - q_hi, 0.0)), float(2 * rho - q_lo))
+        ci = (float(max(2 * rho - q_hi, 0.0)), float(max(2 * rho - q_lo, 0.0)))  # W2 >= 0: both ends
         corrected = float(max(2 * rho - boot.mean(), 0.0))
     return RhoEstimate(rho=rho, ci95=ci, rho_bias_corrected=corrected, t=t, curves=curves_a,
                        rho_without_l1=float(plain_a.max()),
