@@ -196,6 +196,83 @@ def test_discretized_predictor_and_filter_match_fine_integration(model, rng, T_s
         np.testing.assert_allclose(l1.input(), ref_u[k], rtol=1e-7, atol=1e-10)
 
 
+def test_defaults_are_the_papers():
+    """{omega, T_s, lambda_s} = {5, 0.01, 5} (paper, Section IV) with the paper's adaptation gain
+    lambda_s e^{lambda_s T_s} / (1 - e^{lambda_s T_s}) (DESIGN.md: default to the paper's, offer the exact one)."""
+    cfg = L1Config()
+    assert (cfg.omega, cfg.T_s, cfg.lambda_s, cfg.adaptation) == (5.0, 0.01, 5.0, "paper")
+    e = math.exp(5.0 * 0.01)
+    assert cfg.gain() == pytest.approx(5.0 * e / (1.0 - e), rel=1e-14)  # -107.6; the exact law's is -102.5
+    assert L1Config(adaptation="exact").gain() == pytest.approx(5.0 / (1.0 - e), rel=1e-14)
+
+
+def _zoh_system(model):
+    """The true system over one control step, exactly, with the uncertainty sigma held over it."""
+    Phi = scipy.linalg.expm(model.A_mu * model.dt)
+    G = np.linalg.solve(model.A_mu, Phi - np.eye(12))  # int_0^h e^{A s} ds
+    return lambda x, U, sigma: x @ Phi.T + U @ (G @ model.B_c).T + sigma @ G.T
+
+
+# T_s = 3 dt as well: at T_s = dt an exponential or phi taken over dt instead of T_s is the same number
+@pytest.mark.parametrize("T_s", [0.01, 0.03])
+@pytest.mark.parametrize("law", ["paper", "exact"])
+def test_steady_state_under_a_held_uncertainty_is_the_closed_form(model, rng, law, T_s):
+    """Under a constant (not only matched) uncertainty sigma, U_L1 settles at -ss P sigma with ss the module's
+    closed form: e^{-lambda T_s} (exact) or 1 / (2 - e^{-lambda T_s}) (paper), whatever T_s / dt. The predictor
+    error does not depend on the plant's state, so this holds for any U*; 6 s is 30 filter time constants."""
+    cfg = L1Config(T_s=T_s, adaptation=law)
+    lam = cfg.lambda_s
+    ss = steady_state_gain(cfg, model.dt)
+    expected = math.exp(-lam * T_s) if law == "exact" else 1 / (2 - math.exp(-lam * T_s))
+    assert ss == pytest.approx(expected, rel=1e-12)
+    n = 2
+    sigma = rng.normal(scale=0.3, size=(n, 12))
+    U_star = rng.normal(scale=0.05, size=(n, 4))
+    step = _zoh_system(model)
+    l1 = L1DRAC(model, cfg, n, plant=None)
+    x = rng.normal(scale=0.1, size=(n, 12))
+    l1.reset(x)
+    for _ in range(600):
+        x = step(x, U_star + l1.input(), sigma)
+        l1.update(x, U_star)
+    np.testing.assert_allclose(l1.input(), -ss * sigma @ matched_projection(model.B_c).T, rtol=1e-9, atol=1e-12)
+
+
+def test_a_masked_reset_restarts_those_rows_and_leaves_the_others(model, rng):
+    """reset(x0, mask), the closed loop's restart of a parked rollout, puts that row in the state of a fresh
+    L1-DRAC started at x0 (X_hat = x0, Lambda_hat = 0, U_L1 = 0; here at an adaptation instant, T_s = 3 dt,
+    so that the fresh one's adaptation instants are the same), held adaptation and filter input included, and
+    leaves the other rows as if nothing had happened."""
+    cfg = L1Config(T_s=0.03)
+    n, before, after = 3, 6, 8
+    step = _zoh_system(model)
+    sigma = rng.normal(scale=0.5, size=(before + after, n, 12))
+    U_star = rng.normal(scale=0.1, size=(n, 4))
+    x = rng.normal(scale=0.1, size=(n, 12))
+    l1, untouched = L1DRAC(model, cfg, n, plant=None), L1DRAC(model, cfg, n, plant=None)
+    l1.reset(x)
+    untouched.reset(x)
+    for k in range(before):
+        x = step(x, U_star + l1.input(), sigma[k])
+        l1.update(x, U_star)
+        untouched.update(x, U_star)
+    assert np.abs(l1.input()[0]).max() > 1e-3  # something to forget
+    mask = np.array([True, False, False])
+    x_restart = x.copy()
+    x_restart[0] = rng.normal(scale=0.1, size=12)  # where the plant puts the parked rollout
+    l1.reset(x_restart, mask)
+    fresh = L1DRAC(model, cfg, 1, plant=None)
+    fresh.reset(x_restart[:1])
+    x, x_other = x_restart, x.copy()
+    for k in range(before, before + after):
+        np.testing.assert_allclose(l1.input()[:1], fresh.input(), rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(l1.input()[1:], untouched.input()[1:], rtol=1e-12, atol=1e-15)
+        x = step(x, U_star + l1.input(), sigma[k])
+        x_other = step(x_other, U_star + untouched.input(), sigma[k])
+        np.testing.assert_allclose(l1.update(x, U_star)[:1], fresh.update(x[:1], U_star[:1]), rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(untouched.update(x_other, U_star)[1:], l1.x_tilde[1:], rtol=1e-12, atol=1e-15)
+
+
 @pytest.mark.parametrize(
     "kwargs, fragment",
     [({"omega": 0.0}, "omega"), ({"omega": math.inf}, "omega"), ({"omega": -5.0}, "omega"),

@@ -97,7 +97,44 @@ def test_sum_of_sinusoids_law_and_per_rollout_streams(ranges):
     # Closed form.
     t = 1.234
     ref = (h.amplitude * np.sin(h.frequency * t + h.phase)).sum(-1)
-    np.testing.assert_allclose(h(None, t), ref, rtol=1e-14)
+    # A sum of terms of either sign: its rounding is relative to the terms' size, not to the sum's (which can
+    # nearly cancel), so the tolerance is a few ulps of the sum of the amplitudes.
+    np.testing.assert_allclose(h(None, t), ref, rtol=0, atol=1e-14 * np.abs(h.amplitude).sum(-1).max())
+
+
+def test_the_case_study_defaults_are_the_papers():
+    """Paper, Section IV: frequencies U[3, 4] rad/s, amplitudes U[0.02, 0.025] (x_d, y_d) and U[0.04, 0.05]
+    (z_d, psi_d); DESIGN.md: 2 sinusoids per channel, both uncertainties on, amplitudes unscaled."""
+    cfg = UncertaintyConfig()
+    assert (cfg.epistemic, cfg.aleatoric, cfg.n_sinusoids, cfg.amplitude_scale) == (True, True, 2, 1.0)
+    assert cfg.frequency_range == (3.0, 4.0)
+    assert cfg.amplitude_ranges == ((0.02, 0.025), (0.02, 0.025), (0.04, 0.05), (0.04, 0.05))
+
+
+def test_a_realization_is_the_documented_map_of_its_rollouts_uniforms():
+    """Rollout i's (frequency, amplitude, phase) are, in that order, the (3, 4, S) uniforms of its own epistemic
+    stream mapped onto their ranges (a swap keeps every law above but redraws every realization, so that the
+    committed results would no longer be reproduced); amplitude_scale multiplies the amplitudes alone; and
+    take(idx) is that subset of rollouts."""
+    from drsil_mj.seeding import rollout_generators
+
+    ranges = ((0.02, 0.025), (0.03, 0.035), (0.04, 0.05), (0.06, 0.07))
+    cfg = UncertaintyConfig(n_sinusoids=3, frequency_range=(2.0, 5.0), amplitude_ranges=ranges)
+    h = SumOfSinusoids.sample(cfg, seed=4, n=3, purpose="test", start=2)
+    lo, hi = np.array(ranges).T[:, :, None]
+    for i, g in enumerate(rollout_generators(4, 3, "epistemic", "test", start=2)):
+        u = g.random((3, 4, 3))
+        np.testing.assert_allclose(h.frequency[i], 2.0 + 3.0 * u[0], rtol=1e-15)
+        np.testing.assert_allclose(h.amplitude[i], lo + (hi - lo) * u[1], rtol=1e-15)
+        np.testing.assert_allclose(h.phase[i], 2 * np.pi * u[2], rtol=1e-15)
+    scaled = SumOfSinusoids.sample(UncertaintyConfig(n_sinusoids=3, frequency_range=(2.0, 5.0), amplitude_ranges=ranges,
+                                                     amplitude_scale=2.5), seed=4, n=3, purpose="test", start=2)
+    np.testing.assert_allclose(scaled.amplitude, 2.5 * h.amplitude, rtol=1e-15)
+    np.testing.assert_array_equal(scaled.frequency, h.frequency)
+    np.testing.assert_array_equal(scaled.phase, h.phase)
+    idx = np.array([2, 0, 2])
+    for t in (0.0, 0.7, 3.1):
+        np.testing.assert_array_equal(h.take(idx)(None, t), h(None, t)[idx])
 
 
 def test_sinusoid_grid_matches_closed_form():

@@ -129,11 +129,15 @@ def test_schema_rejects_what_it_should(valid_metrics):
     with pytest.raises(ValueError, match="low > high"):
         validate_summary(bad)
     # What validate_summary refuses, the published schema refuses too (but low > high, which JSON Schema
-    # cannot express): a half-null metric, an extra key in a metric, no cases.
+    # cannot express): a half-null metric, an extra key in a metric, no cases, an interval of three numbers
+    # (all finite and ordered), a case that is no string, a config that is no object.
     for damage in (lambda d: d["cases"][0]["metrics"]["tracking_rmse"].update(value=None),
                    lambda d: d["cases"][0]["metrics"]["tracking_rmse"].update(ci95=[None, 0.2]),
                    lambda d: d["cases"][0]["metrics"]["tracking_rmse"].update(std=0.1),
-                   lambda d: d.update(cases=[])):
+                   lambda d: d.update(cases=[]),
+                   lambda d: d["cases"][0]["metrics"]["tracking_rmse"].update(ci95=[0.0, 0.1, 0.2]),
+                   lambda d: d["cases"][0].update(case=3),
+                   lambda d: d.update(config=[])):
         bad = json.loads(json.dumps(good))
         damage(bad)
         with pytest.raises(ValueError):
@@ -262,6 +266,8 @@ def test_the_csv_writes_a_null_metric_as_an_empty_cell_and_numbers_exactly():
     assert row["tracking_rmse"] == row["tracking_rmse_ci_low"] == row["tracking_rmse_ci_high"] == ""  # was "None"
     assert float(row["imitation_gap_mean"]) == metrics["imitation_gap_mean"]["value"]  # repr: every digit
     assert all(float(row[k]) == metrics[k]["value"] for k in METRIC_KEYS if k != "tracking_rmse")
+    assert all((float(row[f"{k}_ci_low"]), float(row[f"{k}_ci_high"])) == tuple(metrics[k]["ci95"])
+               for k in METRIC_KEYS if k != "tracking_rmse")  # low, then high
 
 
 def test_the_markdown_table_shows_value_low_high_per_metric():
@@ -276,6 +282,7 @@ def test_the_markdown_table_shows_value_low_high_per_metric():
     head, rule, row = markdown_table(d, keys=("violation_rate", "tracking_rmse", "max_violation"),
                                      columns=("seed",)).splitlines()
     assert head == "| plant | case | seed | violation_rate | tracking_rmse | max_violation |"
+    assert rule == "|---|---|---|---|---|---|"  # one per header cell, or Markdown renders no table
     assert row == "| mujoco | tasil_l1_uncertain | 2 | 0.25 [0.125, 0.5] | n/a | 0.1 [0.05, 0.2] |"
 
 
