@@ -108,6 +108,22 @@ def test_numpy_act_is_the_torch_map(expert, rng):
     assert as_planner(expert) is expert  # used as is, with no torch round trip
 
 
+def test_numpy_act_follows_the_buffers_after_a_load_or_an_in_place_change():
+    """act() keeps numpy copies of the centre and rotation: a load_state_dict (which copies into the buffers) or an
+    in-place change of a buffer is seen by the next act(), as by forward(); it kept the old rotation before."""
+    a, b = ExpertPlanner(planner_period=0.1), ExpertPlanner(TaskConfig(center=(0.1, -0.2)), planner_period=0.05)
+    s = np.zeros((1, 16))
+    s[0, :2] = s[0, 12:14] = (0.8, 0.0)
+    s[0, 2] = s[0, 14] = 1.0
+    before = a.act(s)
+    a.load_state_dict(b.state_dict())
+    np.testing.assert_allclose(a.act(s), a(torch.as_tensor(s)).numpy(), rtol=1e-14, atol=1e-15)
+    assert np.abs(a.act(s) - before).max() > 0.01
+    with torch.no_grad():
+        a.center.zero_()
+    np.testing.assert_allclose(a.act(s), a(torch.as_tensor(s)).numpy(), rtol=1e-14, atol=1e-15)
+
+
 def test_holds_the_task_s_altitude_and_yaw(model):
     """A task at 1.1 m and yaw 0.1 rad (the defaults, 1 m and 0, hide a target taken from elsewhere): from starts
     on the circle at 1 m and yaw 0, the expert brings both to the task's values. The yaw settles within 5 s
@@ -137,3 +153,22 @@ def test_each_gain_acts_on_its_own_channel():
     w = task.angular_speed * expert.planner_period
     np.testing.assert_allclose(a[:2], task.radius * np.array([np.cos(w) - 1.0, np.sin(w)]), rtol=0, atol=1e-9)
     np.testing.assert_allclose(a[2:], [-0.5 * 0.2, -0.1 * 0.2], rtol=0, atol=1e-12)
+
+
+def test_smooth_at_the_centre():
+    """With the position or the reference at the circle's centre (r = 0) the softened radii keep the action and its
+    first and second derivatives finite (sqrt(r^2) would give a 0 / 0 or an infinite slope there): a reference at
+    the centre stays there (scaled and rotated, 0 is 0), and the position's radius, flat at the centre, has no
+    first-order effect on the horizontal step."""
+    task = TaskConfig(center=(0.1, -0.05))
+    expert = ExpertPlanner(task)
+    s = np.zeros((2, 16))
+    s[:, 2] = s[:, 14] = task.altitude
+    s[0, 0:2], s[0, 12:14] = task.center, (0.5, 0.2)  # the position at the centre
+    s[1, 0:2], s[1, 12:14] = (0.5, 0.3), task.center  # the reference at the centre
+    a = expert.act(s)
+    J = batched_jacobian(expert, torch.tensor(s)).numpy()
+    H = batched_hessian(expert, torch.tensor(s)).numpy()
+    assert np.isfinite(a).all() and np.isfinite(J).all() and np.isfinite(H).all()
+    np.testing.assert_array_equal(a[1, :2], 0.0)
+    np.testing.assert_array_equal(J[0, :2, 0:2], 0.0)  # d r_p / d p = p / sqrt(p^2 + eps^2) = 0 at p = c

@@ -71,7 +71,8 @@ class L1Config(Config):
     lambda_s: float = 5.0
     """Predictor pole lambda_s in 1/s (> 0, finite): A_s = -lambda_s I."""
     adaptation: str = "paper"
-    """Adaptation gain: "paper" (lambda_s e^{lambda_s T_s} / (1 - e^{lambda_s T_s})) or "exact" (lambda_s / (1 - e^{lambda_s T_s}))."""
+    """Adaptation gain: "paper" (lambda_s e^{lambda_s T_s} / (1 - e^{lambda_s T_s})) or "exact"
+    (lambda_s / (1 - e^{lambda_s T_s}))."""
 
     def __post_init__(self) -> None:
         o = type(self).__name__
@@ -163,7 +164,12 @@ class L1DRAC:
         self.reset(np.zeros((self.n, 12)))
 
     def reset(self, x0: np.ndarray, mask: Optional[np.ndarray] = None) -> None:
-        """X_hat(0) = X(0): zero predictor error, Lambda_hat = 0 on [0, T_s), U_L1 = 0."""
+        """X_hat(0) = X(0): zero predictor error, Lambda_hat = 0 on [0, T_s), U_L1 = 0.
+
+        With ``mask``, only those rows (diverged rollouts put back to x0) start again; the adaptation
+        clock is shared by all rows, so theirs adapt at the next T_s instant of the others, with
+        Lambda_hat = 0 until then.
+        """
         if mask is None:
             n = self.n
             self.x_tilde = np.zeros((n, 12))

@@ -75,17 +75,20 @@ class ExpertPlanner(torch.nn.Module):
             "rotation", torch.tensor([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]],
                                      dtype=torch.float64)
         )
-        self._numpy: tuple[np.ndarray, np.ndarray] | None = None
+        self._numpy: tuple[tuple, np.ndarray, np.ndarray] | None = None
 
     def forward(self, s: torch.Tensor) -> torch.Tensor:
         return self._delta(s, self.center, self.rotation.T, torch.cat)
 
     def act(self, s: np.ndarray) -> np.ndarray:
         """The same map on a numpy batch (the closed loop's planner interface, no torch round trip)."""
-        if self._numpy is None:
+        # The buffers' numpy copies, made again whenever a buffer is replaced (a move or cast) or changed in
+        # place (load_state_dict copies into them; each in-place change bumps a tensor's version).
+        key = tuple((b.data_ptr(), b._version) for b in (self.center, self.rotation))
+        if self._numpy is None or self._numpy[0] != key:
             rotation_T = np.ascontiguousarray(self.rotation.detach().cpu().numpy().T)
-            self._numpy = (self.center.detach().cpu().numpy(), rotation_T)
-        center, rotation_T = self._numpy
+            self._numpy = (key, self.center.detach().cpu().numpy().copy(), rotation_T)
+        _, center, rotation_T = self._numpy
         return self._delta(np.asarray(s, dtype=np.float64), center, rotation_T, np.concatenate)
 
     def _apply(self, fn, *args, **kwargs):  # a move or cast of the buffers invalidates their numpy copies
