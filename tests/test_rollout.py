@@ -21,10 +21,13 @@ def test_planner_runs_every_period_and_reference_is_held(model, rng):
     n = 3
     x0 = np.zeros((n, 12))
     x0[:, 2] = 1.0
+    x0[:, 5], x0[:, 8] = [0.1, -0.1, 0.05], [0.3, -0.2, 0.1]  # a z-velocity and a yaw: d0 takes the yaw
     pl = Constant([0.01, -0.02, 0.0, 0.001])
     tr = rollout(model, pl, x0)
     P = model.timing.planner_steps
     assert pl.calls == P and tr.s.shape == (n, P, 16) and tr.a.shape == (n, P, 4)
+    # The first tick reads (x0, d0), d0 by default x0's position and yaw (DESIGN.md).
+    np.testing.assert_array_equal(tr.s[:, 0], np.hstack([x0, x0[:, [0, 1, 2, 8]]]))
     np.testing.assert_allclose(tr.reference[:, -1], x0[:, [0, 1, 2, 8]] + P * pl.a, rtol=1e-12)
     np.testing.assert_allclose(tr.s[:, 1:, 12:], tr.reference[:, :-1])
     np.testing.assert_array_equal(tr.t_planner, np.arange(P) * 0.1)
@@ -54,6 +57,7 @@ def test_diverging_rollouts_are_flagged_not_dropped(model):
             return a
 
     x0 = np.zeros((3, 12))
+    x0[:, 5], x0[:, 8] = -0.1, 0.25  # a z-velocity and a yaw: the parked reference takes the yaw
     planner = Runaway()
     tr = rollout(model, planner, x0)
     assert tr.n == 3
@@ -105,6 +109,13 @@ def test_l1_drac_restarts_for_a_rollout_parked_after_a_divergence(model, monkeyp
     np.testing.assert_array_equal(tr.u_l1[1], applied[:, 1])
     assert np.isnan(tr.u_l1[0, first:]).all() and np.isnan(tr.predictor_error[0, first - 1:]).all()
     assert np.isfinite(tr.predictor_error[0, :first - 1]).all() and np.isfinite(tr.predictor_error[1]).all()
+    # Only the parked rollout restarts: the healthy one's L1-DRAC runs on as in a batch where nothing diverged
+    # (same seed and N: same realizations and noise; every operation is row by row, so bit for bit).
+    monkeypatch.undo()
+    calm = rollout(model, Constant(np.zeros(4)), x0, l1=L1Config(), uncertainty=UncertaintyConfig(), seed=3)
+    assert not calm.diverged.any()
+    np.testing.assert_array_equal(tr.u_l1[1], calm.u_l1[1])
+    np.testing.assert_array_equal(tr.x[1], calm.x[1])
 
 
 @pytest.mark.parametrize("plant", ["linear", "mujoco"])
@@ -212,6 +223,93 @@ def test_transient_excursion_is_flagged_whatever_the_other_rollouts_do(model):
     x0 = np.zeros((3, 12))
     tr = rollout(model, Hold(), x0, plant=Kick(LinearPlant(model, 3)))
     assert tr.diverged.tolist() == [True, False, False] and tr.diverged_step[0] == 13
+
+
+class Substepped:
+    """The linear plant seen as a plant of two physics substeps per control step (the first the midpoint), as the
+    MuJoCo plant has several, with rollout 0's recorded state tilted past the bound at physics step ``kick`` only."""
+
+    name, substeps = "linear", 2
+
+    def __init__(self, model, n, kick=None):
+        from drsil_mj.plant.linear import LinearPlant
+
+        self.inner, self.n, self.dt, self.kick = LinearPlant(model, n), n, model.dt, kick
+
+    t = property(lambda self: self.inner.t)
+
+    def reset(self, x0):
+        self.last = self.inner.reset(x0)
+        return self.last.copy()
+
+    def step(self, U, out=None):
+        out = np.empty((2, self.n, 12)) if out is None else out
+        x = self.inner.step(U)[-1]
+        out[0], out[1] = 0.5 * (self.last + x), x
+        self.last = x.copy()
+        for j in range(2):  # out[j] is physics step 2 k - 1 + j after k control steps
+            if self.kick == 2 * self.inner._k - 1 + j:
+                out[j, 0, 6] = 2.0
+        return out
+
+    def quarantine(self, mask, x0):
+        self.last = self.inner.quarantine(mask, x0)
+        return self.last.copy()
+
+
+def test_a_plant_with_substeps_is_timed_and_blanked_on_its_physics_steps():
+    """With 2 physics steps per control step: t is the physics-step grid, and a rollout out of bounds at physics step
+    k = 35 (the midpoint of control step 17, which starts at step 34) keeps its U_L1 up to control step 17 (it started
+    before k) and its predictor error up to control step 16 (it ends at step 34); all later records are NaN."""
+    from drsil_mj.control.l1_drac import L1Config
+    from drsil_mj.model import UAVModel
+    from drsil_mj.plant.uav import UAVConfig
+    from drsil_mj.timing import TimingConfig
+
+    model = UAVModel(UAVConfig(), TimingConfig(horizon=1.0))
+    x0 = np.zeros((2, 12))
+    x0[:, 2] = 1.0
+    tr = rollout(model, Constant(np.zeros(4)), x0, plant=Substepped(model, 2, kick=35), l1=L1Config())
+    np.testing.assert_array_equal(tr.t, np.arange(201) * (model.dt / 2))
+    assert tr.diverged.tolist() == [True, False] and tr.diverged_step[0] == 35
+    assert np.isfinite(tr.x[0, :35]).all() and np.isnan(tr.x[0, 35:]).all() and np.isfinite(tr.x[1]).all()
+    assert np.isfinite(tr.u_l1[0, :18]).all() and np.isnan(tr.u_l1[0, 18:]).all()
+    assert np.isfinite(tr.predictor_error[0, :17]).all() and np.isnan(tr.predictor_error[0, 17:]).all()
+    assert np.isfinite(tr.s[0, :2]).all() and np.isnan(tr.s[0, 2:]).all()  # tick 2 reads step 40 >= 35
+
+
+def test_a_planners_nan_after_the_plant_diverged_is_not_blamed_on_the_planner():
+    """Rollout 0 out of bounds at physics step 40, the last of tick 1's period (2 substeps per control step): the
+    planner's NaN for it at tick 2, on the parked rollout, is no PlannerOutputWarning; the same NaN on a healthy
+    rollout is one, and diverges it from tick 2's first physics step, 41."""
+    import warnings
+
+    from drsil_mj.model import UAVModel
+    from drsil_mj.plant.uav import UAVConfig
+    from drsil_mj.rollout import PlannerOutputWarning
+    from drsil_mj.timing import TimingConfig
+
+    class NaNAtTick2:
+        def reset(self, n):
+            self.k = 0
+
+        def act(self, s):
+            self.k += 1
+            a = np.zeros((s.shape[0], 4))
+            if self.k == 3:
+                a[0, 0] = np.nan
+            return a
+
+    model = UAVModel(UAVConfig(), TimingConfig(horizon=1.0))
+    x0 = np.zeros((2, 12))
+    x0[:, 2] = 1.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", PlannerOutputWarning)
+        tr = rollout(model, NaNAtTick2(), x0, plant=Substepped(model, 2, kick=40))
+    assert tr.diverged.tolist() == [True, False] and tr.diverged_step[0] == 40
+    with pytest.warns(PlannerOutputWarning, match=r"in 1 of 2 rollouts \(first at t = 0.2 s, rollout 0\)"):
+        tr = rollout(model, NaNAtTick2(), x0, plant=Substepped(model, 2))
+    assert tr.diverged.tolist() == [True, False] and tr.diverged_step[0] == 41
 
 
 def test_a_plant_instance_with_an_uncertainty_is_refused(model):
