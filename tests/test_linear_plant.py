@@ -280,3 +280,74 @@ def test_bad_input_is_refused_as_on_the_rigid_body():
         with pytest.raises(ValueError, match=r"U must have shape \(2, 4\)"):
             plant.step(U)
     assert plant.step(np.zeros((2, 4))).shape == (1, 2, 12)
+
+
+def test_the_clock_is_k_dt_without_accumulated_rounding(model):
+    """t_k = k dt exactly (not dt added k times, which is off by 1.3e-15 after 200 steps of 0.01): the plant's t,
+    and the t at which the general path evaluates H_mu(x, t), on both paths."""
+    seen = []
+    unc = Uncertainty(H_mu=lambda x, t: seen.append(t) or np.zeros((x.shape[0], 4)), aleatoric=False)
+    for plant in (LinearPlant(model, 2), LinearPlant(model, 2, unc)):
+        plant.reset(np.zeros((2, 12)))
+        for k in range(1, 201):
+            plant.step(np.zeros((2, 4)))
+            assert plant.t == k * model.dt, k
+        plant.close()
+    assert seen == [k * model.dt for k in range(200)]
+
+
+def test_quarantine_restarts_the_masked_rollouts_and_leaves_returned_states_alone(model, rng):
+    """quarantine(mask, x0) puts the masked rows at x0 and the next step starts from there (eq. 2: A x + B u); the
+    states a step returned before, and the state quarantine returned, are not rewritten later, on both paths."""
+    n, mask = 3, np.array([True, False, True])
+    x0, park = rng.normal(scale=0.1, size=(2, n, 12))
+    U = rng.normal(scale=0.1, size=(n, 4))
+    general = Uncertainty(H_mu=lambda x, t: 0.0 * x[:, :4], aleatoric=False)  # a callable: the general path
+    for unc in (None, general):
+        plant = LinearPlant(model, n, unc)
+        plant.reset(x0)
+        x1 = plant.step(U)[-1]
+        x1_kept = x1.copy()
+        q = plant.quarantine(mask, park)
+        np.testing.assert_array_equal(q, np.where(mask[:, None], park, x1_kept))
+        q_kept = q.copy()
+        x2 = plant.step(U)[-1]
+        plant.close()
+        np.testing.assert_array_equal(x1, x1_kept)
+        np.testing.assert_array_equal(q, q_kept)
+        np.testing.assert_allclose(x2, q_kept @ model.A.T + U @ model.B.T, rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize("background", [True, False])
+def test_a_plant_reset_again_replays_its_first_run_bit_for_bit(model, rng, background):
+    """reset() starts the H_mu and dW streams over, whatever block the previous run stopped in (here block 0 of
+    7-step blocks, after 5 steps): the run after it is a fresh plant's, across block switches."""
+    n = 4
+    real = UncertaintyConfig().sample(seed=2, n=n)
+    x0 = rng.normal(scale=0.1, size=(n, 12))
+    U = rng.normal(scale=0.1, size=(n, 4))
+    fresh = LinearPlant(model, n, real, seed=4, block=7, background=background)
+    fresh.reset(x0)
+    ref = fresh.advance(U, 20)
+    fresh.close()
+    plant = LinearPlant(model, n, real, seed=4, block=7, background=background)
+    for steps in (5, 20, 20):
+        plant.reset(x0)
+        np.testing.assert_array_equal(plant.advance(U, steps), ref[:steps])
+    plant.close()
+
+
+def test_a_closed_plant_steps_again_only_after_a_reset(model):
+    """close() stops the background thread, whose prefetched block (or not) would decide the next block's noise
+    (it ran one chunk further on when the prefetch had finished): a step after close() is refused until reset()."""
+    real = UncertaintyConfig().sample(seed=2, n=4)
+    plant = LinearPlant(model, 4, real, seed=4, block=7)
+    plant.reset(np.zeros((4, 12)))
+    plant.advance(np.zeros((4, 4)), 5)
+    plant.close()
+    for call in (lambda: plant.step(np.zeros((4, 4))), lambda: plant.advance(np.zeros((4, 4)), 3)):
+        with pytest.raises(RuntimeError, match=r"call reset\(x0\) before step\(\)"):
+            call()
+    plant.reset(np.zeros((4, 12)))
+    assert plant.advance(np.zeros((4, 4)), 3).shape == (3, 4, 12)
+    plant.close()

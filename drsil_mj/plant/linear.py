@@ -221,7 +221,9 @@ class LinearPlant:
         return self.x.copy()
 
     def close(self) -> None:
-        """Stop the background thread (also done by the next reset)."""
+        """Stop the background thread (also done by the next reset). Stepping again needs a reset: a block that
+        the stopped thread had prefetched or not would otherwise decide the noise that follows."""
+        self._ready = False
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
