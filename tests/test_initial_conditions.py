@@ -77,3 +77,19 @@ def test_a_halfwidth_that_reaches_the_centre_and_an_empty_angle_range_are_refuse
     assert np.isfinite(x0).all()
     with pytest.raises(ConfigError, match="angle_range must have low < high"):
         InitialConditionConfig(angle_range=(1.0, 1.0))
+
+
+def test_an_initial_condition_is_the_documented_map_of_its_rollout_s_uniforms():
+    """Rollout i's (radius, angle) are, in that order, the first two uniforms of its own initial stream mapped onto
+    [R - w, R + w] and the angle range (a swap keeps both laws but redraws every initial condition, so that the
+    committed results would no longer be reproduced); a chunk from start = 2 is those rollouts of a full draw."""
+    task = TaskConfig(center=(0.2, -0.1))
+    x0, d0 = sample_initial_conditions(EVAL_LAW, task, 3, seed=4, purpose="test", start=2)
+    lo, hi = EVAL_LAW.angle_range
+    for i, g in enumerate(seeding.rollout_generators(4, 3, "initial", "test", start=2)):
+        u = g.random(2)
+        r, ang = task.radius - 0.1 + 0.2 * u[0], lo + (hi - lo) * u[1]
+        np.testing.assert_allclose(x0[i, :2], [0.2 + r * math.cos(ang), -0.1 + r * math.sin(ang)], rtol=0, atol=1e-14)
+    x_all, d_all = sample_initial_conditions(EVAL_LAW, task, 5, seed=4, purpose="test")
+    np.testing.assert_array_equal(x0, x_all[2:])
+    np.testing.assert_array_equal(d0, d_all[2:])

@@ -173,7 +173,8 @@ def test_a_run_does_not_replace_another_kind_of_runs_results(tmp_path):
         with pytest.raises(ConfigError, match=f"holds the results of `drsil-mj {made_by}`"):
             check_output_directory(paper, replaces=True, kind=other)
     for unknown in ('{"command": "python my_script.py"}', "not json", '{"no": "command"}',
-                    '{"command": "drsil-mj evaluate --out x"}', '{"command": 5}', '["drsil-mj reproduce"]'):
+                    '{"command": "drsil-mj evaluate --out x"}', '{"command": 5}', '["drsil-mj reproduce"]',
+                    '{"command": "/opt/bin/old-drsil-mj reproduce"}'):  # another program, named with a prefix
         (paper / "provenance.json").write_text(unknown)  # no verb to go by: an earlier result all the same
         assert check_output_directory(paper, replaces=True, kind="bench") == paper
 
@@ -226,3 +227,38 @@ def test_a_folder_named_summary_json_does_not_make_an_earlier_result(tmp_path):
     (mine / "notes.txt").write_text("my data")
     with pytest.raises(ConfigError, match="without a summary.json, so not an earlier result"):
         check_output_directory(mine, replaces=True)
+
+
+def test_missing_folders_are_made_on_the_way_to_a_written_file(tmp_path):
+    """check_output_file accepts a path below folders that do not exist yet: the write makes all of them."""
+    target = tmp_path / "a" / "b" / "c" / "summary.json"
+    write_json(target, {"x": 1})
+    assert target.read_text() == '{\n  "x": 1\n}\n'
+    assert [p.name for p in target.parent.iterdir()] == ["summary.json"]
+
+
+def test_a_rename_that_fails_leaves_no_temporary(tmp_path):
+    """The rename itself can fail (here the target is a non-empty directory): the error reaches the caller, the
+    target is left as it was, and the finished temporary is removed, not left beside it."""
+    target = tmp_path / "out.json"
+    target.mkdir()
+    (target / "keep.txt").write_text("mine")
+    with pytest.raises(OSError):
+        write_text(target, "new")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.json"]
+    assert [p.name for p in target.iterdir()] == ["keep.txt"]
+
+
+def test_a_stage_cache_inside_the_replaced_output_is_refused(tmp_path):
+    """The cache would go with the replaced --out (and its files would bar the replacement): the directory itself
+    and any folder below it are refused, a sibling or a folder beside it is not."""
+    from drsil_mj.config import ConfigError
+    from drsil_mj.io import check_cache_directory
+
+    out = tmp_path / "paper"
+    out.mkdir()
+    for inside in (out, out / "cache", out / "a" / "b", tmp_path / "x" / ".." / "paper" / "c"):
+        with pytest.raises(ConfigError, match="lies inside --out"):
+            check_cache_directory(inside, out)
+    for beside in (tmp_path / ".cache" / "paper", tmp_path / "paper-cache"):
+        assert check_cache_directory(beside, out) == beside

@@ -138,3 +138,12 @@ def test_the_model_dict_lists_A_mu_s_eigenvalues_by_real_then_imaginary_part(mod
     assert any(im != 0 for _, im in ev)  # complex pairs: the order by imaginary part alone would differ
     np.testing.assert_allclose([complex(re, im) for re, im in ev],
                                sorted(np.linalg.eigvals(model.A_mu), key=lambda z: (z.real, z.imag)), rtol=1e-12)
+
+
+def test_the_model_dict_s_spectral_radius_is_that_of_the_euler_step(model):
+    """A = I + A_mu dt has the eigenvalues 1 + lambda dt: the reported radius is the largest |1 + lambda dt| (the
+    slowest mode of eq. 2), not any other eigenvalue's modulus."""
+    ev = model.to_dict()["eigenvalues"]
+    radius = max(abs(1 + complex(re, im) * model.dt) for re, im in ev["A_mu"])
+    assert ev["A_spectral_radius"] == pytest.approx(radius, rel=1e-12)
+    assert 0.9 < ev["A_spectral_radius"] < 1  # Schur; the paper's model's slowest mode has |1 + lambda dt| ~ 0.978

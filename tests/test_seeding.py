@@ -37,3 +37,32 @@ def test_the_torch_generator_depends_on_seed_purpose_and_key():
     for other in ((1, "train"), (0, "test"), (0, "train", 1), (0, "train", 2)):
         assert not torch.equal(base, draw(*other)), other
     assert not torch.equal(draw(0, "train", 1), draw(0, "train", 2))
+
+
+def test_every_purpose_has_its_own_key_and_draws():
+    """Different purposes never share draws: two purposes mapped onto one key would replay each other's streams."""
+    assert len(set(seeding.PURPOSES.values())) == len(seeding.PURPOSES)
+    draws = [seeding.generator(0, purpose).random(8) for purpose in seeding.PURPOSES]
+    assert all(not np.array_equal(a, b) for i, a in enumerate(draws) for b in draws[i + 1:])
+    with pytest.raises(ConfigError, match="purpose must be one of demos, evaluate"):
+        seeding.generator(0, "evaluation")
+
+
+def test_no_two_rollout_streams_share_draws():
+    """Every (rollout, stream) pair of a seed and purpose is its own stream: e.g. rollout i's epistemic stream is
+    not rollout i + 1's initial one."""
+    draws = [g.random(8) for stream in seeding.STREAMS for g in seeding.rollout_generators(0, 10, stream, "demos")]
+    assert all(not np.array_equal(a, b) for i, a in enumerate(draws) for b in draws[i + 1:])
+
+
+def test_a_rollout_s_generator_depends_on_its_index_only():
+    """Rollout i draws the same whether it is drawn among n = 8 from 0 or alone from start = i (a chunked or resumed
+    evaluation); the first rollout's index is a non-negative integer."""
+    full = [g.random(5) for g in seeding.rollout_generators(3, 8, "initial", "evaluate")]
+    chunk = [g.random(5) for g in seeding.rollout_generators(3, 3, "initial", "evaluate", start=5)]
+    for i in range(3):
+        np.testing.assert_array_equal(chunk[i], full[5 + i])
+    assert not np.array_equal(chunk[0], full[0])
+    for bad in (-1, True, 1.0):
+        with pytest.raises(ConfigError, match="start .* must be a non-negative integer"):
+            seeding.rollout_generators(3, 1, "initial", "evaluate", start=bad)
