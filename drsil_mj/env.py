@@ -50,13 +50,12 @@ from .plant.mujoco import MujocoConfig, MujocoPlant
 from .plant.uav import UAVConfig
 from .plant.uncertainty import Uncertainty, UncertaintyConfig
 from .rollout import RolloutConfig, bad_states
-from .seeding import check_purpose, check_seed, generator
+from .seeding import KEYS, check_purpose, check_seed, generator
 from .task import TaskConfig
 from .timing import TimingConfig
 
 __all__ = ["Physics", "CircleTracking", "Environment", "load"]
 
-_EPISODE_NOISE_KEY = 3_000_000
 _NO_SNAPSHOT = ("this Physics cannot be snapshotted: the low-level loop's state (held reference, clock, "
                 "measured state, noise stream, L1-DRAC's estimates) is not in MjData, so set_state/copy "
                 "would continue a different rollout; episodes are deterministic for a seed, so build a "
@@ -215,7 +214,7 @@ class CircleTracking(control.Task):
         realization = Uncertainty(aleatoric=False)
         if self.uncertainty is not None:
             realization = self.uncertainty.sample(self.seed, 1, self.purpose, start=e)
-        noise_seed = int(generator(self.seed, self.purpose, _EPISODE_NOISE_KEY + e).integers(0, 2**62))
+        noise_seed = int(generator(self.seed, self.purpose, KEYS["episode_noise"] + e).integers(0, 2**62))
         physics.start_episode(x0[0], d0[0], realization, self.l1, noise_seed, self.purpose)
 
     def before_step(self, action: Any, physics: Physics) -> None:

@@ -15,7 +15,7 @@ import torch
 
 from .config import ConfigError
 
-__all__ = ["PURPOSES", "STREAMS", "BATCH_STREAMS", "check_seed", "check_purpose", "rollout_generators",
+__all__ = ["PURPOSES", "STREAMS", "BATCH_STREAMS", "KEYS", "check_seed", "check_purpose", "rollout_generators",
            "batch_generator", "generator", "torch_generator"]
 
 #: What a seed is used for; different purposes never share draws.
@@ -25,6 +25,12 @@ PURPOSES = {"demos": 1, "evaluate": 2, "calibrate": 3, "train": 4, "test": 5, "b
 STREAMS = {"initial": 0, "epistemic": 1}
 #: Independent streams of a whole batch (the Brownian increments, drawn in large blocks).
 BATCH_STREAMS = {"aleatoric": 2, "aleatoric_fine": 3}
+#: The keys of the single generators (``generator(seed, purpose, key)``), each use in a range of its own so that
+#: no two share draws under one purpose: the batch streams at ``"batch" + BATCH_STREAMS[stream]``, the metrics'
+#: and rho's bootstraps, and an environment's episode e at ``"episode_noise" + e`` (above all the others). The
+#: per-rollout streams' keys (i, stream) have two entries and cannot meet these.
+KEYS = {"batch": 1_000_000, "metrics_bootstrap": 2_000_000, "rho_bootstrap": 3_000_000,
+        "episode_noise": 4_000_000}
 
 
 def check_seed(seed: object) -> int:
@@ -57,7 +63,7 @@ def batch_generator(seed: int, stream: str, purpose: str = "evaluate") -> np.ran
     """The Generator of a batch-wide stream (its draws depend on the batch size N)."""
     if stream not in BATCH_STREAMS:
         raise ValueError(f"stream must be one of {', '.join(BATCH_STREAMS)}; got {stream!r}")
-    return generator(seed, purpose, 1_000_000 + BATCH_STREAMS[stream])
+    return generator(seed, purpose, KEYS["batch"] + BATCH_STREAMS[stream])
 
 
 def generator(seed: int, purpose: str, *key: int) -> np.random.Generator:

@@ -121,6 +121,15 @@ def test_each_episode_draws_its_own_brownian_path(monkeypatch):
     for _ in range(3):
         env.reset()
     assert len(seeds) == 3 and len(set(seeds)) == 3, seeds
+    # Under purpose "calibrate" too, episode 0's noise is not drawn from the stream of rho's bootstrap (its key
+    # was the same, 3_000_000 + 0), nor from the metrics' bootstrap under "evaluate".
+    from drsil_mj.seeding import KEYS, generator
+
+    seeds.clear()
+    drsil_env.load(seed=5, time_limit=0.5, purpose="calibrate").reset()
+    drsil_env.load(seed=5, time_limit=0.5).reset()
+    assert seeds[0] != int(generator(5, "calibrate", KEYS["rho_bootstrap"]).integers(0, 2**62))
+    assert seeds[1] != int(generator(5, "evaluate", KEYS["metrics_bootstrap"]).integers(0, 2**62))
 
 
 def test_flat_observation_is_the_planner_state():

@@ -154,10 +154,11 @@ def test_the_interval_is_the_basic_bootstrap_of_the_largest_curve_points(monkeyp
     """On synthetic clouds (the rollouts replaced by Gaussian samples whose distance grows with t), the interval is
     the documented basic bootstrap, replicate for replicate: each replicate resamples the two clouds of every
     initial condition independently (the L1 cloud's indices, then the nominal's) from the stream
-    generator(seed, "calibrate", 3_000_000) and takes the max W2 over the bootstrap_times largest points of each
-    curve; ci95 = (2 rho - q97.5, 2 rho - q2.5) of the replicates, rho_bias_corrected = 2 rho - their mean."""
+    generator(seed, "calibrate", KEYS["rho_bootstrap"]) and takes the max W2 over the bootstrap_times largest
+    points of each curve; ci95 = (2 rho - q97.5, 2 rho - q2.5) of the replicates, rho_bias_corrected = 2 rho -
+    their mean."""
     from drsil_mj.evaluation import l1_bound
-    from drsil_mj.seeding import generator
+    from drsil_mj.seeding import KEYS, generator
 
     T, n, made = 6, 25, {}
 
@@ -174,7 +175,7 @@ def test_the_interval_is_the_basic_bootstrap_of_the_largest_curve_points(monkeyp
     pairs = [(made[s][2], made[s][0]) for s in (4000, 4001)]
     curves = np.array([[empirical_w2(a[:, j], b[:, j]) for j in range(T)] for a, b in pairs])
     assert est.rho == curves.max()
-    rng, tops, boot = generator(4, "calibrate", 3_000_000), [np.argsort(c)[-2:] for c in curves], []
+    rng, tops, boot = generator(4, "calibrate", KEYS["rho_bootstrap"]), [np.argsort(c)[-2:] for c in curves], []
     for _ in range(40):
         best = 0.0
         for (a, b), top in zip(pairs, tops):

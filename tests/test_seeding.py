@@ -66,3 +66,16 @@ def test_a_rollout_s_generator_depends_on_its_index_only():
     for bad in (-1, True, 1.0):
         with pytest.raises(ConfigError, match="start .* must be a non-negative integer"):
             seeding.rollout_generators(3, 1, "initial", "evaluate", start=bad)
+
+
+def test_the_single_generators_keys_lie_in_ranges_of_their_own():
+    """generator(seed, purpose, key) is one stream per key: the batch streams, the two bootstraps and every
+    episode of an environment (episode_noise + e, e >= 0) never share a key, so never share draws."""
+    from drsil_mj.seeding import BATCH_STREAMS, KEYS
+
+    batch = {KEYS["batch"] + s for s in BATCH_STREAMS.values()}
+    singles = batch | {KEYS["metrics_bootstrap"], KEYS["rho_bootstrap"]}
+    assert len(singles) == len(batch) + 2
+    assert KEYS["episode_noise"] > max(singles)  # episode e's key is above every other, for any e >= 0
+    assert np.array_equal(seeding.batch_generator(3, "aleatoric").integers(0, 2**62, 4),
+                          seeding.generator(3, "evaluate", KEYS["batch"] + 2).integers(0, 2**62, 4))

@@ -57,7 +57,7 @@ from ..model import UAVModel
 from ..plant.uav import STATE_GROUPS
 from ..plant.uncertainty import Uncertainty, UncertaintyConfig
 from ..rollout import rollout
-from ..seeding import generator
+from ..seeding import KEYS, generator
 from ..task import TaskConfig
 from .wasserstein import empirical_w2
 
@@ -227,7 +227,7 @@ def estimate_rho(
     rho = float(curves_a.max())
     ci, corrected = (rho, rho), rho
     if cfg.n_bootstrap:
-        rng = generator(seed, "calibrate", 3_000_000)
+        rng = generator(seed, "calibrate", KEYS["rho_bootstrap"])
         boot = np.empty(cfg.n_bootstrap)
         tops = [np.argsort(c)[-cfg.bootstrap_times:] for c in curves_a]
         for b in range(cfg.n_bootstrap):

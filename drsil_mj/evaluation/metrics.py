@@ -50,7 +50,7 @@ import numpy as np
 
 from ..config import check_int
 from ..rollout import Trajectory
-from ..seeding import generator
+from ..seeding import KEYS, generator
 from ..task import TaskConfig
 
 __all__ = ["METRIC_KEYS", "PerRollout", "per_rollout", "summarize", "evaluate_metrics"]
@@ -137,7 +137,7 @@ def summarize(stats: PerRollout, seed: int, n_bootstrap: int = 1000) -> dict[str
     """
     n_bootstrap = check_int("summarize", "n_bootstrap", n_bootstrap, minimum=0)
     n = len(stats.diverged)
-    rng = generator(seed, "evaluate", 2_000_000)
+    rng = generator(seed, "evaluate", KEYS["metrics_bootstrap"])
     idx = rng.integers(0, n, size=(n_bootstrap, n))
     out: dict[str, Any] = {}
     for key, (field, fn) in _STATISTICS.items():
