@@ -1,5 +1,6 @@
 """Distributionally robust TaSIL (eq. 10): the Theorem at rho_L = 0, the inner ascent, the dual update."""
 
+import copy
 import math
 
 import pytest
@@ -98,7 +99,8 @@ def test_inner_maximization_increases_the_inner_objective(p2_policy, p2_data, p,
     linearized = ((g * adversary.mask) ** 2).sum(-1) / (4 * 10.0)
     assert float((end - start).mean().detach()) == pytest.approx(float(linearized.mean().detach()), rel=0.3)
     # at the worst case the imitation errors are larger than at the expert states
-    assert float(adversary.errors(p2_policy, p2_data, res.y, order).sum(0).mean().detach()) > float(start.mean().detach())
+    at_worst = adversary.errors(p2_policy, p2_data, res.y, order).sum(0).mean()
+    assert float(at_worst.detach()) > float(start.mean().detach())
 
 
 def test_transport_grows_with_one_over_gamma(p2_policy, p2_data):
@@ -179,6 +181,32 @@ def test_a_step_that_overshoots_is_halved_until_it_gains():
     assert bool((res.displacement < c * w / (2 * gamma)).all())  # a shorter step than the first one
 
 
+def test_an_ascent_whose_last_step_is_rejected_returns_its_best_point_and_reports_that_point():
+    """The problem of the test above with a single step: the fixed-point step overshoots (relaxed objective
+    0.01 (1 + sin 2.5) - 0.8 x 0.125^2 = 0.0035 < 0.01 at x), there is no step left to halve it, so the ascent
+    returns x itself: displacement, transport and gain 0, not those of the rejected last point. With more steps
+    the reported displacement and inner_end are those of the returned y*."""
+    n, L, c, w, gamma = 2, 5, 0.01, 20.0, 0.8
+    s = torch.zeros(n, L, 16, dtype=torch.float64)
+    s[..., 0] = torch.arange(n * L, dtype=torch.float64).reshape(n, L) * (2 * math.pi / w)  # sin(w x_0) = 0
+    zero = _zero_labels(s)
+    unit = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=torch.float64)
+
+    def policy(y):
+        return c * (1.0 + torch.sin(w * y[..., 0:1])) * unit
+
+    res = WassersteinAdversary(zero, 0, 0.05, steps=1, gamma=gamma, dual_rate=0.0).maximize(policy, zero)
+    assert torch.equal(res.y, s)
+    assert bool((res.displacement == 0).all()) and float(res.transport) == 0.0
+    assert float(res.inner_start) == pytest.approx(c, rel=1e-12)
+    assert float(res.inner_end) == float(res.inner_start)
+    adversary = WassersteinAdversary(zero, 0, 0.05, steps=5, gamma=gamma, dual_rate=0.0)
+    res = adversary.maximize(policy, zero)
+    assert torch.equal(res.displacement, torch.linalg.vector_norm(res.y - s, dim=-1))
+    end = adversary.relaxed_objective(adversary.errors(policy, zero, res.y), res.y, s)
+    assert float(res.inner_end) == pytest.approx(float(end.mean()), rel=1e-12)
+
+
 def test_a_dual_update_step_per_state():
     """log gamma += dual_rate log(displacement / rho_L) per state: a state that did not move keeps its gamma, the
     ratio is clipped to [1/2, 2] (a change of at most 2^dual_rate per update), and gamma stays within gamma_bounds."""
@@ -195,6 +223,58 @@ def test_a_dual_update_step_per_state():
     bounded = WassersteinAdversary(data, 1, rho_L, gamma=4.0, dual_rate=rate, gamma_bounds=(3.0, 5.0))
     bounded.update_dual(result)  # 4 x 2^0.5 = 5.66 is held at 5, 4 x 2^-0.5 = 2.83 at 3
     torch.testing.assert_close(bounded.gamma, expected.clamp(3.0, 5.0), rtol=1e-12, atol=0)
+
+
+def test_a_shared_gamma_follows_the_transport():
+    """gamma_mode = "shared": log gamma += dual_rate log(transport / rho_L) with the transport sqrt(E ||y - x||^2)
+    (the W2 distance the ball bounds), not the mean displacement. Displacements (1.4, 0.2) rho_L have transport
+    exactly rho_L (mean 0.8 rho_L): gamma stays; (2.1, 0.3) rho_L have transport 1.5 rho_L."""
+    rho_L, rate = 0.05, 0.5
+    data = _zero_labels(torch.zeros(1, 2, 16, dtype=torch.float64))
+    zero = torch.zeros((), dtype=torch.float64)
+    for scale, factor in ((1.0, 1.0), (1.5, 1.5**rate)):
+        displacement = scale * rho_L * torch.tensor([[1.4, 0.2]], dtype=torch.float64)
+        transport = (displacement**2).mean().sqrt()
+        result = AscentResult(y=data.s, displacement=displacement, transport=transport, inner_start=zero,
+                              inner_end=zero)
+        adversary = WassersteinAdversary(data, 1, rho_L, gamma=4.0, dual_rate=rate, gamma_mode="shared")
+        adversary.update_dual(result)
+        assert adversary.gamma.shape == (1, 1)
+        assert float(adversary.gamma) == pytest.approx(4.0 * factor, rel=1e-12)
+
+
+@pytest.mark.parametrize("p", [1, 2])
+def test_the_inner_objective_at_x_is_the_mean_per_state_tasil_loss(p2_policy, p2_data, p):
+    """At y = x the relaxed objective is l(x) = sum_j e_j(x), the per-state TaSIL loss summed over the orders:
+    the ascent's inner_start at rho_L > 0, and inner_start = inner_end at rho_L = 0 (no ascent) alike."""
+    expected = tasil_loss(p2_policy, p2_data, p).errors.detach().sum(0).mean()
+    center = WassersteinAdversary(p2_data, p, 0.0).maximize(p2_policy, p2_data)
+    ascent = WassersteinAdversary(p2_data, p, 0.05, steps=1, gamma=10.0, dual_rate=0.0).maximize(p2_policy, p2_data)
+    for value in (center.inner_start, center.inner_end, ascent.inner_start):
+        torch.testing.assert_close(value, expected, rtol=1e-12, atol=0.0)
+
+
+def test_the_ascent_differentiates_in_the_states_alone_and_restores_each_weight_flag(p2_policy, p2_data):
+    """While the ascent runs no weight requires grad (no graph for the weights is built); afterwards each weight is
+    as it was: those that required grad do again, and one frozen by the caller (here the first layer) stays
+    frozen."""
+    policy = copy.deepcopy(p2_policy)
+    policy.net[0].weight.requires_grad_(False)
+    before = [w.requires_grad for w in policy.parameters()]
+    seen = []
+
+    class Recording(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.policy = policy
+
+        def forward(self, s):
+            seen.append(any(w.requires_grad for w in self.parameters()))
+            return self.policy(s)
+
+    WassersteinAdversary(p2_data, 1, 0.05, steps=2, gamma=10.0).maximize(Recording(), p2_data)
+    assert seen and not any(seen)
+    assert [w.requires_grad for w in policy.parameters()] == before and before.count(False) == 1
 
 
 def test_taylor_surrogate_of_the_expert(p2_demos, p2_data):

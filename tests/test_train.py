@@ -204,6 +204,68 @@ def test_same_seed_same_numbers(small_demos):
         assert torch.equal(va, vb), k
 
 
+@pytest.mark.parametrize("method, aggregation, gamma_mode, perturb, objective", [
+    ("tasil", "smooth-max", None, None, None),
+    ("dr-tasil", "smooth-max", "shared", "all", "value"),
+    ("drs-tasil", "mean", "per-state", "position", "loss"),
+])
+def test_each_logged_iteration_is_the_configured_loop_recomputed(small_demos, method, aggregation, gamma_mode,
+                                                                  perturb, objective):
+    """Three iterations replayed from the loop's parts (float64, so to rounding): the initial weights of
+    torch_generator(seed, "train"), AdamW at a constant lr, the loss of eq. (3) / (10) / (15) with the configured
+    aggregation (unset: the default of aggregation_used) and temperature, the adversary with the configured
+    non-default settings at rho_L = rho + rho_a, the dual update after the step, the safety penalty at the expert
+    states (in the loss for drs-tasil only): every logged column and the final weights agree; the lr stays
+    train.lr; the returned policy is in eval mode."""
+    from drsil_mj.learning.dr_tasil import WassersteinAdversary, dr_tasil_loss
+    from drsil_mj.learning.expert_data import ExpertData
+    from drsil_mj.learning.safety import safety_penalty
+    from drsil_mj.learning.tasil import tasil_loss
+    from drsil_mj.model import UAVModel
+    from drsil_mj.planner.policy import MLPPolicy
+    from drsil_mj.seeding import torch_generator
+    from drsil_mj.task import TaskConfig
+
+    robust = {"ascent_steps": 3, "ascent_step_size": 0.5, "gamma": 5.0, "dual_rate": 0.3, "gamma_mode": gamma_mode,
+              "perturb": perturb, "ascent_objective": objective} if gamma_mode else {}
+    cfg = TrainConfig(method=method, iterations=3, lr=3e-3, schedule="constant", temperature=0.02, rho=0.004,
+                      rho_a=0.006, policy=PolicyConfig(dtype="float64"), **robust)
+    run = train(cfg, small_demos, seed=3, progress=False)
+    assert run.rho["rho_L"] == pytest.approx(0.01, rel=1e-12) and not run.policy.training
+    data = ExpertData.from_demonstrations(small_demos, 1, dtype=torch.float64)
+    policy = MLPPolicy.from_demonstrations(cfg.policy, small_demos.s, torch_generator(3, "train"))
+    optimizer = torch.optim.AdamW(policy.parameters(), lr=3e-3, weight_decay=cfg.weight_decay)
+    adversary = None
+    if gamma_mode:
+        adversary = WassersteinAdversary(data, 1, 0.01, steps=3, step_size=0.5, gamma=5.0, dual_rate=0.3,
+                                         gamma_mode=gamma_mode, perturb=perturb, objective=objective)
+    constraints = SafetyConstraints.build(UAVModel(), TaskConfig(), 0.01, cfg.delta_s, dtype=torch.float64)
+    for row in run.log:
+        if adversary is None:
+            terms = tasil_loss(policy, data, 1, aggregation, 0.02)
+        else:
+            terms = dr_tasil_loss(policy, data, adversary, aggregation, 0.02)
+        safety = safety_penalty(policy, data.s, constraints)
+        loss = terms.total + (cfg.safety_weight * safety.penalty if method == "drs-tasil" else 0.0)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        order_0, order_1 = terms.per_order.detach().tolist()
+        expected = {"lr": 3e-3, "loss": float(loss.detach()), "order_0": order_0, "order_1": order_1,
+                    "safety_penalty": float(safety.penalty.detach()),
+                    "margin_max": safety.worst_margin, "violation_fraction": safety.violation_fraction}
+        if adversary is not None:
+            adversary.update_dual(terms.ascent)
+            expected.update(transport=float(terms.ascent.transport), gamma_median=float(adversary.gamma.median()),
+                            inner_gain=float(terms.ascent.inner_end - terms.ascent.inner_start))
+            assert expected["inner_gain"] > 0.0
+        assert set(row) == {"iteration", *expected}
+        for key, value in expected.items():  # measured: bit-equal; 1e-9 leaves room for other kernels
+            assert row[key] == pytest.approx(value, rel=1e-9, abs=1e-15), (row["iteration"], key)
+    for (k, w), w_replay in zip(run.policy.state_dict().items(), policy.state_dict().values()):
+        torch.testing.assert_close(w, w_replay, rtol=1e-9, atol=1e-15, msg=k)
+
+
 def _has_cpp_compiler() -> bool:
     """train()'s own check (train.compile = true on CPU) passes."""
     try:
