@@ -518,6 +518,10 @@ def test_calibrate_hands_its_plant_seed_and_uncertainty_to_the_rho_estimate(tmp_
     assert (c["rho"], c["rho_ci95"], c["rho_bias_corrected"], c["rho_without_l1"], c["rho_floor"]) == (
         0.011, [0.01, 0.012], 0.0105, 0.05, 0.001)
     assert c["rho_L"] == pytest.approx(0.011 + c["rho_a"])
+    # the record says what rho was calibrated under: the run's policy, plant and seed, and every section it reads
+    assert (c["policy"], c["plant"], c["seed"], c["coordinates"]) == ("expert", "mujoco", 4, "position")
+    assert sorted(c["config"]) == ["l1", "rho", "task", "timing", "train", "uav", "uncertainty"]
+    assert c["config"]["timing"]["horizon"] == 1.0 and c["config"]["train"]["rho_a_initial"] == 2
 
 
 def test_calibrate_s_printed_command_keeps_the_run_s_settings_and_sets_rho_itself():
@@ -534,3 +538,109 @@ def test_calibrate_s_printed_command_keeps_the_run_s_settings_and_sets_rho_itsel
     assert train_command(args, 0.1, 0.2) == "drsil-mj train --method drs-tasil --seed 3 --set train.rho=0.1 " \
                                             "--set train.rho_a=0.2"
     assert train_command(args, 0.1, 0.2, "d.npz").startswith("drsil-mj train --method drs-tasil --demos d.npz --seed")
+    args = argparse.Namespace(config="c.toml", seed=3, set=[])  # a seed beside a settings file is kept too
+    assert train_command(args, 0.1, 0.2) == "drsil-mj train --method drs-tasil --config c.toml --seed 3 " \
+                                            "--set train.rho=0.1 --set train.rho_a=0.2"
+
+
+def test_set_values_are_json_where_they_parse_and_strings_otherwise():
+    """--set parses the value as JSON: true is a bool, 3 an int, 1e-3 a float, [8, 8] a list, null None, "ABC"
+    the string ABC (its case kept); what does not parse (True, float64, a path, "half) is the string as typed."""
+    from drsil_mj.presentation.settings import parse_overrides
+
+    got = parse_overrides(["demos.hessian=true", "demos.n_rollouts=3", "train.lr=1e-3", "train.policy.hidden=[8, 8]",
+                           "train.rho_a=null", 'task.name="ABC"', "demos.x=True", "train.policy.dtype=float64",
+                           "mujoco.model_path=/Data/Quad.xml", 'demos.y="half'])
+    assert got == {"demos": {"hessian": True, "n_rollouts": 3, "x": "True", "y": '"half'},
+                   "train": {"lr": 1e-3, "policy": {"hidden": [8, 8], "dtype": "float64"}, "rho_a": None},
+                   "task": {"name": "ABC"}, "mujoco": {"model_path": "/Data/Quad.xml"}}
+    assert type(got["demos"]["n_rollouts"]) is int and type(got["train"]["lr"]) is float
+
+
+def test_settings_of_the_wrong_shape_are_refused_by_name(tmp_path):
+    """A value given where a table is set into, a section that is no table, a file that holds no table of sections
+    and an unknown section are ConfigErrors (not a TypeError, or silently dropped); a .TOML file is TOML."""
+    from drsil_mj.presentation.settings import build, load_settings, merge, parse_overrides
+
+    with pytest.raises(ConfigError, match="reproduce.rho was given a value, not a table"):
+        parse_overrides(["reproduce.rho=1", "reproduce.rho.n_samples=2"])
+    with pytest.raises(ConfigError, match="settings section 'uav' must be a table of fields"):
+        merge({"uav": 1})
+    listed = tmp_path / "c.json"
+    listed.write_text("[1, 2]")
+    with pytest.raises(ConfigError, match="must hold a table of sections"):
+        load_settings(listed)
+    with pytest.raises(ConfigError, match="unknown settings section.s. 'colour'"):
+        build({"colour": {}})
+    upper = tmp_path / "c.TOML"
+    upper.write_text("[uav]\npsi_0 = 0.25\n")
+    assert load_settings(upper) == {"uav": {"psi_0": 0.25}}
+    assert build(merge(load_settings(upper), parse_overrides(["uav.psi_0=0.5"])))["uav"].psi_0 == 0.5  # --set wins
+
+
+def test_the_printed_train_command_names_only_a_demonstrations_file_that_is_there(tmp_path):
+    from drsil_mj.presentation.cmd_calibrate import demos_file
+
+    there = tmp_path / "d.npz"
+    there.write_bytes(b"")
+    assert demos_file({"source": str(there)}) == str(there)
+    assert demos_file({"source": str(tmp_path / "gone.npz")}) is None  # a moved file would make the command fail
+    assert demos_file({"source": str(tmp_path)}) is None and demos_file(None) is None and demos_file({}) is None
+
+
+def test_the_policy_s_rho_a_is_estimated_as_train_estimates_the_expert_s(tmp_path, monkeypatch):
+    """rho_a_policy, for comparison: Proposition 1 under the calibrated policy with [train]'s sizes (rho_a_initial
+    initial conditions x rho_a_noise noise draws), the seed and the run's demonstration law. With the expert
+    standing in for the run's policy it is exactly calibrate's rho_a, and a direct estimate_rho_a's."""
+    from types import SimpleNamespace
+
+    import drsil_mj.evaluation.l1_bound as l1_bound
+    import drsil_mj.learning.checkpoint as checkpoint
+    import drsil_mj.presentation.cli as cli
+    from drsil_mj.initial_conditions import InitialConditionConfig
+    from drsil_mj.learning.rho import estimate_rho_a
+    from drsil_mj.model import UAVModel
+    from drsil_mj.presentation.settings import build
+
+    monkeypatch.setattr(l1_bound, "estimate_rho", lambda model, planner, **kw: SimpleNamespace(
+        rho=0.01, ci95=(0.0, 0.02), rho_bias_corrected=0.01, rho_without_l1=0.05, floor=0.0, to_dict=dict))
+    monkeypatch.setattr(cli, "_load_planner", lambda spec, cfg: cli._expert(cfg))
+    initial = {"angle_range": [2.0, 3.0], "radial_halfwidth": 0.0}
+    monkeypatch.setattr(checkpoint, "load_run_config",
+                        lambda run: {"demos": {"generating_config": {"demos": {"initial": initial}}}})
+    layer = {"train": {"rho_a_initial": 2, "rho_a_noise": 3}, "timing": {"horizon": 1.0}}
+    sets = [f"--set={s}.{f}={v}" for s, fields in layer.items() for f, v in fields.items()]
+    out = tmp_path / "c.json"
+    assert main(["calibrate", "--policy", str(tmp_path / "run"), "--seed", "4", "--out", str(out), *sets]) == 0
+    c = json.loads(out.read_text())
+    cfg = build(layer)
+    direct = estimate_rho_a(UAVModel(cfg["uav"], cfg["timing"]), cli._expert(cfg), task=cfg["task"],
+                            law=InitialConditionConfig.from_dict(initial), n_initial=2, n_noise=3, seed=4,
+                            components=cfg["train"].rho_a_components).to_dict()
+    assert c["rho_a_policy"] == direct and c["rho_a_policy"]["rho_a"] == c["rho_a"]
+
+
+def test_calibrate_s_expert_rho_a_is_drawn_from_the_settings_demonstration_law(tmp_path, monkeypatch):
+    """Under the expert, rho_a's initial conditions follow [demos] initial, as train's own estimate does for the
+    demonstrations it generates under those settings (not the default demonstration law); a train.rho_a in the
+    settings is estimated all the same (the printed command sets the estimate in its place)."""
+    from types import SimpleNamespace
+
+    import drsil_mj.evaluation.l1_bound as l1_bound
+    from drsil_mj.learning.rho import estimate_rho_a
+    from drsil_mj.model import UAVModel
+    from drsil_mj.presentation.cli import _expert
+    from drsil_mj.presentation.settings import build, parse_overrides
+
+    monkeypatch.setattr(l1_bound, "estimate_rho", lambda model, planner, **kw: SimpleNamespace(
+        rho=0.01, ci95=(0.0, 0.02), rho_bias_corrected=0.01, rho_without_l1=0.05, floor=0.0, to_dict=dict))
+    sets = ["train.rho_a_initial=2", "train.rho_a_noise=3", "timing.horizon=1.0", "train.rho_a=0.5",
+            "demos.initial.angle_range=[2, 3]", "demos.initial.radial_halfwidth=0"]
+    out = tmp_path / "c.json"
+    assert main(["calibrate", "--seed", "4", "--out", str(out), *(f"--set={s}" for s in sets)]) == 0
+    c = json.loads(out.read_text())
+    cfg = build(parse_overrides(sets))
+    direct = estimate_rho_a(UAVModel(cfg["uav"], cfg["timing"]), _expert(cfg), task=cfg["task"],
+                            law=cfg["demos"].initial, n_initial=2, n_noise=3, seed=4,
+                            components=cfg["train"].rho_a_components).to_dict()
+    assert c["rho_a"] == direct["rho_a"] != 0.5 and c["rho_L"] == pytest.approx(0.01 + direct["rho_a"])

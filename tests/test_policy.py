@@ -176,3 +176,21 @@ def test_initial_weights_follow_the_fan_in_law():
     # the 68 biases in units of their bounds: both tails reached (each missed with probability 0.9^68 ~ 1e-3)
     biases = torch.cat([m.bias.detach() * np.sqrt(m.in_features) for m in pi.net if isinstance(m, torch.nn.Linear)])
     assert biases.numel() == 68 and biases.min() < -0.8 and biases.max() > 0.8
+
+
+def test_torch_planner_gives_float64_actions_and_a_module_without_tensors_gets_float64_states(demos):
+    """The closed loop is float64: a float32 policy's actions come back as float64 arrays (equal to its own float32
+    output), and a module with neither parameters nor buffers is fed the states in float64, not rounded to
+    float32."""
+    pi = MLPPolicy.from_demonstrations(PolicyConfig(zero_output=False), demos.s, torch_generator(2))
+    out = TorchPlanner(pi).act(demos.s[0])
+    assert pi.net[0].weight.dtype == torch.float32 and out.dtype == np.float64
+    with torch.no_grad():
+        np.testing.assert_array_equal(out, pi(torch.as_tensor(demos.s[0], dtype=torch.float32)).double().numpy())
+
+    class Slice(torch.nn.Module):  # no parameters, no buffers
+        def forward(self, s):
+            return s[:, 12:16]
+
+    s = demos.s[0] + 1e-9  # not representable in float32 at these magnitudes
+    np.testing.assert_array_equal(TorchPlanner(Slice()).act(s), s[:, 12:16])

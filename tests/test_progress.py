@@ -45,3 +45,17 @@ def test_a_notebook_gets_its_progress_widget_without_a_terminal(monkeypatch):
     monkeypatch.setattr(tqdm.autonotebook, "tqdm", type("NotebookTqdm", (), {}))
     monkeypatch.setattr("sys.stderr", io.StringIO())
     assert progress.progress_bar(range(3)).disable is False
+
+
+def test_a_bar_asked_to_be_disabled_stays_disabled_on_a_terminal(monkeypatch):
+    """disable=True (e.g. --no-progress) wins over a terminal; only the default follows where stderr goes."""
+    monkeypatch.setattr("sys.stderr", _Terminal())
+    assert progress.progress_bar(range(3), disable=True).disable is True
+    assert progress.progress_bar(range(3)).disable is False
+
+
+def test_the_bar_follows_stderr_not_stdout(monkeypatch):
+    """The bar is drawn on standard error: stdout on a terminal with stderr redirected to a log draws none."""
+    monkeypatch.setattr("sys.stdout", _Terminal())
+    assert _rollout_stderr(monkeypatch, io.StringIO()) == ""
+    assert progress.progress_bar(range(3)).disable is True

@@ -134,6 +134,9 @@ def test_bad_order_aggregation_and_missing_hessians(p2_policy, p2_data, p2_demos
 def test_expert_data_keeps_rollouts_and_dtype(p2_demos):
     d = ExpertData.from_demonstrations(p2_demos, 1)
     assert d.s.shape == (3, 20, 16) and d.jacobian.shape == (3, 20, 4, 16) and d.s.dtype == torch.float32
+    assert d.hessian is None  # order 1 keeps no Hessians (they are 16x the Jacobians' size), though the data has them
+    with pytest.raises(ValueError, match="no expert label of order 2"):
+        d.label(2)
     np.testing.assert_allclose(d.a.numpy(), p2_demos.a, rtol=1e-6, atol=1e-8)
     assert (d.n_rollouts, d.steps, d.n_samples) == (3, 20, 60)  # n != L, so an axis mix-up shows
     d2 = ExpertData.from_demonstrations(p2_demos, 2, dtype=torch.float32)
