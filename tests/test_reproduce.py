@@ -380,3 +380,75 @@ def test_the_reproduce_verb_hands_its_flags_to_reproduce(tmp_path, monkeypatch):
     r = settings["reproduce"]
     assert (r.n, r.plants, r.video, r.calibrate) == (100, ("linear", "mujoco"), False, True)
     assert kw["seed"] == 0 and kw["out"] == "results/paper" and kw["cache"] is None
+
+
+def test_reproduce_evaluates_each_case_with_its_policy_and_reports_the_runs_it_made(tmp_path, monkeypatch,
+                                                                                      valid_metrics):
+    """reproduce on stand-in stages: each case is evaluated with its own method's policy (the DRS-TaSIL case with
+    the DRS-TaSIL run), at the run's seed, n and n_bootstrap; the summary records the demonstrations as drawn and
+    the DRS-TaSIL run's rho_L (not the TaSIL run's)."""
+    from types import SimpleNamespace
+
+    from drsil_mj import pipeline, reproduce as reproduce_module
+    from drsil_mj.learning import checkpoint
+    from drsil_mj.presentation.settings import build
+
+    evaluated = []
+
+    class Stages:
+        def __init__(self, cfg, stages, log=print):
+            self.cfg, self.task = cfg, cfg["task"]
+
+        def demos(self, seed):
+            return (None, None, {"demos": {"seed": seed, "as": "drawn"}})
+
+        def train(self, train_cfg, demos, seed, name="train"):
+            return train_cfg.method, tmp_path / name / "run"
+
+        def calibrate(self, policy, run, demos, seed, rho_config=None):
+            return {"rho": 0.123}
+
+        def evaluate(self, policy, run, case, *, plant, n, seed, n_bootstrap=1000, name=None):
+            evaluated.append((case.name, policy, run.parent.name, plant, n, seed, n_bootstrap))
+            return SimpleNamespace(metrics=valid_metrics(n, seed))
+
+    monkeypatch.setattr(pipeline, "Experiment", Stages)
+    monkeypatch.setattr(checkpoint, "load_run_config", lambda d: {"rho": {"run": d.parent.name}})
+    monkeypatch.setattr(reproduce_module, "_write_report",
+                        lambda tmp, summary, *a: (tmp / "summary.json").write_text("{}"))
+    settings = build({"reproduce": {"plants": ["linear"], "n": 5, "n_bootstrap": 7}})
+    summary = reproduce_module.reproduce(settings, out=tmp_path / "out", seed=3, log=lambda m: None)
+    assert evaluated == [("tasil_nominal", "tasil", "train-tasil", "linear", 5, 3, 7),
+                         ("tasil_uncertain", "tasil", "train-tasil", "linear", 5, 3, 7),
+                         ("tasil_l1_uncertain", "tasil", "train-tasil", "linear", 5, 3, 7),
+                         ("drs_tasil_l1_uncertain", "drs-tasil", "train-drs", "linear", 5, 3, 7)]
+    assert summary["config"]["demos"] == {"seed": 3, "as": "drawn"}
+    assert summary["config"]["rho_L"] == {"run": "train-drs"}
+
+
+def test_reproduce_refuses_before_work_what_its_stages_could_not_run(tmp_path, monkeypatch):
+    """Before any stage: a calibrated rho on other coordinates than train's rho_a (they are added), and a rigid
+    body whose backend the installed MuJoCo lacks (only when the rigid body is among the plants); with
+    calibration off, the coordinates are not compared."""
+    from drsil_mj import pipeline, reproduce as reproduce_module
+    from drsil_mj.plant import mujoco
+    from drsil_mj.presentation.settings import build
+
+    class Stages:
+        def __init__(self, *a, **kw):
+            raise AssertionError("no stage may run")
+
+    def no_backend(config):
+        raise ConfigError("no backend")
+
+    monkeypatch.setattr(pipeline, "Experiment", Stages)
+    monkeypatch.setattr(mujoco, "check_backend", no_backend)
+    full = {"plants": ["linear"], "rho": {"coordinates": "full"}}
+    with pytest.raises(ConfigError, match="reproduce.rho.coordinates = 'full' needs train.rho_a_components"):
+        reproduce_module.reproduce(build({"reproduce": full}), out=tmp_path / "out", log=lambda m: None)
+    with pytest.raises(ConfigError, match="no backend"):
+        reproduce_module.reproduce(build({}), out=tmp_path / "out", log=lambda m: None)
+    with pytest.raises(AssertionError, match="no stage may run"):  # past both checks
+        reproduce_module.reproduce(build({"reproduce": {**full, "calibrate": False}}), out=tmp_path / "out",
+                                   log=lambda m: None)
+    assert not (tmp_path / "out").exists()

@@ -591,3 +591,37 @@ def test_an_evaluation_is_keyed_on_its_policy_case_l1_and_timestep_and_a_calibra
     for e in (exp(), exp(), exp(uncertainty={"amplitude_scale": 2.0}), exp(l1={"omega": 10.0})):
         e.calibrate(None, a, demos, 0)
     assert _outcomes(log, "calibrate") == ["done", "reusing", "done", "done"]
+
+
+def test_a_calibration_is_keyed_on_its_seed_an_evaluation_on_its_n_and_a_training_on_its_demonstrations(
+        tmp_path, monkeypatch):
+    """Another seed of rho's Monte Carlo is another calibration; another number of rollouts another evaluation;
+    other demonstrations (another demos stage's inputs) another training run. The same inputs again, a reuse."""
+    from drsil_mj.evaluation import l1_bound
+    from drsil_mj.evaluation.cases import PAPER_CASES
+    from drsil_mj.learning import checkpoint
+    from drsil_mj.learning import train as train_module
+    from drsil_mj.pipeline import Experiment
+    from drsil_mj.presentation.settings import build
+
+    _fake_evaluations(monkeypatch)
+    monkeypatch.setattr(l1_bound, "estimate_rho", lambda *a, **kw: SimpleNamespace(to_dict=lambda: {"rho": 0.1}))
+    monkeypatch.setattr(train_module, "train", lambda cfg, data, *, seed, out, **kw: out.mkdir(parents=True))
+    monkeypatch.setattr(checkpoint, "load_policy", lambda run: "policy")
+    log: list[str] = []
+    exp = Experiment(build({}), StageCache(tmp_path / "c", log=log.append), log=lambda m: None)
+    run = tmp_path / "train-a" / "run"
+    demos = (None, tmp_path / "demos.npz", {"demos": {"seed": 0}})
+    for seed in (0, 0, 1):
+        exp.calibrate(None, run, demos, seed)
+    assert _outcomes(log, "calibrate") == ["done", "reusing", "done"]
+    for n in (2, 2, 3):
+        exp.evaluate(None, run, PAPER_CASES[0], plant="linear", n=n, seed=0, n_bootstrap=0)
+    assert _outcomes(log, "evaluate") == ["done", "reusing", "done"]
+    for d in (demos, demos, (None, tmp_path / "demos.npz", {"demos": {"seed": 1}})):
+        exp.train(exp.cfg["train"], d, 0)
+    assert _outcomes(log, "train") == ["done", "reusing", "done"]
+    # the demonstrations are drawn with the training seed asked for (not demos.seed's default)
+    small = Experiment(build({"demos": {"n_rollouts": 1, "steps": 3}}), StageCache(tmp_path / "d", log=log.append),
+                       log=lambda m: None)
+    assert small.demos(3)[2]["demos"]["seed"] == 3 and small.cfg["demos"].seed != 3

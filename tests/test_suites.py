@@ -372,3 +372,102 @@ def test_the_bench_verb_hands_its_flags_to_run_suite(tmp_path, monkeypatch):
     assert main(["bench", "rho_sweep", "--out", str(tmp_path / "o")]) == 0
     ((suite, kw),) = calls
     assert suite == su.load_suite("rho_sweep") and kw["out"] == str(tmp_path / "o") and kw["cache"] is None
+
+
+def test_bench_merges_overrides_over_the_suite_and_runs_each_row_on_its_plant_and_condition(tmp_path, monkeypatch,
+                                                                                              valid_metrics):
+    """run_suite on stand-in stages: --set / --config win over the suite's [settings]; each row is evaluated on
+    its own plant and under its own condition ("uncertain" without L1-DRAC); a suite of non-robust methods
+    calibrates nothing (and so accepts a train.rho given on top)."""
+    from drsil_mj import pipeline, suites
+    from drsil_mj.learning import checkpoint
+
+    built, calls = [], []
+
+    class Stages:
+        def __init__(self, cfg, stages, log=print):
+            self.cfg = cfg
+            built.append(cfg)
+
+        def demos(self, seed):
+            return ("demos", seed)
+
+        def train(self, train_cfg, demos, seed, name="train"):
+            calls.append(("train", train_cfg.method, train_cfg.iterations, train_cfg.rho))
+            return train_cfg.method, tmp_path / train_cfg.method / "run"
+
+        def calibrate(self, *a, **kw):
+            calls.append(("calibrate",))
+            return {"rho": 0.5}
+
+        def evaluate(self, policy, run, case, *, plant, n, seed, **kw):
+            calls.append(("evaluate", policy, case.name, case.uncertain, case.l1, plant))
+            return SimpleNamespace(metrics=valid_metrics(n, seed))
+
+    monkeypatch.setattr(pipeline, "Experiment", Stages)
+    monkeypatch.setattr(checkpoint, "load_run_config", lambda d: {})
+    monkeypatch.setattr(suites, "_suite_figures", lambda *a: None)
+    p = _write(tmp_path, 'name = "x"\nplants = ["linear", "mujoco"]\nn = 2\ntraining_seeds = [0]\n'
+                         'policies = ["tasil"]\nconditions = ["nominal", "uncertain"]\n'
+                         '[settings]\ntrain = { iterations = 20, lr = 2e-3 }\n')
+    suite = load_suite(p)
+    assert [(r.name, r.uncertain, r.l1) for r in suite.runs] == [("tasil_nominal", False, False),
+                                                                  ("tasil_uncertain", True, False)]
+    summary = suites.run_suite(suite, out=tmp_path / "out", log=lambda m: None,
+                               overrides={"train": {"iterations": 5, "rho": 0.07}})
+    (cfg,) = built
+    assert (cfg["train"].iterations, cfg["train"].lr, cfg["train"].rho) == (5, 2e-3, 0.07)  # --set over [settings]
+    assert calls == [("train", "tasil", 5, 0.07), ("evaluate", "tasil", "tasil_nominal", False, False, "linear"),
+                     ("evaluate", "tasil", "tasil_nominal", False, False, "mujoco"),
+                     ("train", "tasil", 5, 0.07), ("evaluate", "tasil", "tasil_uncertain", True, False, "linear"),
+                     ("evaluate", "tasil", "tasil_uncertain", True, False, "mujoco")]  # no calibration
+    assert [(r["case"], r["plant"]) for r in summary["cases"]] == [
+        ("tasil_nominal", "linear"), ("tasil_nominal", "mujoco"), ("tasil_uncertain", "linear"),
+        ("tasil_uncertain", "mujoco")]
+
+
+def test_overrides_are_checked_where_they_run(tmp_path, monkeypatch):
+    """check_overrides: a calibrating robust suite refuses a rho.coordinates that train's rho_a cannot be added
+    to; a suite of non-robust methods calibrates nothing and takes train.rho; the rigid body's backend is checked
+    (before any work) only for a suite that runs it."""
+    from drsil_mj.plant import mujoco
+    from drsil_mj.suites import check_overrides
+
+    robust = load_suite(_write(tmp_path, 'name = "x"\nplants = ["linear"]\npolicies = ["drs-tasil"]\n'))
+    with pytest.raises(ConfigError, match="rho.coordinates = 'full' needs train.rho_a_components"):
+        check_overrides(robust, {"rho": {"coordinates": "full"}})
+    check_overrides(robust, {"rho": {"coordinates": "full"}, "train": {"rho_a_components": "state"}})
+    plain = load_suite(_write(tmp_path, 'name = "x"\nplants = ["linear"]\npolicies = ["bc", "tasil"]\n'))
+    check_overrides(plain, {"train": {"rho": 0.05}, "rho": {"coordinates": "full"}})
+
+    def no_backend(config):
+        raise ConfigError("no backend")
+
+    monkeypatch.setattr(mujoco, "check_backend", no_backend)
+    check_overrides(plain, {})
+    rigid = load_suite(_write(tmp_path, 'name = "x"\nplants = ["mujoco"]\npolicies = ["tasil"]\n'))
+    with pytest.raises(ConfigError, match="no backend"):
+        check_overrides(rigid, {})
+
+
+def test_the_figures_of_a_suite_group_by_the_other_swept_keys_and_fig1_needs_a_paper_case(tmp_path, monkeypatch):
+    """A two-key sweep's lines are split by the key not on the x axis; without a sweep, Fig. 1 is drawn only
+    for a suite that runs one of the paper's cases."""
+    from drsil_mj.presentation import figures
+    from drsil_mj.suites import _suite_figures
+
+    drawn, saved = [], []
+    monkeypatch.setattr(figures, "sweep_figure", lambda rows, x, metrics, **kw: drawn.append(kw))
+    monkeypatch.setattr(figures, "seeds_figure", lambda *a, **kw: None)
+    monkeypatch.setattr(figures, "paper_figure", lambda *a, **kw: None)
+    monkeypatch.setattr(figures, "save", lambda fig, path: saved.append(Path(path).name))
+    two = load_suite(_write(tmp_path, 'name = "x"\nplants = ["linear"]\npolicies = ["tasil"]\n[sweep]\n'
+                                      '"train.lr" = [1e-3, 2e-3]\n"train.weight_decay" = [0.0, 1e-2]\n'))
+    _suite_figures(tmp_path, two, [], {}, None)
+    assert drawn[0]["group_keys"] == ["train.weight_decay"]
+    for runs, names in (('policies = ["bc"]\nconditions = ["nominal"]', ["x.png"]),
+                        ('cases = ["tasil_nominal"]', ["x.png", "fig1_linear.png"])):
+        saved.clear()
+        suite = load_suite(_write(tmp_path, f'name = "x"\nplants = ["linear"]\n{runs}\n'))
+        _suite_figures(tmp_path, suite, [], {"linear": {r.name: None for r in suite.runs}}, None)
+        assert saved == names
