@@ -119,10 +119,12 @@ def test_l1_drac_restarts_for_a_rollout_parked_after_a_divergence(model, monkeyp
 
 
 @pytest.mark.parametrize("plant", ["linear", "mujoco"])
-def test_a_planners_non_finite_action_is_flagged_and_named(plant):
+def test_a_planners_non_finite_action_is_flagged_and_named(plant, tmp_path, monkeypatch):
     """A NaN from the planner diverges that rollout on either plant, from the first physics step it reaches,
     and a PlannerOutputWarning names the planner as the cause, with the rollout and the tick."""
     import warnings
+
+    monkeypatch.chdir(tmp_path)  # MuJoCo logs the NaN control to MUJOCO_LOG.TXT in the working directory
 
     import torch
 
