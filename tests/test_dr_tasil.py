@@ -156,20 +156,26 @@ def _zero_labels(s):
                       jacobian=torch.zeros(n, L, 4, 16, dtype=s.dtype))
 
 
-def test_a_step_that_overshoots_is_halved_until_it_gains():
-    """The safeguard of the ascent. With e_0(y) = c (1 + sin(w y_0)) (the policy's error against an expert surrogate
-    that is zero) and gamma = 0.8, the fixed-point step from x moves y_0 by c w / (2 gamma) = 0.125, past the sine's
-    crest at pi / (2 w) = 0.079, and lowers the relaxed objective; halved once (0.0625) it gains. Without the halving
-    every step would repeat the same overshoot, be undone, and the ascent would end at x."""
-    n, L, c, w, gamma = 2, 5, 0.01, 20.0, 0.8
+def _sine_crest():
+    """The ascent's overshoot problem: states on the zeros of sin(w x_0) (2 x 5 of them), zero expert labels and a
+    policy whose error is e_0(y) = c (1 + sin(w y_0)); returns c, w, gamma = 0.8, the states, labels and policy."""
+    n, L, c, w = 2, 5, 0.01, 20.0
     s = torch.zeros(n, L, 16, dtype=torch.float64)
     s[..., 0] = torch.arange(n * L, dtype=torch.float64).reshape(n, L) * (2 * math.pi / w)  # sin(w x_0) = 0
-    zero = _zero_labels(s)
     unit = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=torch.float64)
 
     def policy(y):
         return c * (1.0 + torch.sin(w * y[..., 0:1])) * unit
 
+    return c, w, 0.8, s, _zero_labels(s), policy
+
+
+def test_a_step_that_overshoots_is_halved_until_it_gains():
+    """The safeguard of the ascent. With e_0(y) = c (1 + sin(w y_0)) (the policy's error against an expert surrogate
+    that is zero) and gamma = 0.8, the fixed-point step from x moves y_0 by c w / (2 gamma) = 0.125, past the sine's
+    crest at pi / (2 w) = 0.079, and lowers the relaxed objective; halved once (0.0625) it gains. Without the halving
+    every step would repeat the same overshoot, be undone, and the ascent would end at x."""
+    c, w, gamma, s, zero, policy = _sine_crest()
     adversary = WassersteinAdversary(zero, 0, 0.05, gamma=gamma, dual_rate=0.0)
     start = adversary.relaxed_objective(adversary.errors(policy, zero, s), s, s)
     first = s.clone()
@@ -186,15 +192,7 @@ def test_an_ascent_whose_last_step_is_rejected_returns_its_best_point_and_report
     0.01 (1 + sin 2.5) - 0.8 x 0.125^2 = 0.0035 < 0.01 at x), there is no step left to halve it, so the ascent
     returns x itself: displacement, transport and gain 0, not those of the rejected last point. With more steps
     the reported displacement and inner_end are those of the returned y*."""
-    n, L, c, w, gamma = 2, 5, 0.01, 20.0, 0.8
-    s = torch.zeros(n, L, 16, dtype=torch.float64)
-    s[..., 0] = torch.arange(n * L, dtype=torch.float64).reshape(n, L) * (2 * math.pi / w)  # sin(w x_0) = 0
-    zero = _zero_labels(s)
-    unit = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=torch.float64)
-
-    def policy(y):
-        return c * (1.0 + torch.sin(w * y[..., 0:1])) * unit
-
+    c, w, gamma, s, zero, policy = _sine_crest()
     res = WassersteinAdversary(zero, 0, 0.05, steps=1, gamma=gamma, dual_rate=0.0).maximize(policy, zero)
     assert torch.equal(res.y, s)
     assert bool((res.displacement == 0).all()) and float(res.transport) == 0.0

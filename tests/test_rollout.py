@@ -17,6 +17,23 @@ class Constant:
         return np.broadcast_to(self.a, (s.shape[0], 4)).copy()
 
 
+class NaNAtThirdTick:
+    """Zero actions, except a NaN thrust reference for rollout ``row`` at the third planner tick (tick 2)."""
+
+    def __init__(self, row):
+        self.row = row
+
+    def reset(self, n):
+        self.k = 0
+
+    def act(self, s):
+        self.k += 1
+        a = np.zeros((s.shape[0], 4))
+        if self.k == 3:
+            a[self.row, 0] = np.nan
+        return a
+
+
 def test_planner_runs_every_period_and_reference_is_held(model, rng):
     n = 3
     x0 = np.zeros((n, 12))
@@ -124,8 +141,6 @@ def test_a_planners_non_finite_action_is_flagged_and_named(plant, tmp_path, monk
     and a PlannerOutputWarning names the planner as the cause, with the rollout and the tick."""
     import warnings
 
-    monkeypatch.chdir(tmp_path)  # MuJoCo logs the NaN control to MUJOCO_LOG.TXT in the working directory
-
     import torch
 
     from drsil_mj.model import UAVModel
@@ -133,22 +148,12 @@ def test_a_planners_non_finite_action_is_flagged_and_named(plant, tmp_path, monk
     from drsil_mj.rollout import PlannerOutputWarning
     from drsil_mj.timing import TimingConfig
 
-    class NaNAtThirdTick:
-        def reset(self, n):
-            self.k = 0
-
-        def act(self, s):
-            self.k += 1
-            a = np.zeros((s.shape[0], 4))
-            if self.k == 3:
-                a[1, 0] = np.nan
-            return a
-
+    monkeypatch.chdir(tmp_path)  # MuJoCo logs the NaN control to MUJOCO_LOG.TXT in the working directory
     model = UAVModel(UAVConfig(), TimingConfig(horizon=1.0))
     x0 = np.zeros((3, 12))
     x0[:, 2] = 1.0
     with pytest.warns(PlannerOutputWarning, match=r"in 1 of 3 rollouts \(first at t = 0.2 s, rollout 1\)"):
-        tr = rollout(model, NaNAtThirdTick(), x0, plant=plant)
+        tr = rollout(model, NaNAtThirdTick(1), x0, plant=plant)
     assert tr.diverged.tolist() == [False, True, False]
     first = 1 + 2 * model.timing.steps_per_planner * tr.substeps  # the first physics step of tick 2's period
     assert tr.diverged_step[1] == first and np.isfinite(tr.x[1, :first]).all()
@@ -291,26 +296,15 @@ def test_a_planners_nan_after_the_plant_diverged_is_not_blamed_on_the_planner():
     from drsil_mj.rollout import PlannerOutputWarning
     from drsil_mj.timing import TimingConfig
 
-    class NaNAtTick2:
-        def reset(self, n):
-            self.k = 0
-
-        def act(self, s):
-            self.k += 1
-            a = np.zeros((s.shape[0], 4))
-            if self.k == 3:
-                a[0, 0] = np.nan
-            return a
-
     model = UAVModel(UAVConfig(), TimingConfig(horizon=1.0))
     x0 = np.zeros((2, 12))
     x0[:, 2] = 1.0
     with warnings.catch_warnings():
         warnings.simplefilter("error", PlannerOutputWarning)
-        tr = rollout(model, NaNAtTick2(), x0, plant=Substepped(model, 2, kick=40))
+        tr = rollout(model, NaNAtThirdTick(0), x0, plant=Substepped(model, 2, kick=40))
     assert tr.diverged.tolist() == [True, False] and tr.diverged_step[0] == 40
     with pytest.warns(PlannerOutputWarning, match=r"in 1 of 2 rollouts \(first at t = 0.2 s, rollout 0\)"):
-        tr = rollout(model, NaNAtTick2(), x0, plant=Substepped(model, 2))
+        tr = rollout(model, NaNAtThirdTick(0), x0, plant=Substepped(model, 2))
     assert tr.diverged.tolist() == [True, False] and tr.diverged_step[0] == 41
 
 
