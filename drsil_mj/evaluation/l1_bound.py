@@ -16,8 +16,9 @@ c_j on the position, and W2 of the position is the bound that the CVaR constrain
 projection is 1-Lipschitz, so a full-state bound is valid but only more conservative). The
 full-state distance mixes m, m/s, rad and rad/s and is dominated by the body-rate noise and by
 the body-rate transient when the epistemic disturbance switches on at t = 0: measured with the
-expert (n_samples = 200), full state 0.43 with L1-DRAC vs 0.39 without, position 0.037 vs 0.077;
-a full-state rho_L ~ 0.5 would tighten x <= 0.8 by ~2 m and leave no feasible circle. (Training uses
+expert (n_samples = 200, n_initial = 4, seed 0), full state 0.72 with L1-DRAC vs 0.73 without, position
+0.041 vs 0.082 (the full-state maximum at t = 0.2 s, 0.30 after the first second);
+a full-state rho_L ~ 0.7 would tighten x <= 0.8 by ~3 m and leave no feasible circle. (Training uses
 the same rho_L as the radius of eq. 10's balls, where the adversary moves the whole state: those balls
 are position-sized too.)
 
