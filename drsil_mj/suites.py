@@ -157,16 +157,21 @@ def _check_unused(where: str, calibrates: bool, sources: list[tuple[str, Mapping
 
 
 def resolve_suite_path(spec: "str | os.PathLike[str]") -> Path:
-    """A suite name (``benchmarks/<name>.toml``) or a path to a TOML file."""
+    """A suite name (``benchmarks/<name>.toml``) or a path to a TOML file.
+
+    A directory of the same name (``results/paper/``, what ``reproduce`` writes, seen from ``results/``) does not
+    hide the shipped suite: only a file is taken as a path."""
     p = Path(spec)
-    if p.suffix == ".toml" or p.exists():
+    if p.suffix == ".toml" or p.is_file():
         if not p.is_file():
-            raise ConfigError(f"suite file {p} does not exist")
+            raise ConfigError(f"suite file {p} is a directory, not a file" if p.is_dir()
+                              else f"suite file {p} does not exist")
         return p
     cand = SUITES_DIR / f"{spec}.toml"
     if not cand.is_file():
         known = sorted(f.stem for f in SUITES_DIR.glob("*.toml"))
-        raise ConfigError(f"unknown suite {str(spec)!r}; known: {', '.join(known)} (or give a .toml path)")
+        there = f" ({p} is a directory, not a suite file)" if p.is_dir() else ""
+        raise ConfigError(f"unknown suite {str(spec)!r}{there}; known: {', '.join(known)} (or give a .toml path)")
     return cand
 
 

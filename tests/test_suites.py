@@ -471,3 +471,17 @@ def test_the_figures_of_a_suite_group_by_the_other_swept_keys_and_fig1_needs_a_p
         suite = load_suite(_write(tmp_path, f'name = "x"\nplants = ["linear"]\n{runs}\n'))
         _suite_figures(tmp_path, suite, [], {"linear": {r.name: None for r in suite.runs}}, None)
         assert saved == names
+
+
+def test_a_directory_named_like_a_shipped_suite_does_not_hide_it(tmp_path, monkeypatch):
+    """`drsil-mj bench paper` from a folder that holds a `paper/` directory (e.g. `results/`, where reproduce
+    writes `results/paper/`) runs the shipped suite; a directory is never read as a suite file."""
+    (tmp_path / "paper").mkdir()
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "dir.toml").mkdir()
+    monkeypatch.chdir(tmp_path)
+    assert load_suite("paper").path == SUITES_DIR / "paper.toml"
+    with pytest.raises(ConfigError, match=r"unknown suite 'mine' \(mine is a directory, not a suite file\); known"):
+        load_suite("mine")
+    with pytest.raises(ConfigError, match="dir.toml is a directory, not a file"):
+        load_suite("dir.toml")
