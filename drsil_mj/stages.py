@@ -136,6 +136,8 @@ class StageCache:
     def __init__(self, root: "str | os.PathLike[str]", log: Callable[[str], None] = print) -> None:
         self.root = Path(root)
         self.log = log
+        # Wall seconds per stage name, summed over the stages of that name (a suite runs many "train" and
+        # "evaluate" stages); a reused stage adds 0.
         self.timings: dict[str, float] = {}
         self.out: "Path | None" = None  # the results directory of the run (for_results), swept under the lock
 
@@ -197,7 +199,7 @@ class StageCache:
             damage = _damage(final)
             if damage is None:
                 self.log(f"[{name}] reusing {final}")
-                self.timings[name] = 0.0
+                self.timings.setdefault(name, 0.0)
                 return final
             self.log(f"[{name}] not reusing {final}: {damage}; computing it again")
             shutil.rmtree(final)
@@ -212,7 +214,7 @@ class StageCache:
                 shutil.rmtree(tmp)
             else:
                 os.replace(tmp, final)
-        self.timings[name] = elapsed
+        self.timings[name] = self.timings.get(name, 0.0) + elapsed
         self.log(f"[{name}] done in {elapsed:.1f} s")
         return final
 

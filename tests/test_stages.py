@@ -625,3 +625,17 @@ def test_a_calibration_is_keyed_on_its_seed_an_evaluation_on_its_n_and_a_trainin
     small = Experiment(build({"demos": {"n_rollouts": 1, "steps": 3}}), StageCache(tmp_path / "d", log=log.append),
                        log=lambda m: None)
     assert small.demos(3)[2]["demos"]["seed"] == 3 and small.cfg["demos"].seed != 3
+
+
+def test_timings_sum_the_stages_of_one_name(tmp_path, monkeypatch):
+    """bench runs many stages named "train" and "evaluate": its timings.json must hold their total wall time,
+    not the last one's (a reused stage adds nothing). The clock is stood in: each stage takes 1, 2, 3 s."""
+    import drsil_mj.stages as stages
+
+    ticks = iter([0.0, 1.0, 10.0, 12.0, 20.0, 23.0])
+    monkeypatch.setattr(stages.time, "perf_counter", lambda: next(ticks))
+    cache = StageCache(tmp_path, log=lambda m: None)
+    for n in (1, 2, 3):
+        cache.run("evaluate", {"n": n}, lambda tmp: (tmp / "x").write_text("x"))
+    cache.run("evaluate", {"n": 1}, lambda tmp: (tmp / "x").write_text("x"))  # reused: no clock read, adds 0
+    assert cache.timings == {"evaluate": 6.0}
