@@ -98,7 +98,8 @@ def check_int(owner: str, field: str, value: Any, *, minimum: int = 1) -> int:
 
 
 def check_sequence(owner: str, field: str, value: Any, form: str) -> tuple:
-    """``value`` as a tuple; it must be a list or tuple (a number, string or None is an error; ``form``: e.g. (x, y))."""
+    """``value`` as a tuple; it must be a list or tuple (a number, string or None is an error; ``form``: e.g.
+    (x, y))."""
     if isinstance(value, np.ndarray):
         value = value.tolist()
     if not isinstance(value, (list, tuple)):
@@ -153,6 +154,9 @@ def _coerce(tp: Any, value: Any, where: str = "") -> Any:
         return tuple(_coerce(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value))) + tuple(
             value[len(args):])  # a wrong length is left to the config's own check, which says what it holds
     if origin is typing.Union:
+        if type(None) in typing.get_args(tp) and isinstance(value, str) and value.lower() in ("none", "null", "nil"):
+            raise ConfigError(f"{where} may be unset, written null (JSON, e.g. --set section.field=null), not the "
+                              f"string {value!r}")
         for arg in typing.get_args(tp):
             if arg is type(None) and value is None:
                 return None
@@ -191,6 +195,12 @@ class Config:
                 # A nested config's table changes the fields it names; the others keep the field's default
                 # (e.g. ReproduceConfig.rho, whose sizes differ from RhoConfig's own defaults).
                 v = {**defaults[k].to_dict(), **v}
+            elif isinstance(defaults.get(k), Config) and not isinstance(v, Config):
+                nested = type(defaults[k])
+                raise ConfigError(
+                    f"{cls.__name__}.{k} is a table of {nested.__name__} fields ({', '.join(nested.field_names())}), "
+                    f"got {v!r}; set one field with one more dot (e.g. --set SECTION.{k}."
+                    f"{nested.field_names()[0]}=VALUE)")
             kwargs[k] = _coerce(hints.get(k, Any), v, f"{cls.__name__}.{k}")
         return cls(**kwargs)
 

@@ -181,3 +181,27 @@ def test_a_list_of_the_wrong_length_is_refused_not_truncated():
         TaskConfig.from_dict({"center": [0.0, 0.0, 1.0]})
     with pytest.raises(ConfigError, match="InitialConditionConfig.angle_range must be"):
         InitialConditionConfig.from_dict({"angle_range": [0.0, 1.0, 2.0]})
+
+
+def test_a_nested_config_given_a_value_says_it_is_a_table_of_fields():
+    """`--set reproduce.rho=5` (or `train.policy = 3` in a file): the message names the nested config's fields
+    and how to set one, not only the class the value should have been."""
+    from drsil_mj.reproduce import ReproduceConfig
+
+    with pytest.raises(ConfigError, match=r"ReproduceConfig\.rho is a table of RhoConfig fields \(n_samples, "
+                                          r".*got 5; set one field with one more dot \(e\.g\. --set SECTION\.rho\."
+                                          r"n_samples=VALUE\)"):
+        ReproduceConfig.from_dict({"rho": 5})
+    assert ReproduceConfig.from_dict({"rho": {"n_samples": 7}}).rho.n_samples == 7
+
+
+def test_an_optional_field_given_the_string_none_is_told_to_write_null():
+    """`--set train.rho_a=none` reached the field as the string 'none' and was refused as "not a finite real
+    number", without a word about the allowed unset value; null (or a number) is taken."""
+    from drsil_mj.learning.train import TrainConfig
+
+    for word in ("none", "None", "NULL"):
+        with pytest.raises(ConfigError, match=rf"TrainConfig\.rho_a may be unset, written null .*string '{word}'"):
+            TrainConfig.from_dict({"rho_a": word})
+    assert TrainConfig.from_dict({"rho_a": None}).rho_a is None
+    assert TrainConfig.from_dict({"rho_a": 0.02}).rho_a == 0.02
