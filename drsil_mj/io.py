@@ -171,9 +171,27 @@ def _made_by(directory: Path) -> Optional[str]:
 
 def check_cache_directory(cache: "str | os.PathLike[str]", out: Path) -> Path:
     """A stage cache for a run that replaces ``out``: a directory path, and not ``out`` or inside it (the
-    cache would go with the replaced directory, and its files would bar the replacement)."""
+    cache would go with the replaced directory, and its files would bar the replacement). Nor the current
+    directory or one above it, nor a folder that holds files but is not a stage cache (neither the ``.lock`` of
+    a run nor a ``<stage>-<key>`` folder): the stage folders would land among someone's files, and the cache is
+    a folder to delete whenever one likes."""
     c = check_output_directory(cache, "--cache")
     if c.resolve() == out.resolve() or out.resolve() in c.resolve().parents:
         raise ConfigError(f"--cache {c} lies inside --out {out}, which the run replaces as a whole; put the cache "
                           "elsewhere (default: <out>/../.cache/<out name>)")
+    here = Path.cwd().resolve()
+    if c.resolve() == here or c.resolve() in here.parents:
+        raise ConfigError(f"--cache {c} is the current directory or above it; name a folder of the cache's own "
+                          "(default: <out>/../.cache/<out name>)")
+    if c.is_dir() and any(c.iterdir()) and not _is_stage_cache(c):
+        raise ConfigError(f"--cache {c} holds files but is not a stage cache (no .lock, no <stage>-<key> folder); "
+                          "name a new or empty folder, or an earlier run's cache")
     return c
+
+
+def _is_stage_cache(directory: Path) -> bool:
+    """Whether ``directory`` holds what a run's stage cache holds: its lock, or a stage folder (name-<16 hex>)."""
+    import re
+
+    return (directory / ".lock").is_file() or any(
+        p.is_dir() and re.fullmatch(r".+-[0-9a-f]{16}", p.name) for p in directory.iterdir())

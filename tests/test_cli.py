@@ -12,6 +12,7 @@ from drsil_mj.config import ConfigError
 from drsil_mj.control.l1_drac import L1Config
 from drsil_mj.demos import Demonstrations
 from drsil_mj.presentation.cli import main
+from drsil_mj.plant.uncertainty import UncertaintyConfig
 
 
 def test_model_json(capsys):
@@ -54,6 +55,19 @@ def test_evaluate_expert_nominal(tmp_path, capsys):
         assert f["positions"].shape == (4, 301, 3)
 
 
+def test_evaluate_names_the_diverged_rollouts_in_its_table_and_on_stderr(tmp_path, capsys):
+    """A run whose rollouts diverge (the sinusoids scaled by 100 push the linear plant past 10 m within 1 s) says
+    so: an n_diverged row and a warning (its gaps are n/a, which alone hid why); a bounded run shows 0, no warning."""
+    base = ["evaluate", "--n", "2", "--set", "timing.horizon=1.0"]
+    assert main([*base, "--uncertain", "--set", "uncertainty.amplitude_scale=100", "--out", str(tmp_path / "a")]) == 0
+    cap = capsys.readouterr()
+    assert "| n_diverged | 2 | |" in cap.out.splitlines()
+    assert "warning: 2 of 2 rollouts diverged" in cap.err
+    assert main([*base, "--out", str(tmp_path / "b")]) == 0
+    cap = capsys.readouterr()
+    assert "| n_diverged | 0 | |" in cap.out.splitlines() and "diverged" not in cap.err
+
+
 def test_evaluate_s_uncertain_and_l1_flags_choose_the_system_they_name(tmp_path, capsys):
     """--uncertain flies the true system (the expert's gap to its nominal self is then > 0, it is 0 without);
     --l1 adds L1-DRAC (its input is saved and the gap shrinks); both are recorded with the run (the flag's "l1" was
@@ -66,6 +80,7 @@ def test_evaluate_s_uncertain_and_l1_flags_choose_the_system_they_name(tmp_path,
         m = json.loads((out / "metrics.json").read_text())
         assert m["config"]["uncertain"] == ("--uncertain" in flags)
         assert m["config"]["l1"] == (L1Config().to_dict() if "--l1" in flags else None)  # not the unused section
+        assert m["config"]["uncertainty"] == (UncertaintyConfig().to_dict() if "--uncertain" in flags else None)
         with np.load(out / "trajectories.npz") as f:
             assert ("u_l1" in f.files) == ("--l1" in flags)
         gaps[flags] = m["imitation_gap_mean"]["value"]
@@ -74,6 +89,25 @@ def test_evaluate_s_uncertain_and_l1_flags_choose_the_system_they_name(tmp_path,
         assert row == f"| imitation_gap_mean | {v:.4g} | [{ci[0]:.4g}, {ci[1]:.4g}] |" and ci[0] <= ci[1]
     assert gaps[()] < 1e-12 < gaps[("--uncertain",)]
     assert gaps[("--uncertain", "--l1")] < 0.8 * gaps[("--uncertain",)]  # 7.0 cm against 10.7 cm in 2 s
+
+
+def test_evaluate_warns_about_a_set_of_a_section_its_flags_leave_unused(tmp_path, capsys):
+    """--set uncertainty.* without --uncertain (a nominal run) and l1.* without --l1 are named on stderr, and the
+    record shows what ran (null); with the flag, the override runs and is recorded without a warning."""
+    base = ["evaluate", "--n", "1", "--set", "timing.horizon=0.2", "--set", "uncertainty.amplitude_scale=2",
+            "--set", "l1.omega=10"]
+    assert main([*base, "--out", str(tmp_path / "a")]) == 0
+    err = capsys.readouterr().err
+    assert ("warning: --set uncertainty.amplitude_scale is not used without --uncertain (the run records "
+            "uncertainty as null)") in err
+    assert "warning: --set l1.omega is not used without --l1 (the run records l1 as null)" in err
+    c = json.loads((tmp_path / "a" / "metrics.json").read_text())["config"]
+    assert c["uncertainty"] is None and c["l1"] is None
+    assert main([*base, "--uncertain", "--out", str(tmp_path / "b")]) == 0
+    err = capsys.readouterr().err
+    assert "uncertainty.amplitude_scale is not used" not in err and "l1.omega is not used without --l1" in err
+    c = json.loads((tmp_path / "b" / "metrics.json").read_text())["config"]
+    assert c["uncertainty"]["amplitude_scale"] == 2.0 and c["l1"] is None
 
 
 def test_demos_generates_on_the_settings_task(tmp_path):
@@ -150,6 +184,8 @@ def test_output_paths_are_refused_before_any_work(tmp_path, capsys):
         (["reproduce", "--out", str(tmp_path / "paper"), "--cache", str(tmp_path / "paper" / "c")],
          "lies inside --out"),
         (["bench", "paper", "--out", str(tmp_path / "b"), "--cache", str(tmp_path / "b")], "lies inside --out"),
+        (["reproduce", "--out", str(tmp_path / "r"), "--cache", str(precious)], "is not a stage cache"),
+        (["bench", "paper", "--out", str(tmp_path / "b"), "--cache", str(precious)], "is not a stage cache"),
         (["bench", "paper", "--out", str(reference)], "holds the results of `drsil-mj reproduce`"),
         (["evaluate", "--out", str(a_file)], "exists and is not a directory"),
         (["demos", "--out", str(tmp_path)], "is a directory; name the file"),
@@ -497,7 +533,6 @@ def test_calibrate_hands_its_plant_seed_and_uncertainty_to_the_rho_estimate(tmp_
     from types import SimpleNamespace
 
     import drsil_mj.evaluation.l1_bound as l1_bound
-    from drsil_mj.plant.uncertainty import UncertaintyConfig
 
     seen = {}
 
@@ -644,3 +679,21 @@ def test_calibrate_s_expert_rho_a_is_drawn_from_the_settings_demonstration_law(t
                             law=cfg["demos"].initial, n_initial=2, n_noise=3, seed=4,
                             components=cfg["train"].rho_a_components).to_dict()
     assert c["rho_a"] == direct["rho_a"] != 0.5 and c["rho_L"] == pytest.approx(0.01 + direct["rho_a"])
+
+
+def test_a_closed_stdout_pipe_stops_quietly(tmp_path):
+    """`drsil-mj model | head -1`: the reader leaves early; the run stops as a Unix tool does after SIGPIPE
+    (exit 141), without an error line or a traceback on stderr."""
+    import os
+    import subprocess
+    import sys
+
+    read, write = os.pipe()
+    os.close(read)  # the reader is gone before the first line
+    try:
+        r = subprocess.run([sys.executable, "-m", "drsil_mj", "model"], stdout=write, stderr=subprocess.PIPE,
+                           text=True, timeout=120, cwd=tmp_path,
+                           env={**os.environ, "PYTHONPATH": str(Path(drsil_mj.__file__).parent.parent)})
+    finally:
+        os.close(write)
+    assert r.returncode == 141 and r.stderr == "", (r.returncode, r.stderr)

@@ -262,3 +262,34 @@ def test_a_stage_cache_inside_the_replaced_output_is_refused(tmp_path):
             check_cache_directory(inside, out)
     for beside in (tmp_path / ".cache" / "paper", tmp_path / "paper-cache"):
         assert check_cache_directory(beside, out) == beside
+
+
+def test_a_stage_cache_is_not_the_current_directory_nor_a_folder_of_other_files(tmp_path, monkeypatch):
+    """The stage folders must not land among someone's files (the README says to delete the cache at will): the
+    current directory, one above it and a non-empty folder that is not a cache are refused; a new or empty
+    folder, and an earlier run's cache (its .lock, or a stage folder alone), are taken."""
+    from drsil_mj.config import ConfigError
+    from drsil_mj.io import check_cache_directory
+    from drsil_mj.stages import StageCache
+
+    out = tmp_path / "results" / "paper"
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    for here in (".", work, tmp_path):
+        with pytest.raises(ConfigError, match="is the current directory or above it"):
+            check_cache_directory(here, out)
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("mine")
+    with pytest.raises(ConfigError, match="holds files but is not a stage cache"):
+        check_cache_directory(mine, out)
+    (tmp_path / "empty").mkdir()
+    for ok in (tmp_path / "new", tmp_path / "empty"):
+        assert check_cache_directory(ok, out) == ok
+    used = tmp_path / "used"
+    with StageCache(used, log=lambda m: None).locked() as cache:
+        cache.run("demos", {"n": 1}, lambda tmp: (tmp / "x").write_text("x"))
+    assert check_cache_directory(used, out) == used
+    (used / ".lock").unlink()  # e.g. a cache made where there is no flock: its stage folders say what it is
+    assert check_cache_directory(used, out) == used

@@ -76,7 +76,7 @@ class RhoConfig(Config):
     every: int = 1
     """Compare the laws every this many planner ticks (>= 1)."""
     n_bootstrap: int = 100
-    """Bootstrap resamples for the interval (>= 0; 0 skips it)."""
+    """Bootstrap resamples for the interval (>= 0; 0 skips it: ci95 is then (rho, rho), no interval)."""
     bootstrap_times: int = 5
     """Per initial condition, the number of largest curve points re-evaluated in each resample (>= 1)."""
     coordinates: str = "position"

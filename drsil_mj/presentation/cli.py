@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import warnings
@@ -29,7 +30,7 @@ from .. import __version__
 from ..config import ConfigError
 from ..io import check_output_directory, check_output_file
 from . import cmd_bench, cmd_calibrate, cmd_render, cmd_reproduce, cmd_train
-from .settings import build, load_settings, merge, parse_overrides
+from .settings import CONFIG_HELP, build, load_settings, merge, parse_overrides
 
 __all__ = ["main"]
 
@@ -40,8 +41,7 @@ VERBS: dict[str, tuple[Callable[[argparse.ArgumentParser], None], Callable[[argp
 def _common(p: argparse.ArgumentParser, *, writes: bool, default_out: Optional[str] = None,
             out_help: Optional[str] = None, seed_default: Optional[int] = 0,
             seed_help: str = "the run's seed (default: 0)") -> None:
-    p.add_argument("--config", metavar="FILE", help="settings file (TOML if it ends in .toml, JSON otherwise), one "
-                                                    "table per section")
+    p.add_argument("--config", metavar="FILE", help=CONFIG_HELP)
     p.add_argument("--set", metavar="SECTION.FIELD=VALUE", action="append", default=[],
                    help="override one setting (repeatable), e.g. --set uav.psi_0=0.1")
     if writes:
@@ -173,6 +173,7 @@ def _evaluate_run(args: argparse.Namespace) -> int:
     seed = _seed(args.seed)
     check_output_directory(args.out)
     cfg = _settings(args)
+    _warn_unused_overrides(args, {"uncertainty": "--uncertain", "l1": "--l1"})
     model = UAVModel(cfg["uav"], cfg["timing"])
     planner = _load_planner(args.policy, cfg)
     l1 = cfg.get("l1") if args.l1 else None
@@ -182,17 +183,36 @@ def _evaluate_run(args: argparse.Namespace) -> int:
     ev = evaluate(planner, model=model, task=cfg["task"], plant=args.plant,
                   uncertainty=cfg["uncertainty"] if args.uncertain else None, l1=l1, n=args.n, seed=seed,
                   expert=_expert(cfg), plant_options=plant_options, progress=True)
-    # The run's flags, then every settings section; "l1" is the L1-DRAC config that ran, null without --l1 (as
-    # a pipeline evaluation records it): the section of that name would otherwise overwrite the flag.
+    # The run's flags, then every settings section; "uncertainty" and "l1" are the configs that ran, null without
+    # --uncertain / --l1 (as a pipeline evaluation records them): the sections would otherwise show settings that
+    # did not run.
     ev.metrics["config"] = {"policy": args.policy, "plant": args.plant, "uncertain": args.uncertain,
-                            **{k: v.to_dict() for k, v in cfg.items()}, "l1": l1.to_dict() if l1 is not None else None}
+                            **{k: v.to_dict() for k, v in cfg.items()},
+                            "uncertainty": cfg["uncertainty"].to_dict() if args.uncertain else None,
+                            "l1": l1.to_dict() if l1 is not None else None}
     plant_info = {k: v for k, v in ev.trajectory.info.items() if not isinstance(v, np.ndarray)}
     if plant_info:  # the MuJoCo plant's actuator clipping and MuJoCo warnings
         ev.metrics["plant_info"] = plant_info
     out = ev.save(args.out)
     print(_metrics_table(ev.metrics))
+    if ev.metrics["n_diverged"]:  # flagged, never dropped: say so, as the table's n/a gaps may hide it
+        print(f"warning: {ev.metrics['n_diverged']} of {ev.metrics['n_rollouts']} rollouts diverged (flagged in "
+              "trajectories.npz's diverged and diverged_step; the imitation gap and tracking errors leave them out)",
+              file=sys.stderr)
     print(f"wrote {out / 'metrics.json'} and {out / 'trajectories.npz'}")
     return 0
+
+
+def _warn_unused_overrides(args: argparse.Namespace, needs: dict[str, str]) -> None:
+    """Warn (on stderr) about each ``--set`` of a section that this run does not use without its flag (e.g.
+    ``--set uncertainty.amplitude_scale=2`` without ``--uncertain``: a nominal run). A ``--config`` file may hold
+    every section for several verbs, so only the overrides of this command line are named."""
+    given = parse_overrides(args.set)
+    for section, flag in needs.items():
+        if given.get(section) and not getattr(args, flag.lstrip("-").replace("-", "_")):
+            fields = ", ".join(f"{section}.{f}" for f in given[section])
+            print(f"warning: --set {fields} is not used without {flag} (the run records {section} as null)",
+                  file=sys.stderr)
 
 
 def _metrics_table(m: dict[str, Any]) -> str:
@@ -206,6 +226,7 @@ def _metrics_table(m: dict[str, Any]) -> str:
             continue
         rows.append(f"| {k} | {v['value']:.4g} | [{v['ci95'][0]:.4g}, {v['ci95'][1]:.4g}] |")
     rows.append(f"| n_rollouts | {m['n_rollouts']} | |")
+    rows.append(f"| n_diverged | {m['n_diverged']} | |")
     return "\n".join(rows)
 
 
@@ -266,6 +287,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"drsil-mj {args.verb}: error: {e}; use MUJOCO_GL=egl or MUJOCO_GL=osmesa for offscreen rendering, "
               "or unset it", file=sys.stderr)
         return 2
+    except BrokenPipeError as e:
+        if not _stdout_gone():  # another pipe (e.g. to ffmpeg): an error like any other
+            print(f"drsil-mj {args.verb}: error: {e}", file=sys.stderr)
+            return 1
+        return 141  # the reader of standard output left (`drsil-mj model | head`): stop quietly, as after SIGPIPE
     except OSError as e:  # e.g. a disk that filled up, or a folder on the way that is a file
         print(f"drsil-mj {args.verb}: error: {e}", file=sys.stderr)
         return 1
@@ -280,6 +306,25 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     finally:
         if previous is not _NOT_SET:
             signal.signal(signal.SIGTERM, previous)
+
+
+def _stdout_gone() -> bool:
+    """Whether standard output is a pipe whose reader has gone (poll says POLLERR); if so, point it at
+    /dev/null, so that Python's flush at exit does not report the broken pipe once more."""
+    try:
+        import select
+
+        fd = sys.stdout.fileno()
+        poller = select.poll()
+        poller.register(fd, select.POLLOUT)
+        if not any(events & select.POLLERR for _, events in poller.poll(0)):
+            return False
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, fd)
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):  # no poll (Windows), no file descriptor (a captured stream)
+        return False
+    return True
 
 
 class Terminated(KeyboardInterrupt):

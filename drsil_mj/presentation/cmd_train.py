@@ -20,7 +20,7 @@ from typing import Any
 
 from ..config import ConfigError
 from ..learning.methods import METHODS
-from .settings import build, load_settings, merge, parse_overrides
+from .settings import CONFIG_HELP, build, load_settings, merge, parse_overrides
 
 __all__ = ["add_arguments", "run"]
 
@@ -56,7 +56,7 @@ _FLAGS: tuple[tuple[str, str, Any, str], ...] = (
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The flags of ``drsil-mj train``."""
-    p.add_argument("--config", metavar="FILE", help="settings file (JSON or TOML), one table per section")
+    p.add_argument("--config", metavar="FILE", help=CONFIG_HELP)
     p.add_argument("--set", metavar="SECTION.FIELD=VALUE", action="append", default=[],
                    help="override one setting (repeatable), e.g. --set train.safety_weight=10")
     p.add_argument("--out", metavar="RUN_DIR", default="results/train",
@@ -64,7 +64,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="the run's seed (default: 0)")
     p.add_argument("--method", choices=METHODS, default=None,
                    help="training method (default: tasil)")
-    p.add_argument("--demos", metavar="PATH", help="demonstrations .npz (default: generate the default ones in-process)")
+    p.add_argument("--demos", metavar="PATH",
+                   help="demonstrations .npz (default: generate the default ones in-process)")
     p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
     p.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's choice)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

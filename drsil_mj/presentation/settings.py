@@ -27,7 +27,10 @@ from typing import Any, Iterable, Mapping
 
 from ..config import Config, ConfigError, periods_ratio
 
-__all__ = ["load_settings", "parse_overrides", "build", "merge", "refuse_unread"]
+__all__ = ["load_settings", "parse_overrides", "build", "merge", "refuse_unread", "CONFIG_HELP"]
+
+CONFIG_HELP = "settings file (TOML if it ends in .toml, JSON otherwise), one table per section"
+"""The help text of every verb's --config."""
 
 
 def _sections() -> dict[str, type[Config]]:
