@@ -1,6 +1,7 @@
 """The command line: verbs run on defaults, bad flags give clear errors before work starts."""
 
 import json
+import os
 import shlex
 from pathlib import Path
 
@@ -697,3 +698,24 @@ def test_a_closed_stdout_pipe_stops_quietly(tmp_path):
     finally:
         os.close(write)
     assert r.returncode == 141 and r.stderr == "", (r.returncode, r.stderr)
+
+
+def test_a_bad_flag_is_refused_before_torch_is_imported(tmp_path):
+    """A mistyped --n, --seed, --threads or --out is answered at once: each verb checks its flags before it imports
+    torch and the numerical packages (which took 5-8 s before the message)."""
+    import subprocess
+    import sys
+
+    script = (
+        "import sys\n"
+        "from drsil_mj.presentation.cli import main\n"
+        "for argv in (['evaluate', '--n', '-4'], ['evaluate', '--seed', '-1'], ['demos', '--seed', '-1'],\n"
+        "             ['demos', '--out', '.'], ['train', '--seed', '-1'], ['train', '--threads', '0'],\n"
+        "             ['calibrate', '--seed', '-1']):\n"
+        "    assert main(argv) == 2, argv\n"
+        "print(sorted(m for m in ('torch', 'mujoco', 'ot', 'control', 'matplotlib') if m in sys.modules))\n")
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, cwd=tmp_path,
+                       env={**os.environ, "PYTHONPATH": str(Path(drsil_mj.__file__).parent.parent)})
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]"
+    assert r.stderr.count("error:") == 7

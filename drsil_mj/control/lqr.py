@@ -9,7 +9,6 @@ loop gives the paper's A_mu = A_q - B_q K and B_c = B_q L (eq. 1).
 
 from __future__ import annotations
 
-import control
 import numpy as np
 
 from ..plant.uav import REFERENCE_STATE_INDEX
@@ -19,6 +18,9 @@ __all__ = ["lqr_gain", "reference_selector"]
 
 def lqr_gain(A_q: np.ndarray, B_q: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
     """Continuous-time LQR gain K (4 x 12) by ``control.lqr``."""
+    import control  # here, not at the top: it imports matplotlib and scipy.signal (seconds), which a settings
+    # check before any work (a verb refusing a --set) does not need
+
     K, _, _ = control.lqr(A_q, B_q, Q, R)
     return np.asarray(K, dtype=float)
 

@@ -21,7 +21,6 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
-import ot
 import scipy.linalg
 
 __all__ = ["empirical_w2", "gaussian_w2"]
@@ -35,6 +34,8 @@ def empirical_w2(X: np.ndarray, Y: np.ndarray, num_itermax: int = 1_000_000) -> 
         raise ValueError(f"empirical_w2 needs samples (n, d) and (m, d) with the same d, got {X.shape}, {Y.shape}")
     if not (np.isfinite(X).all() and np.isfinite(Y).all()):
         raise ValueError("empirical_w2 needs finite samples (a diverged rollout has no place in a W2 estimate)")
+    import ot  # POT, here and not at the top: its import (over a second) is not needed by a settings check
+
     a = np.full(len(X), 1.0 / len(X))
     b = np.full(len(Y), 1.0 / len(Y))
     M = ot.dist(X, Y, metric="sqeuclidean")

@@ -100,14 +100,15 @@ def _demos_parser(p: argparse.ArgumentParser) -> None:
 
 
 def _demos_run(args: argparse.Namespace) -> int:
-    from ..demos import generate_demonstrations
-
     demos_layer = {k: v for k, v in dict(n_rollouts=args.n_rollouts, steps=args.steps,
                                          hessian=True if args.hessian else None).items() if v is not None}
     if args.seed is not None:  # a flag overrides the settings file's [demos] seed; no flag keeps it
         demos_layer["seed"] = _seed(args.seed)
     check_output_file(args.out)
     cfg = _settings(args, demos=demos_layer)
+
+    from ..demos import generate_demonstrations
+
     data = generate_demonstrations(cfg["demos"], uav=cfg["uav"], timing=cfg["timing"], task=cfg["task"],
                                    expert=cfg["expert"])
     path = data.save(args.out)
@@ -165,14 +166,15 @@ def warn_if_settings_differ(recorded: dict[str, Any], cfg: dict[str, Any], made:
 
 
 def _evaluate_run(args: argparse.Namespace) -> int:
-    from ..evaluation.monte_carlo import evaluate
-    from ..model import UAVModel
-
-    if args.n < 1:
+    if args.n < 1:  # the flags first, before the imports of torch and the rest (seconds)
         raise ConfigError(f"--n must be a positive integer, got {args.n}")
     seed = _seed(args.seed)
     check_output_directory(args.out)
     cfg = _settings(args)
+
+    from ..evaluation.monte_carlo import evaluate
+    from ..model import UAVModel
+
     _warn_unused_overrides(args, {"uncertainty": "--uncertain", "l1": "--l1"})
     model = UAVModel(cfg["uav"], cfg["timing"])
     planner = _load_planner(args.policy, cfg)

@@ -28,16 +28,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..evaluation.l1_bound import estimate_rho
     from ..io import check_output_file, write_json
+    from .cli import _load_planner, _seed, _settings
+
+    seed = _seed(args.seed)  # the flags first, before the imports of torch and the rest (seconds)
+    check_output_file(args.out)
+    cfg = _settings(args)
+
+    from ..evaluation.l1_bound import estimate_rho
     from ..learning.rho import estimate_rho_a
     from ..learning.train import check_rho_coordinates, demonstrations_law, resolve_rho
     from ..model import UAVModel
-    from .cli import _load_planner, _seed, _settings
 
-    seed = _seed(args.seed)
-    check_output_file(args.out)
-    cfg = _settings(args)
     rho_cfg = cfg["rho"]
     train_cfg = cfg["train"]
     check_rho_coordinates("rho.coordinates", rho_cfg.coordinates, train_cfg.rho_a_components)

@@ -98,22 +98,25 @@ def _train_layers(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
 
 def run(args: argparse.Namespace) -> int:
     """Validate, load or generate the demonstrations, train, write the run directory."""
+    from ..io import check_output_directory
+
+    # The flags first, before the imports of torch and the rest (seconds).
+    if args.seed < 0:
+        raise ConfigError(f"--seed must be a non-negative integer, got {args.seed}")
+    check_output_directory(args.out)  # before the demonstrations and the training, not after
+    if args.threads is not None and args.threads < 1:
+        raise ConfigError(f"--threads must be a positive integer, got {args.threads}")
+
     import torch
 
     from ..demos import Demonstrations, generate_demonstrations
-    from ..io import check_output_directory
     from ..learning.methods import ROBUST_METHODS
     from ..learning.train import resolve_device, train
     from ..model import UAVModel
     from ..planner.expert import ExpertPlanner
     from .cli import warn_if_settings_differ
 
-    if args.seed < 0:
-        raise ConfigError(f"--seed must be a non-negative integer, got {args.seed}")
-    check_output_directory(args.out)  # before the demonstrations and the training, not after
     if args.threads is not None:
-        if args.threads < 1:
-            raise ConfigError(f"--threads must be a positive integer, got {args.threads}")
         torch.set_num_threads(args.threads)
     cfg = build(_train_layers(args))
     train_cfg = cfg["train"]
