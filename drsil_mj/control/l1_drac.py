@@ -15,7 +15,7 @@ planner's (zero-order-held) reference and U_L1 the output of three parts:
   -Phi^{-1}(T_s) X_tilde(i T_s), which overshoots it by that factor (the sampled error then
   alternates sign, |ratio| = 1 - e^{-lambda_s T_s} = 0.049). Under a constant uncertainty sigma
   both leave a steady-state bias: Lambda_hat -> e^{-lambda_s T_s} sigma (exact) or
-  sigma / (2 - e^{-lambda_s T_s}) (paper), 0.951 and 0.954 at the defaults, vanishing as
+  sigma / (2 - e^{-lambda_s T_s}) (paper), 0.951 and 0.953 at the defaults, vanishing as
   lambda_s T_s -> 0 (``steady_state_gain`` gives the closed form; tests check it);
 * the matched projection Lambda_hat_m = [I_m 0] [B_c B_u]^{-1} Lambda_hat, with B_u an
   orthonormal basis of the orthogonal complement of range(B_c) (B_c must have full column
