@@ -14,7 +14,8 @@
 * :class:`CircleTracking` is the task: the action is the planner's reference increment
   a = Delta d (4,), applied every control timestep of the environment (the planner
   period, 0.1 s) and held; the observation is the planner state, ``state`` x (12,) and
-  ``reference`` d (4,) (``flat_observation=True`` gives s = (x, d), the policy input);
+  ``reference`` d (4,) (``flat_observation=True`` gives s = (x, d), the policy input, as
+  ``observation["observations"]``);
   the reward is minus the distance from the position to the reference circle (m).
 
 dm_env semantics: ``reset()`` starts episode e = 0, 1, 2, ... and returns a FIRST step
@@ -255,7 +256,8 @@ def load(*, uncertainty: Optional[UncertaintyConfig] = None, l1: Any = None, see
       uav, timing, task, mujoco_config: the configs (defaults: the paper's).
       law: law of the initial conditions (default: the evaluation's, angles in [3 pi / 4, 5 pi / 4]).
       time_limit: episode length in s (default: the horizon, 15 s); a multiple of the planner period.
-      flat_observation: one array s = (x, d) instead of the dict {state, reference}.
+      flat_observation: s = (x, d) as one (16,) array, under the observation dict's single key
+        ``"observations"`` (dm_control's flattening), instead of the dict {state, reference}.
     """
     model = UAVModel(uav, timing)
     task = task if task is not None else TaskConfig()

@@ -24,6 +24,7 @@ rate. Where the planner itself returned a non-finite action, a :class:`PlannerOu
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import threading
 import warnings
@@ -35,7 +36,7 @@ from .config import Config, ConfigError, check_positive
 from .model import UAVModel
 from .plant.base import Plant
 from .plant.uncertainty import Uncertainty, UncertaintyConfig
-from .planner.base import Planner, as_planner
+from .planner.base import Planner, TorchPlanner, as_planner
 
 __all__ = ["PlannerOutputWarning", "RolloutConfig", "Trajectory", "rollout", "register_plant", "PLANTS",
            "bad_states"]
@@ -129,6 +130,11 @@ def _linear_factory(model: UAVModel, n: int, uncertainty: Uncertainty, *, seed: 
                     **options: Any) -> Plant:
     from .plant.linear import LinearPlant
 
+    allowed = ("block", "background")
+    unknown = sorted(set(options) - set(allowed))
+    if unknown:
+        raise ConfigError(f"linear plant: unknown plant option(s) {', '.join(map(repr, unknown))}; "
+                          f"allowed: {', '.join(allowed)}")
     return LinearPlant(model, n, uncertainty, seed=seed, purpose=purpose, **options)
 
 
@@ -145,6 +151,14 @@ def _make_plant(plant: "str | Plant", model: UAVModel, n: int, uncertainty: Unce
         return PLANTS[plant](model, n, uncertainty, seed=seed, purpose=purpose, **options)
     if options:
         raise ConfigError("plant options are only accepted with a plant name, not a Plant instance")
+    # what the closed loop reads of a plant (the Plant protocol's members but its clock t), checked before any work
+    missing = [m for m in ("name", "n", "dt", "substeps", "reset", "step", "quarantine") if not hasattr(plant, m)]
+    if isinstance(plant, type) or missing:
+        what = (f"the class {plant.__name__}: pass an instance built for the N rollouts" if isinstance(plant, type)
+                else f"a {type(plant).__name__}, which lacks {', '.join(missing)}")
+        raise TypeError(f"plant must be a plant name ({', '.join(sorted({*PLANTS, 'mujoco'}))}) or an object of the "
+                        f"Plant protocol (drsil_mj.plant.base.Plant: name, n, dt, substeps, reset, step, quarantine); "
+                        f"got {what}")
     return plant
 
 
@@ -167,7 +181,7 @@ def rollout(
 
     Args:
       model: the nominal model (its timing sets dt, planner period and horizon).
-      planner: ``act(s) -> a`` on numpy, or a torch module s -> a.
+      planner: ``act(s) -> a`` on numpy, or a torch module s -> a (run in eval mode, planner.base).
       x0: (N, 12) initial states. d0: (N, 4) initial references (default: x0's
         position and yaw, DESIGN.md).
       plant: "linear", "mujoco", or a Plant instance built for N rollouts (with its own uncertainty:
@@ -247,7 +261,9 @@ def rollout(
             ticks = progress_bar(ticks, desc=f"rollout ({sim.name})", unit="tick", leave=False)
         loops = [_Loop(lane, act, augmentations[i], x[r], d[r], x0[r], rec.rows(r), cfg, timing)
                  for i, (r, lane) in enumerate(lanes)]
-        with _one_blas_thread():
+        # a torch module runs in eval mode (planner.base), its flags restored afterwards
+        mode = planner_obj.evaluating() if isinstance(planner_obj, TorchPlanner) else contextlib.nullcontext()
+        with _one_blas_thread(), mode:
             _run_loops(loops, ticks, stop=getattr(sim, "stop", None))
     finally:
         if hasattr(sim, "close"):
@@ -360,7 +376,7 @@ class _Loop:
         c0 = p * spp
         block = rec.X[1 + c0 * sub: 1 + (c0 + spp) * sub]  # the states of this planner period
         if self.advance is not None:
-            x = self.advance(d, spp, out=block)[-1]
+            x = _into(self.advance(d, spp, out=block), block, "advance")[-1]
         else:
             for c in range(c0, c0 + spp):
                 if aug is not None:
@@ -369,7 +385,8 @@ class _Loop:
                     U = d + u_l1
                 else:
                     U = d
-                x = self.sim.step(U, out=rec.X[1 + c * sub: 1 + (c + 1) * sub])[-1]
+                out = rec.X[1 + c * sub: 1 + (c + 1) * sub]
+                x = _into(self.sim.step(U, out=out), out, "step")[-1]
                 if aug is not None:
                     aug.update(x, d, out=rec.X_err[c])
         new = _out_of_bounds(block, self.cfg, self.bounds, out=self.check_buf) & ~rec.diverged
@@ -391,6 +408,20 @@ class _Loop:
                 if stopped is not None and stopped.is_set():
                     return
                 self.tick(p)
+
+
+def _into(states: Any, out: np.ndarray, method: str) -> np.ndarray:
+    """The plant's returned (T, n, 12) states, in the record ``out``: a plant that returns a new array rather
+    than writing into ``out`` (the Plant protocol allows either) is copied in, so the record never holds
+    the uninitialized memory it was allocated with. The shipped plants return ``out`` itself."""
+    if states is out:
+        return out
+    states = np.asarray(states, dtype=float)
+    if states.shape != out.shape:
+        raise ValueError(f"the plant's {method}() returned states of shape {states.shape}, expected {out.shape} "
+                         "(physics substeps, rollouts, 12)")
+    out[...] = states  # (a view of out itself copies onto itself: numpy handles the overlap)
+    return out
 
 
 def _run_loops(loops: list[_Loop], ticks: Any, stop: Optional[Callable[[], None]] = None) -> None:

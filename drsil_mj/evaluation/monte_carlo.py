@@ -18,7 +18,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-from ..config import check_int
+from ..config import ConfigError, check_int
 from ..initial_conditions import EVAL_LAW, InitialConditionConfig, sample_initial_conditions
 from ..io import atomic_path, write_json
 from ..model import UAVModel
@@ -112,7 +112,7 @@ def evaluate(
     *,
     model: UAVModel,
     task: TaskConfig,
-    plant: str = "linear",
+    plant: Any = "linear",
     uncertainty: Optional[UncertaintyConfig] = None,
     l1: Any = None,
     n: int = 100,
@@ -127,9 +127,18 @@ def evaluate(
 
     ``n_bootstrap`` (an integer >= 0) sizes the metrics' bootstrap intervals (0: [value, value]);
     ``expert`` is the imitation gaps' reference planner (default: the expert of the default
-    ``ExpertConfig``; pass yours where its gains differ).
+    ``ExpertConfig``; pass yours where its gains differ, built with the model's ``planner_period``:
+    another one is refused). ``plant`` is a plant name (``register_plant``) or a Plant instance
+    built for the ``n`` rollouts, as in :func:`~drsil_mj.rollout.rollout`.
     """
+    check_int("evaluate", "n", n)
     check_int("evaluate", "n_bootstrap", n_bootstrap, minimum=0)  # before the rollouts
+    period = getattr(expert, "planner_period", None)  # an ExpertPlanner's; another reference planner has none
+    if period is not None and abs(period - model.timing.planner_period) > 1e-12:
+        raise ConfigError(f"the expert's planner_period = {period:g} s differs from the model's "
+                          f"timing.planner_period = {model.timing.planner_period:g} s: its reference would rotate "
+                          "at the wrong rate; build it with ExpertPlanner(task, config, "
+                          "planner_period=model.timing.planner_period)")
     x0, d0 = sample_initial_conditions(law, task, n, seed, "evaluate")
     ref = expert_reference(model, task, x0, d0, expert)
     traj = rollout(model, planner, x0, d0, plant=plant, uncertainty=uncertainty, l1=l1, seed=seed,

@@ -14,10 +14,15 @@ whole batch at once. A planner that keeps state between calls (an integrator, a 
 policy) defines ``reset(n)``: the closed loop calls it with the number of rollouts before the
 first tick of every rollout, so that one planner object gives the same numbers in every run.
 The s a planner gets is its own copy: changing it in place does not change the record.
+A torch module runs in eval mode for the whole rollout (:meth:`TorchPlanner.evaluating`: dropout
+off, batch norm on its running statistics, so that a seed gives the same numbers in every run),
+with every submodule's train/eval flag restored afterwards.
 """
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -53,9 +58,24 @@ class TorchPlanner:
         if callable(reset):
             reset(n)
 
+    @contextlib.contextmanager
+    def evaluating(self) -> Iterator[None]:
+        """The module in eval mode meanwhile (a fresh ``torch.nn.Module`` is in training mode, where dropout
+        draws from torch's global generator); every submodule's own flag is restored on exit."""
+        modes = [(m, m.training) for m in self.module.modules()]
+        self.module.eval()
+        try:
+            yield
+        finally:
+            for m, training in modes:
+                m.training = training
+
     def act(self, s: np.ndarray) -> np.ndarray:
         with torch.inference_mode():
             a = self.module(torch.as_tensor(s, dtype=self.dtype, device=self.device))
+        if not isinstance(a, torch.Tensor):
+            raise TypeError(f"the planner module {type(self.module).__name__} returned a {type(a).__name__}; its "
+                            "forward must return one tensor of shape (N, 4), the reference increments Delta d")
         return a.to(device="cpu", dtype=torch.float64).numpy()
 
 

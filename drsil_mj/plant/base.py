@@ -61,7 +61,8 @@ class Plant(Protocol):
         """Advance by dt under reference input U (N, 4), drawing the plant's own noise.
 
         Returns the (substeps, N, 12) states after each physics substep (time-major),
-        written into ``out`` when given.
+        written into ``out`` when given (the closed loop passes its record; a plant that returns a
+        new array instead has it copied into the record).
         """
         ...
 

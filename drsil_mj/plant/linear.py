@@ -33,7 +33,7 @@ from ..config import check_int
 from ..model import UAVModel
 from .base import check_initial_state, check_input
 from .noise import BrownianIncrements
-from .uncertainty import SinusoidGrid, Uncertainty
+from .uncertainty import SinusoidGrid, Uncertainty, check_realization
 
 __all__ = ["LinearPlant"]
 
@@ -49,7 +49,7 @@ class LinearPlant:
         self.model = model
         self.n = check_int("LinearPlant", "n", n)
         self.dt = model.dt
-        self.uncertainty = unc = uncertainty if uncertainty is not None else Uncertainty(aleatoric=False)
+        self.uncertainty = unc = check_realization(uncertainty, self.n, "LinearPlant")
         self.seed, self.purpose = seed, purpose
         self._block = check_int("LinearPlant", "block", block)
         self._background = background

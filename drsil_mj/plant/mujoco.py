@@ -75,7 +75,7 @@ from ..task import TaskConfig
 from .base import check_initial_state, check_input
 from .noise import BrownianIncrements
 from .quadrotor_model import INTEGRATORS, QuadrotorModel, build_quadrotor
-from .uncertainty import SinusoidGrid, SumOfSinusoids, Uncertainty
+from .uncertainty import SinusoidGrid, SumOfSinusoids, Uncertainty, check_realization
 
 __all__ = ["MujocoConfig", "MujocoPlant", "MujocoLanes", "DisturbanceStream", "check_backend", "has_mujoco_batch",
            "lane_count", "euler_to_quat", "quat_to_euler", "state_from_qpos_qvel", "qpos_qvel_from_state",
@@ -615,14 +615,12 @@ class MujocoPlant:
         self.model = model
         self.n = check_int("MujocoPlant", "n", n)
         self.dt = model.dt
-        self.uncertainty = unc = uncertainty if uncertainty is not None else Uncertainty(aleatoric=False)
+        n_all = self.n if stream is None else stream.n
+        self.uncertainty = unc = check_realization(uncertainty, n_all, "MujocoPlant")
         if unc.drift is not None:  # refused rather than silently left out of the physics
             raise ConfigError("the MuJoCo plant takes no Uncertainty.drift (a drift of the linear model's 12-state "
                               "has no rigid-body counterpart); use H_mu, H_sigma or MujocoConfig.external_force / "
                               "external_torque")
-        n_all = self.n if stream is None else stream.n
-        if isinstance(unc.H_mu, SumOfSinusoids) and unc.H_mu.n != n_all:
-            raise ValueError(f"the epistemic realization holds {unc.H_mu.n} rollouts, the plant {n_all}")
         rows = slice(0, self.n) if rows is None else rows
         if rows.step not in (None, 1) or len(range(*rows.indices(n_all))) != self.n:
             raise ValueError(f"rows {rows} must be a contiguous range of {self.n} of the stream's {n_all} rollouts")

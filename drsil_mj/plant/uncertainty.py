@@ -26,7 +26,8 @@ import numpy as np
 from ..config import Config, ConfigError, check_bool, check_int, check_nonnegative, check_sequence
 from ..seeding import rollout_generators
 
-__all__ = ["UncertaintyConfig", "Uncertainty", "SumOfSinusoids", "SinusoidGrid", "EpistemicFn", "DiffusionFn"]
+__all__ = ["UncertaintyConfig", "Uncertainty", "SumOfSinusoids", "SinusoidGrid", "EpistemicFn", "DiffusionFn",
+           "check_realization"]
 
 EpistemicFn = Callable[[np.ndarray, float], np.ndarray]
 DiffusionFn = Callable[[np.ndarray], np.ndarray]
@@ -204,3 +205,18 @@ class Uncertainty:
         an H_sigma is evaluated on the whole batch at each step.
         """
         return self.H_sigma is None and (self.H_mu is None or isinstance(self.H_mu, SumOfSinusoids))
+
+
+def check_realization(uncertainty: Uncertainty | None, n: int, owner: str) -> Uncertainty:
+    """A plant's uncertainty: a realization (None: none) whose sum of sinusoids, if any, holds its n rollouts."""
+    if uncertainty is None:
+        return Uncertainty(aleatoric=False)
+    if isinstance(uncertainty, UncertaintyConfig):
+        raise TypeError(f"{owner} takes a realization of the uncertainty, not its law: pass "
+                        f"uncertainty.sample(seed, {n}) (or give the UncertaintyConfig to rollout / evaluate "
+                        "with the plant's name)")
+    if not isinstance(uncertainty, Uncertainty):
+        raise TypeError(f"{owner}'s uncertainty must be an Uncertainty or None, got {type(uncertainty).__name__}")
+    if isinstance(uncertainty.H_mu, SumOfSinusoids) and uncertainty.H_mu.n != n:
+        raise ValueError(f"the epistemic realization holds {uncertainty.H_mu.n} rollouts; the {owner} holds {n}")
+    return uncertainty

@@ -311,7 +311,11 @@ class Clip:
 
     @classmethod
     def from_trajectory(cls, trajectory: Any, index: int = 0, caption: Optional[str] = None) -> "Clip":
-        """Rollout ``index`` of a :class:`~drsil_mj.rollout.Trajectory` (e.g. an Evaluation's ``trajectory``)."""
+        """Rollout ``index`` of a :class:`~drsil_mj.rollout.Trajectory` (or of an Evaluation: its ``trajectory``)."""
+        trajectory = _trajectory_of(trajectory)
+        if not (hasattr(trajectory, "t") and hasattr(trajectory, "x")):
+            raise TypeError("Clip.from_trajectory needs a Trajectory or an Evaluation, got "
+                            f"{type(trajectory).__name__}")
         n = trajectory.x.shape[0]
         if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or not 0 <= index < n:
             raise ConfigError(f"rollout index (--rollout) must be an integer in [0, {n - 1}] for an evaluation of "
@@ -776,6 +780,10 @@ def render_video(
     clips = list(clips)
     if not clips:
         raise ValueError("nothing to render: no clips")
+    wrong = sorted({type(c).__name__ for c in clips if not isinstance(c, Clip)})
+    if wrong:
+        raise TypeError(f"render_video takes Clips, got {', '.join(wrong)}: make one per rollout with "
+                        "Clip.from_trajectory(trajectory_or_evaluation, index)")
     if columns is not None:
         check_int("", "columns", columns)
     path = check_output_path(path, config)
