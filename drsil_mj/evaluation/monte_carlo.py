@@ -5,7 +5,9 @@ the circle), with or without the true system's uncertainty and L1-DRAC, and the
 expert's nominal deterministic rollout from the same initial conditions as the
 reference of the imitation gap. Rollout i's initial condition and epistemic
 realization depend only on (seed, i), so two evaluations with the same seed, on
-either plant, are paired rollout by rollout.
+either plant, are paired rollout by rollout in those; the Brownian increments are
+drawn per batch, from (seed, N), so they pair only evaluations of the same N
+(rollout 0 of a batch of 4 and of 6 see different noise).
 """
 
 from __future__ import annotations
