@@ -129,6 +129,10 @@ def test_evaluate_names_its_own_arguments(short):
     model, task = short
     with pytest.raises(ConfigError, match="evaluate.n must be an integer >= 1, got 0"):
         evaluate(ExpertPlanner(task), model=model, task=task, n=0)
+    with pytest.raises(TypeError, match="evaluate's model must be a UAVModel .*got NoneType"):
+        evaluate(ExpertPlanner(task), model=None, task=task, n=2)
+    with pytest.raises(TypeError, match="evaluate's task must be a TaskConfig .*got NoneType"):
+        evaluate(ExpertPlanner(task), model=model, task=None, n=2)
 
 
 def test_an_expert_of_another_planner_period_is_refused():

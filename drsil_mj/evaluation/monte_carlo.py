@@ -133,6 +133,10 @@ def evaluate(
     another one is refused). ``plant`` is a plant name (``register_plant``) or a Plant instance
     built for the ``n`` rollouts, as in :func:`~drsil_mj.rollout.rollout`.
     """
+    if not isinstance(model, UAVModel):
+        raise TypeError(f"evaluate's model must be a UAVModel (e.g. UAVModel()), got {type(model).__name__}")
+    if not isinstance(task, TaskConfig):
+        raise TypeError(f"evaluate's task must be a TaskConfig (e.g. TaskConfig()), got {type(task).__name__}")
     check_int("evaluate", "n", n)
     check_int("evaluate", "n_bootstrap", n_bootstrap, minimum=0)  # before the rollouts
     period = getattr(expert, "planner_period", None)  # an ExpertPlanner's; another reference planner has none
