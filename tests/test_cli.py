@@ -684,20 +684,23 @@ def test_calibrate_s_expert_rho_a_is_drawn_from_the_settings_demonstration_law(t
 
 def test_a_closed_stdout_pipe_stops_quietly(tmp_path):
     """`drsil-mj model | head -1`: the reader leaves early; the run stops as a Unix tool does after SIGPIPE
-    (exit 141), without an error line or a traceback on stderr."""
-    import os
+    (exit 141), without an error line or a traceback on stderr, with standard output block-buffered (the last
+    block was written at exit, outside the handler: "Exception ignored ... BrokenPipeError", exit 120) or not."""
     import subprocess
     import sys
 
-    read, write = os.pipe()
-    os.close(read)  # the reader is gone before the first line
-    try:
-        r = subprocess.run([sys.executable, "-m", "drsil_mj", "model"], stdout=write, stderr=subprocess.PIPE,
-                           text=True, timeout=120, cwd=tmp_path,
-                           env={**os.environ, "PYTHONPATH": str(Path(drsil_mj.__file__).parent.parent)})
-    finally:
-        os.close(write)
-    assert r.returncode == 141 and r.stderr == "", (r.returncode, r.stderr)
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}  # CI sets it
+    for unbuffered in ("", "1"):
+        read, write = os.pipe()
+        os.close(read)  # the reader is gone before the first line
+        try:
+            r = subprocess.run([sys.executable, "-m", "drsil_mj", "model"], stdout=write,
+                               stderr=subprocess.PIPE, text=True, timeout=120, cwd=tmp_path,
+                               env={**env, "PYTHONPATH": str(Path(drsil_mj.__file__).parent.parent),
+                                    **({"PYTHONUNBUFFERED": "1"} if unbuffered else {})})
+        finally:
+            os.close(write)
+        assert r.returncode == 141 and r.stderr == "", (unbuffered, r.returncode, r.stderr)
 
 
 def test_a_bad_flag_is_refused_before_torch_is_imported(tmp_path):
@@ -711,11 +714,12 @@ def test_a_bad_flag_is_refused_before_torch_is_imported(tmp_path):
         "from drsil_mj.presentation.cli import main\n"
         "for argv in (['evaluate', '--n', '-4'], ['evaluate', '--seed', '-1'], ['demos', '--seed', '-1'],\n"
         "             ['demos', '--out', '.'], ['train', '--seed', '-1'], ['train', '--threads', '0'],\n"
-        "             ['calibrate', '--seed', '-1']):\n"
+        "             ['calibrate', '--seed', '-1'], ['reproduce', '--seed', '-1'],\n"
+        "             ['bench', 'paper', '--seed', '-1'], ['bench', 'paper', '--n', '0']):\n"
         "    assert main(argv) == 2, argv\n"
         "print(sorted(m for m in ('torch', 'mujoco', 'ot', 'control', 'matplotlib') if m in sys.modules))\n")
     r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, cwd=tmp_path,
                        env={**os.environ, "PYTHONPATH": str(Path(drsil_mj.__file__).parent.parent)})
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "[]"
-    assert r.stderr.count("error:") == 7
+    assert r.stderr.count("error:") == 10

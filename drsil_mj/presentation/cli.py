@@ -279,7 +279,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             # a library warning (e.g. TightenedSetWarning) reads as one line of the command, not a source line
             warnings.showwarning = lambda message, category, *_, **__: print(
                 f"drsil-mj {args.verb}: warning: {message} ({category.__name__})", file=sys.stderr)
-            return run(args)
+            rc = run(args)
+            sys.stdout.flush()  # the output's last block is written here, where a closed pipe is caught, not at exit
+            return rc
     except (ConfigError, FileNotFoundError, ValueError) as e:
         print(f"drsil-mj {args.verb}: error: {e}", file=sys.stderr)
         return 2

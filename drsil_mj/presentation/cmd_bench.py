@@ -23,17 +23,21 @@ def run(args: argparse.Namespace) -> int:
     import dataclasses
 
     from ..config import ConfigError
-    from ..suites import load_suite, run_suite
     from .cli import _seed
     from .settings import load_settings, merge, parse_overrides
 
+    # The flags first, before the imports of torch and the rest (seconds).
+    if args.n is not None and args.n < 1:
+        raise ConfigError(f"--n must be a positive integer, got {args.n}")
+    seed = _seed(args.seed) if args.seed is not None else None
+
+    from ..suites import load_suite, run_suite
+
     suite = load_suite(args.suite)
     if args.n is not None:
-        if args.n < 1:
-            raise ConfigError(f"--n must be a positive integer, got {args.n}")
         suite = dataclasses.replace(suite, n=args.n)
-    if args.seed is not None:
-        suite = dataclasses.replace(suite, eval_seed=_seed(args.seed))
+    if seed is not None:
+        suite = dataclasses.replace(suite, eval_seed=seed)
     overrides = merge(load_settings(args.config), parse_overrides(args.set))  # run_suite checks them first
     run_suite(suite, out=args.out or f"results/bench/{suite.name}", cache=args.cache, overrides=overrides,
               command="drsil-mj " + " ".join(shlex.quote(a) for a in args.argv))

@@ -20,10 +20,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..reproduce import reproduce
     from .cli import _seed, _settings
     from .settings import load_settings, merge, parse_overrides, refuse_unread
 
+    seed = _seed(args.seed)  # the flags first, before the imports of torch and the rest (seconds)
+    if args.out is None:
+        raise ConfigError("--out must name a directory")
     layer = {k: v for k, v in dict(n=args.n, plants=args.plants, video=True if args.video else None,
                                    calibrate=False if args.no_calibrate else None).items() if v is not None}
     settings = _settings(args, reproduce=layer)
@@ -34,8 +36,9 @@ def run(args: argparse.Namespace) -> int:
     if settings["reproduce"].calibrate:
         unused["train.rho"] = "rho is calibrated by Monte Carlo under the TaSIL policy (--no-calibrate uses train.rho)"
     refuse_unread("reproduce", given, unused)
-    if args.out is None:
-        raise ConfigError("--out must name a directory")
-    reproduce(settings, out=args.out, seed=_seed(args.seed), cache=args.cache,
+
+    from ..reproduce import reproduce
+
+    reproduce(settings, out=args.out, seed=seed, cache=args.cache,
               command="drsil-mj " + " ".join(shlex.quote(a) for a in args.argv))
     return 0
