@@ -291,5 +291,5 @@ def test_a_stage_cache_is_not_the_current_directory_nor_a_folder_of_other_files(
     with StageCache(used, log=lambda m: None).locked() as cache:
         cache.run("demos", {"n": 1}, lambda tmp: (tmp / "x").write_text("x"))
     assert check_cache_directory(used, out) == used
-    (used / ".lock").unlink()  # e.g. a cache made where there is no flock: its stage folders say what it is
+    (used / ".lock").unlink()  # e.g. a cache copied without its dot files: its stage folders say what it is
     assert check_cache_directory(used, out) == used

@@ -8,8 +8,8 @@ per case and the defaults otherwise (training 1000 iterations, calibrated rho_L)
 3. with L1-DRAC it shrinks again;
 4. DRS-TaSIL + L1-DRAC has a lower violation rate than the other two uncertain cases, below delta_s;
    and away from the unsafe corner (the bottom-left quadrant, >= 0.8 m from the unsafe set) it follows
-   the circle about as closely as TaSIL + L1-DRAC: cross-track error within 2x (measured 1.5x on both
-   plants in the reference run; 2x leaves room for the spread over rollouts at N = 50).
+   the circle about as closely as TaSIL + L1-DRAC: cross-track error within 2x (measured 1.5x on the linear
+   plant and 1.7x on the rigid body in the reference run; 2x leaves room for the spread over rollouts at N = 50).
 
 What does not hold, on either plant: the issue's "imitation gap away from the unsafe corner stays close to
 TaSIL + L1" in its time-synchronized sense. The reference run (results/paper, N = 100) measures

@@ -633,7 +633,7 @@ def test_timings_sum_the_stages_of_one_name(tmp_path, monkeypatch):
     import drsil_mj.stages as stages
 
     ticks = iter([0.0, 1.0, 10.0, 12.0, 20.0, 23.0])
-    monkeypatch.setattr(stages.time, "perf_counter", lambda: next(ticks))
+    monkeypatch.setattr(stages, "time", SimpleNamespace(perf_counter=lambda: next(ticks)))  # the stages' clock only
     cache = StageCache(tmp_path, log=lambda m: None)
     for n in (1, 2, 3):
         cache.run("evaluate", {"n": n}, lambda tmp: (tmp / "x").write_text("x"))

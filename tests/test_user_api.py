@@ -82,6 +82,19 @@ def test_linear_plant_takes_a_realization_of_its_size(short):
         LinearPlant(model, 3, UncertaintyConfig().sample(0, 5))
 
 
+def test_the_rigid_body_plants_take_a_realization_of_their_size(short):
+    """The same checks on MujocoPlant and on MujocoLanes (whose realization is split over its lanes), before
+    anything is compiled."""
+    from drsil_mj.plant.mujoco import MujocoLanes, MujocoPlant
+
+    model, _ = short
+    for cls in (MujocoPlant, MujocoLanes):
+        with pytest.raises(TypeError, match=rf"{cls.__name__} takes a realization of the uncertainty, not its law"):
+            cls(model, 4, UncertaintyConfig())
+        with pytest.raises(ValueError, match=rf"holds 5 rollouts; the {cls.__name__} holds 4"):
+            cls(model, 4, UncertaintyConfig().sample(0, 5))
+
+
 class Dropout(torch.nn.Module):
     """A planner module with dropout, left in training mode (a fresh module's state)."""
 
@@ -108,6 +121,27 @@ def test_a_torch_planner_runs_in_eval_mode(short):
     net.lin.eval()
     evaluate(net, model=model, task=task, n=2, seed=0, n_bootstrap=0)
     assert net.training and not net.lin.training and net.drop.training
+
+
+def test_overlapping_rollouts_of_one_module_share_its_eval_mode():
+    """Two rollouts of one module that overlap (two threads, or one inside another) each wrap it in its own
+    TorchPlanner: the first to end must not put the module back in training mode under the other, and the last
+    gives back the user's flags."""
+    from drsil_mj.planner.base import TorchPlanner
+
+    net = Dropout()
+    first, second = TorchPlanner(net), TorchPlanner(net)
+    with first.evaluating():
+        with second.evaluating():
+            assert not net.training and not net.drop.training
+        assert not net.training and not net.drop.training  # the other rollout still runs
+    first_ctx, second_ctx = first.evaluating(), second.evaluating()
+    first_ctx.__enter__()
+    second_ctx.__enter__()
+    first_ctx.__exit__(None, None, None)  # the first to start ends first (threads): the second still in eval
+    assert not net.training
+    second_ctx.__exit__(None, None, None)
+    assert net.training and net.drop.training
 
 
 def test_a_torch_planner_returning_no_tensor_is_named(short):

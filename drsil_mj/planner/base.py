@@ -22,6 +22,7 @@ with every submodule's train/eval flag restored afterwards.
 from __future__ import annotations
 
 import contextlib
+import threading
 from collections.abc import Iterator
 from typing import Protocol, runtime_checkable
 
@@ -29,6 +30,9 @@ import numpy as np
 import torch
 
 __all__ = ["Planner", "TorchPlanner", "as_planner"]
+
+_EVAL_LOCK = threading.Lock()
+_EVALUATING: dict[int, list] = {}  # id(module) -> [rollouts in progress, the flags to restore] (TorchPlanner)
 
 
 @runtime_checkable
@@ -61,14 +65,26 @@ class TorchPlanner:
     @contextlib.contextmanager
     def evaluating(self) -> Iterator[None]:
         """The module in eval mode meanwhile (a fresh ``torch.nn.Module`` is in training mode, where dropout
-        draws from torch's global generator); every submodule's own flag is restored on exit."""
-        modes = [(m, m.training) for m in self.module.modules()]
-        self.module.eval()
+        draws from torch's global generator); every submodule's own flag is restored on exit.
+
+        Rollouts of one module that overlap (threads, nested calls) share one switch: the first to enter saves
+        the flags and sets eval mode, the last to leave restores them, so none runs a tick in training mode."""
+        key = id(self.module)
+        with _EVAL_LOCK:
+            entry = _EVALUATING.get(key)
+            if entry is None:
+                entry = _EVALUATING[key] = [0, [(m, m.training) for m in self.module.modules()]]
+                self.module.eval()
+            entry[0] += 1
         try:
             yield
         finally:
-            for m, training in modes:
-                m.training = training
+            with _EVAL_LOCK:
+                entry[0] -= 1
+                if entry[0] == 0:
+                    del _EVALUATING[key]
+                    for m, training in entry[1]:
+                        m.training = training
 
     def act(self, s: np.ndarray) -> np.ndarray:
         with torch.inference_mode():

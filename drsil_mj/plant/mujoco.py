@@ -953,7 +953,7 @@ class MujocoLanes:
                  lanes: Optional[int] = None) -> None:
         cfg = _as_config(config)
         n = check_int("MujocoLanes", "n", n)
-        unc = uncertainty if uncertainty is not None else Uncertainty(aleatoric=False)
+        unc = check_realization(uncertainty, n, "MujocoLanes")
         G = lane_count(cfg, n, unc) if lanes is None else check_int("MujocoLanes", "lanes", lanes)
         if G > n:
             raise ConfigError(f"MujocoLanes.lanes = {G} must be at most the number of rollouts {n}")
