@@ -34,7 +34,7 @@ import numpy as np
 
 from .config import Config, ConfigError, check_positive
 from .model import UAVModel
-from .plant.base import Plant
+from .plant.base import Plant, check_plant_options
 from .plant.uncertainty import Uncertainty, UncertaintyConfig
 from .planner.base import Planner, TorchPlanner, as_planner
 
@@ -130,15 +130,16 @@ def _linear_factory(model: UAVModel, n: int, uncertainty: Uncertainty, *, seed: 
                     **options: Any) -> Plant:
     from .plant.linear import LinearPlant
 
-    allowed = ("block", "background")
-    unknown = sorted(set(options) - set(allowed))
-    if unknown:
-        raise ConfigError(f"linear plant: unknown plant option(s) {', '.join(map(repr, unknown))}; "
-                          f"allowed: {', '.join(allowed)}")
+    check_plant_options("linear", options, ("block", "background"))
     return LinearPlant(model, n, uncertainty, seed=seed, purpose=purpose, **options)
 
 
 register_plant("linear", _linear_factory)
+
+
+# What the closed loop reads of a plant instance (the Plant protocol's members but its clock t), checked before
+# any work.
+_PLANT_MEMBERS = ("name", "n", "dt", "substeps", "reset", "step", "quarantine")
 
 
 def _make_plant(plant: "str | Plant", model: UAVModel, n: int, uncertainty: Uncertainty, seed: int,
@@ -151,14 +152,12 @@ def _make_plant(plant: "str | Plant", model: UAVModel, n: int, uncertainty: Unce
         return PLANTS[plant](model, n, uncertainty, seed=seed, purpose=purpose, **options)
     if options:
         raise ConfigError("plant options are only accepted with a plant name, not a Plant instance")
-    # what the closed loop reads of a plant (the Plant protocol's members but its clock t), checked before any work
-    missing = [m for m in ("name", "n", "dt", "substeps", "reset", "step", "quarantine") if not hasattr(plant, m)]
+    missing = [m for m in _PLANT_MEMBERS if not hasattr(plant, m)]
     if isinstance(plant, type) or missing:
         what = (f"the class {plant.__name__}: pass an instance built for the N rollouts" if isinstance(plant, type)
                 else f"a {type(plant).__name__}, which lacks {', '.join(missing)}")
         raise TypeError(f"plant must be a plant name ({', '.join(sorted({*PLANTS, 'mujoco'}))}) or an object of the "
-                        f"Plant protocol (drsil_mj.plant.base.Plant: name, n, dt, substeps, reset, step, quarantine); "
-                        f"got {what}")
+                        f"Plant protocol (drsil_mj.plant.base.Plant: {', '.join(_PLANT_MEMBERS)}); got {what}")
     return plant
 
 

@@ -17,11 +17,13 @@ as concurrent loops for a row-wise planner.
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from typing import Any, Mapping, Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Plant", "check_input", "check_initial_state"]
+from ..config import ConfigError
+
+__all__ = ["Plant", "check_input", "check_initial_state", "check_plant_options"]
 
 
 def check_input(U: np.ndarray, n: int) -> None:
@@ -38,6 +40,14 @@ def check_initial_state(x0: np.ndarray, n: int) -> np.ndarray:
     if not np.isfinite(x0).all():
         raise ValueError("x0 must be finite")
     return x0
+
+
+def check_plant_options(plant: str, options: Mapping[str, Any], allowed: tuple[str, ...], hint: str = "") -> None:
+    """A plant factory's keyword options (``rollout(..., plant_options=...)``): only those it takes."""
+    unknown = sorted(set(options) - set(allowed))
+    if unknown:
+        raise ConfigError(f"{plant} plant: unknown plant option(s) {', '.join(map(repr, unknown))}; "
+                          f"allowed: {', '.join(allowed)}{hint}")
 
 
 @runtime_checkable

@@ -72,7 +72,7 @@ from ..config import (Config, ConfigError, check_bool, check_choice, check_finit
                       check_range, periods_ratio)
 from ..model import UAVModel
 from ..task import TaskConfig
-from .base import check_initial_state, check_input
+from .base import check_initial_state, check_input, check_plant_options
 from .noise import BrownianIncrements
 from .quadrotor_model import INTEGRATORS, QuadrotorModel, build_quadrotor
 from .uncertainty import SinusoidGrid, SumOfSinusoids, Uncertainty, check_realization
@@ -1036,11 +1036,7 @@ class MujocoLanes:
 
 def _factory(model: UAVModel, n: int, uncertainty: Uncertainty, *, seed: int, purpose: str,
              **options: Any) -> "MujocoPlant | MujocoLanes":
-    allowed = ("config", "task", "quadrotor")
-    unknown = sorted(set(options) - set(allowed))
-    if unknown:
-        raise ConfigError(f"mujoco plant: unknown plant option(s) {', '.join(map(repr, unknown))}; "
-                          f"allowed: {', '.join(allowed)} (MujocoConfig fields go inside 'config')")
+    check_plant_options("mujoco", options, ("config", "task", "quadrotor"), " (MujocoConfig fields go inside 'config')")
     options["config"] = _as_config(options.get("config"))
     if lane_count(options["config"], n, uncertainty) > 1:
         return MujocoLanes(model, n, uncertainty, seed=seed, purpose=purpose, **options)
