@@ -25,7 +25,7 @@ from .config import ConfigError
 #: later run may replace.
 RESULT_MARKER = "summary.json"
 
-__all__ = ["RESULT_MARKER", "atomic_path", "check_cache_directory", "check_output_directory", "check_output_file",
+__all__ = ["RESULT_MARKER", "atomic_path", "check_output_directory", "check_output_file",
            "write_json", "write_text"]
 
 
@@ -143,8 +143,7 @@ def check_output_directory(path: "str | os.PathLike[str]", flag: str = "--out", 
     if not replaces and p.is_dir():
         _check_writable(p, p, flag)
     if replaces and p.is_dir():
-        here = Path.cwd().resolve()
-        if p.resolve() == here or p.resolve() in here.parents:
+        if holds_cwd(p):
             raise ConfigError(f"{flag} {p} is the current directory or above it; the run replaces its whole "
                               "output directory, so name a directory of its own (e.g. results/paper)")
         if any(p.iterdir()) and not (p / RESULT_MARKER).is_file():
@@ -158,6 +157,12 @@ def check_output_directory(path: "str | os.PathLike[str]", flag: str = "--out", 
     return p
 
 
+def holds_cwd(p: Path) -> bool:
+    """Whether ``p`` is the current directory or one above it (a run must not fill or replace it)."""
+    here = Path.cwd().resolve()
+    return p.resolve() == here or p.resolve() in here.parents
+
+
 def _made_by(directory: Path) -> Optional[str]:
     """The verb (reproduce, bench) whose command made a results directory, from its provenance.json."""
     try:
@@ -167,31 +172,3 @@ def _made_by(directory: Path) -> Optional[str]:
     if len(command) >= 2 and Path(command[0]).name == "drsil-mj" and command[1] in ("reproduce", "bench"):
         return command[1]
     return None
-
-
-def check_cache_directory(cache: "str | os.PathLike[str]", out: Path) -> Path:
-    """A stage cache for a run that replaces ``out``: a directory path, and not ``out`` or inside it (the
-    cache would go with the replaced directory, and its files would bar the replacement). Nor the current
-    directory or one above it, nor a folder that holds files but is not a stage cache (neither the ``.lock`` of
-    a run nor a ``<stage>-<key>`` folder): the stage folders would land among someone's files, and the cache is
-    a folder to delete whenever one likes."""
-    c = check_output_directory(cache, "--cache")
-    if c.resolve() == out.resolve() or out.resolve() in c.resolve().parents:
-        raise ConfigError(f"--cache {c} lies inside --out {out}, which the run replaces as a whole; put the cache "
-                          "elsewhere (default: <out>/../.cache/<out name>)")
-    here = Path.cwd().resolve()
-    if c.resolve() == here or c.resolve() in here.parents:
-        raise ConfigError(f"--cache {c} is the current directory or above it; name a folder of the cache's own "
-                          "(default: <out>/../.cache/<out name>)")
-    if c.is_dir() and any(c.iterdir()) and not _is_stage_cache(c):
-        raise ConfigError(f"--cache {c} holds files but is not a stage cache (no .lock, no <stage>-<key> folder); "
-                          "name a new or empty folder, or an earlier run's cache")
-    return c
-
-
-def _is_stage_cache(directory: Path) -> bool:
-    """Whether ``directory`` holds what a run's stage cache holds: its lock, or a stage folder (name-<16 hex>)."""
-    import re
-
-    return (directory / ".lock").is_file() or any(
-        p.is_dir() and re.fullmatch(r".+-[0-9a-f]{16}", p.name) for p in directory.iterdir())

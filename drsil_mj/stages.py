@@ -33,10 +33,10 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 from .config import ConfigError
-from .io import check_cache_directory, check_output_directory
+from .io import check_output_directory, holds_cwd
 
-__all__ = ["StageCache", "code_version", "computing_versions", "file_digest", "provenance", "replace_directory",
-           "write_directory"]
+__all__ = ["StageCache", "check_cache_directory", "code_version", "computing_versions", "file_digest", "provenance",
+           "replace_directory", "write_directory"]
 
 
 def file_digest(path: "str | os.PathLike[str]") -> str:
@@ -130,6 +130,35 @@ def computing_versions() -> dict[str, str]:
     return versions
 
 
+_KEY_HEX = 16  # hex digits of a stage's key: its folder is <name>-<key>
+_STAGE_FOLDER = re.compile(rf".+-[0-9a-f]{{{_KEY_HEX}}}")
+
+
+def check_cache_directory(cache: "str | os.PathLike[str]", out: Path) -> Path:
+    """A stage cache for a run that replaces ``out``: a directory path, and not ``out`` or inside it (the
+    cache would go with the replaced directory, and its files would bar the replacement). Nor the current
+    directory or one above it, nor a folder that holds files but is not a stage cache (neither the ``.lock`` of
+    a run nor a ``<stage>-<key>`` folder): the stage folders would land among someone's files, and the cache is
+    a folder to delete whenever one likes."""
+    c = check_output_directory(cache, "--cache")
+    if c.resolve() == out.resolve() or out.resolve() in c.resolve().parents:
+        raise ConfigError(f"--cache {c} lies inside --out {out}, which the run replaces as a whole; put the cache "
+                          "elsewhere (default: <out>/../.cache/<out name>)")
+    if holds_cwd(c):
+        raise ConfigError(f"--cache {c} is the current directory or above it; name a folder of the cache's own "
+                          "(default: <out>/../.cache/<out name>)")
+    if c.is_dir() and any(c.iterdir()) and not _is_stage_cache(c):
+        raise ConfigError(f"--cache {c} holds files but is not a stage cache (no .lock, no <stage>-<key> folder); "
+                          "name a new or empty folder, or an earlier run's cache")
+    return c
+
+
+def _is_stage_cache(directory: Path) -> bool:
+    """Whether ``directory`` holds what a run's stage cache holds: its lock, or a stage folder."""
+    return (directory / ".lock").is_file() or any(
+        p.is_dir() and _STAGE_FOLDER.fullmatch(p.name) for p in directory.iterdir())
+
+
 class StageCache:
     """A directory of finished stages."""
 
@@ -189,7 +218,7 @@ class StageCache:
     def key(self, name: str, inputs: dict[str, Any]) -> str:
         blob = json.dumps({"name": name, "inputs": inputs, "code": code_version(), "versions": computing_versions()},
                           sort_keys=True, default=str)
-        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+        return hashlib.sha256(blob.encode()).hexdigest()[:_KEY_HEX]
 
     def run(self, name: str, inputs: dict[str, Any], fn: Callable[[Path], None]) -> Path:
         """Return the stage's directory, computing it with ``fn(tmp_dir)`` unless already done."""

@@ -253,7 +253,7 @@ def test_a_stage_cache_inside_the_replaced_output_is_refused(tmp_path):
     """The cache would go with the replaced --out (and its files would bar the replacement): the directory itself
     and any folder below it are refused, a sibling or a folder beside it is not."""
     from drsil_mj.config import ConfigError
-    from drsil_mj.io import check_cache_directory
+    from drsil_mj.stages import check_cache_directory
 
     out = tmp_path / "paper"
     out.mkdir()
@@ -269,7 +269,7 @@ def test_a_stage_cache_is_not_the_current_directory_nor_a_folder_of_other_files(
     current directory, one above it and a non-empty folder that is not a cache are refused; a new or empty
     folder, and an earlier run's cache (its .lock, or a stage folder alone), are taken."""
     from drsil_mj.config import ConfigError
-    from drsil_mj.io import check_cache_directory
+    from drsil_mj.stages import check_cache_directory
     from drsil_mj.stages import StageCache
 
     out = tmp_path / "results" / "paper"
