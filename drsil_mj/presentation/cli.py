@@ -61,6 +61,13 @@ def _seed(value: int) -> int:
     return value
 
 
+def _positive(flag: str, value: int) -> int:
+    """A count flag's value (--n, --threads): a positive integer."""
+    if value < 1:
+        raise ConfigError(f"{flag} must be a positive integer, got {value}")
+    return value
+
+
 # --- model ---------------------------------------------------------------------------------
 def _model_parser(p: argparse.ArgumentParser) -> None:
     _common(p, writes=False)
@@ -166,8 +173,7 @@ def warn_if_settings_differ(recorded: dict[str, Any], cfg: dict[str, Any], made:
 
 
 def _evaluate_run(args: argparse.Namespace) -> int:
-    if args.n < 1:  # the flags first, before the imports of torch and the rest (seconds)
-        raise ConfigError(f"--n must be a positive integer, got {args.n}")
+    _positive("--n", args.n)  # the flags first, before the imports of torch and the rest (seconds)
     seed = _seed(args.seed)
     check_output_directory(args.out)
     cfg = _settings(args)
@@ -175,7 +181,7 @@ def _evaluate_run(args: argparse.Namespace) -> int:
     from ..evaluation.monte_carlo import evaluate
     from ..model import UAVModel
 
-    _warn_unused_overrides(args, {"uncertainty": "--uncertain", "l1": "--l1"})
+    _warn_unused_overrides(args, {"uncertainty": ("--uncertain", args.uncertain), "l1": ("--l1", args.l1)})
     model = UAVModel(cfg["uav"], cfg["timing"])
     planner = _load_planner(args.policy, cfg)
     l1 = cfg.get("l1") if args.l1 else None
@@ -205,13 +211,13 @@ def _evaluate_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _warn_unused_overrides(args: argparse.Namespace, needs: dict[str, str]) -> None:
-    """Warn (on stderr) about each ``--set`` of a section that this run does not use without its flag (e.g.
-    ``--set uncertainty.amplitude_scale=2`` without ``--uncertain``: a nominal run). A ``--config`` file may hold
-    every section for several verbs, so only the overrides of this command line are named."""
+def _warn_unused_overrides(args: argparse.Namespace, needs: dict[str, tuple[str, bool]]) -> None:
+    """Warn (on stderr) about each ``--set`` of a section that this run does not use, its flag (given or not) being
+    off (e.g. ``--set uncertainty.amplitude_scale=2`` without ``--uncertain``: a nominal run). A ``--config`` file
+    may hold every section for several verbs, so only the overrides of this command line are named."""
     given = parse_overrides(args.set)
-    for section, flag in needs.items():
-        if given.get(section) and not getattr(args, flag.lstrip("-").replace("-", "_")):
+    for section, (flag, on) in needs.items():
+        if given.get(section) and not on:
             fields = ", ".join(f"{section}.{f}" for f in given[section])
             print(f"warning: --set {fields} is not used without {flag} (the run records {section} as null)",
                   file=sys.stderr)

@@ -22,13 +22,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from ..config import ConfigError
-    from .cli import _seed
+    from .cli import _positive, _seed
     from .settings import load_settings, merge, parse_overrides
 
     # The flags first, before the imports of torch and the rest (seconds).
-    if args.n is not None and args.n < 1:
-        raise ConfigError(f"--n must be a positive integer, got {args.n}")
+    if args.n is not None:
+        _positive("--n", args.n)
     seed = _seed(args.seed) if args.seed is not None else None
 
     from ..suites import load_suite, run_suite

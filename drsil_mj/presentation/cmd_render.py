@@ -152,12 +152,11 @@ def _describe(policy: str, uncertain: bool, l1: bool) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .cli import _seed
+    from .cli import _positive, _seed
 
     # 1. Every option, before any work.
     seed = _seed(args.seed)
-    if args.n < 1:
-        raise ConfigError(f"--n must be a positive integer, got {args.n}")
+    _positive("--n", args.n)
     rollouts = _parse_rollouts(args.rollout, args.n)
     cases = _cases(args)
     if args.mosaic and len(rollouts) != 1:

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from ..config import ConfigError
 from ..learning.methods import METHODS
 from .settings import CONFIG_HELP, build, load_settings, merge, parse_overrides
 
@@ -99,13 +98,13 @@ def _train_layers(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
 def run(args: argparse.Namespace) -> int:
     """Validate, load or generate the demonstrations, train, write the run directory."""
     from ..io import check_output_directory
+    from .cli import _positive, _seed, warn_if_settings_differ
 
     # The flags first, before the imports of torch and the rest (seconds).
-    if args.seed < 0:
-        raise ConfigError(f"--seed must be a non-negative integer, got {args.seed}")
+    _seed(args.seed)
     check_output_directory(args.out)  # before the demonstrations and the training, not after
-    if args.threads is not None and args.threads < 1:
-        raise ConfigError(f"--threads must be a positive integer, got {args.threads}")
+    if args.threads is not None:
+        _positive("--threads", args.threads)
 
     import torch
 
@@ -114,7 +113,6 @@ def run(args: argparse.Namespace) -> int:
     from ..learning.train import resolve_device, train
     from ..model import UAVModel
     from ..planner.expert import ExpertPlanner
-    from .cli import warn_if_settings_differ
 
     if args.threads is not None:
         torch.set_num_threads(args.threads)
