@@ -5,7 +5,8 @@
 
 One function serves every planner (expert or learned, any object with
 ``act(s) -> a`` or a torch module), both plants (``plant="linear" | "mujoco"``),
-with or without uncertainty and L1-DRAC. Everything is batched over a leading
+with or without uncertainty and L1-DRAC (or your own augmentation in its place,
+:mod:`drsil_mj.control.augmentation`). Everything is batched over a leading
 rollout axis. Rollout i's initial condition and epistemic realization depend only on
 (seed, purpose, i); the Brownian increments of a batch on (seed, purpose, N)
 (:mod:`drsil_mj.plant.noise`).
@@ -86,11 +87,12 @@ class Trajectory:
     diverged_step: np.ndarray
     """(N,) first physics-step index at which it was out of bounds, -1 if never."""
     u_l1: Optional[np.ndarray] = None
-    """(N, C, 4) L1-DRAC input over each control step, if L1-DRAC ran; NaN from the first control step that
-    starts at or after divergence."""
+    """(N, C, 4) L1-DRAC input (or your augmentation's, drsil_mj.control.augmentation) over each control step,
+    if one ran; NaN from the first control step that starts at or after divergence."""
     predictor_error: Optional[np.ndarray] = None
-    """(N, C, 12) L1-DRAC predictor error X_hat - X at the end of each control step, if L1-DRAC ran; NaN from
-    the first that ends at or after divergence."""
+    """(N, C, 12) L1-DRAC predictor error X_hat - X at the end of each control step, if L1-DRAC ran (your
+    augmentation's update() returns, NaN where it returned None); NaN from the first that ends at or after
+    divergence."""
     info: dict[str, Any] = dataclasses.field(default_factory=dict)
     """Plant-specific extras (e.g. MuJoCo clipping counts)."""
 
@@ -170,6 +172,7 @@ def rollout(
     plant: "str | Plant" = "linear",
     uncertainty: "UncertaintyConfig | Uncertainty | None" = None,
     l1: Any = None,
+    augmentation: Any = None,
     seed: int = 0,
     purpose: str = "evaluate",
     config: RolloutConfig | None = None,
@@ -188,6 +191,9 @@ def rollout(
       uncertainty: an UncertaintyConfig (sampled from ``seed``), a realization, or
         None for none (the nominal deterministic system).
       l1: None, or an ``L1Config`` to augment the input with L1-DRAC (eq. 7).
+      augmentation: None, or your own controller in L1-DRAC's place: a factory
+        ``augmentation(model, n, plant)`` of an object with ``reset``, ``input`` and ``update``
+        (:mod:`drsil_mj.control.augmentation`). At most one of ``l1`` and ``augmentation``.
       seed, purpose: where every random draw of the run comes from.
       config: divergence bounds.
       plant_options: extra keyword options for the named plant (e.g. MuJoCo's config).
@@ -208,6 +214,9 @@ def rollout(
     if not isinstance(plant, str) and uncertainty is not None:
         raise ConfigError("uncertainty is given to a plant when it is made: a Plant instance carries its own, so "
                           "pass uncertainty=None with it (or pass the plant's name, e.g. plant='linear')")
+    from .control.augmentation import build, resolve
+
+    factory = resolve(l1, augmentation)
     planner_obj = as_planner(planner)
     act = planner_obj.act
     reset = getattr(planner_obj, "reset", None)
@@ -236,20 +245,19 @@ def rollout(
 
     # Recorded time-major (contiguous writes); exposed as (N, time, ...) views.
     rec = _Record(X=np.empty((K + 1, n, 12)), S=np.empty((P, n, 16)), A=np.empty((P, n, 4)),
-                  U_l1=np.empty((C, n, 4)) if l1 is not None else None,
-                  X_err=np.empty((C, n, 12)) if l1 is not None else None,
+                  U_l1=np.empty((C, n, 4)) if factory is not None else None,
+                  X_err=np.empty((C, n, 12)) if factory is not None else None,
                   diverged=np.zeros(n, dtype=bool), diverged_step=np.full(n, -1, dtype=np.int64))
     # A plant of several lanes (row groups with their own simulations, MujocoLanes) runs one
-    # closed loop per lane on its own thread when the planner acts on each row alone; otherwise
-    # the whole batch is one loop (the plant then steps its lanes in turn).
+    # closed loop per lane on its own thread when the planner (and the augmentation, if any) acts on
+    # each row alone; otherwise the whole batch is one loop (the plant then steps its lanes in turn).
     lanes = getattr(sim, "lanes", None)
-    if not (lanes and len(lanes) > 1 and getattr(planner_obj, "rowwise", False)):
+    rowwise = getattr(planner_obj, "rowwise", False) and (factory is None or getattr(factory, "rowwise", False))
+    if not (lanes and len(lanes) > 1 and rowwise):
         lanes = [(slice(0, n), sim)]
     augmentations = [None] * len(lanes)
-    if l1 is not None:
-        from .control.l1_drac import L1DRAC
-
-        augmentations = [L1DRAC(model, l1, lane.n, plant=lane) for _, lane in lanes]
+    if factory is not None:
+        augmentations = [build(factory, model, lane.n, lane) for _, lane in lanes]
     try:
         x = sim.reset(x0)
         rec.X[0] = x

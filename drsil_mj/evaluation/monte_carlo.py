@@ -21,6 +21,7 @@ from typing import Any, Optional
 import numpy as np
 
 from ..config import ConfigError, check_int
+from ..control.augmentation import resolve
 from ..initial_conditions import EVAL_LAW, InitialConditionConfig, sample_initial_conditions
 from ..io import atomic_path, write_json
 from ..model import UAVModel
@@ -117,6 +118,7 @@ def evaluate(
     plant: Any = "linear",
     uncertainty: Optional[UncertaintyConfig] = None,
     l1: Any = None,
+    augmentation: Any = None,
     n: int = 100,
     seed: int = 0,
     law: InitialConditionConfig = EVAL_LAW,
@@ -131,7 +133,8 @@ def evaluate(
     ``expert`` is the imitation gaps' reference planner (default: the expert of the default
     ``ExpertConfig``; pass yours where its gains differ, built with the model's ``planner_period``:
     another one is refused). ``plant`` is a plant name (``register_plant``) or a Plant instance
-    built for the ``n`` rollouts, as in :func:`~drsil_mj.rollout.rollout`.
+    built for the ``n`` rollouts, as in :func:`~drsil_mj.rollout.rollout`; so is ``augmentation``, your own
+    controller's factory in L1-DRAC's place (:mod:`drsil_mj.control.augmentation`; not with ``l1``).
     """
     if not isinstance(model, UAVModel):
         raise TypeError(f"evaluate's model must be a UAVModel (e.g. UAVModel()), got {type(model).__name__}")
@@ -145,10 +148,11 @@ def evaluate(
                           f"timing.planner_period = {model.timing.planner_period:g} s: its reference would rotate "
                           "at the wrong rate; build it with ExpertPlanner(task, config, "
                           "planner_period=model.timing.planner_period)")
+    resolve(l1, augmentation)  # a wrong l1 / augmentation before the expert's reference runs
     x0, d0 = sample_initial_conditions(law, task, n, seed, "evaluate")
     ref = expert_reference(model, task, x0, d0, expert)
-    traj = rollout(model, planner, x0, d0, plant=plant, uncertainty=uncertainty, l1=l1, seed=seed,
-                   purpose="evaluate", plant_options=plant_options, progress=progress)
+    traj = rollout(model, planner, x0, d0, plant=plant, uncertainty=uncertainty, l1=l1, augmentation=augmentation,
+                   seed=seed, purpose="evaluate", plant_options=plant_options, progress=progress)
     stats = per_rollout(traj, ref, task)
     metrics = summarize(stats, seed, n_bootstrap)
     return Evaluation(metrics=metrics, stats=stats, trajectory=traj, expert=ref)

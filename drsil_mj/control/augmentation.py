@@ -1,0 +1,141 @@
+"""The adaptive input of eq. (7), U = U* + U_a: L1-DRAC's U_L1, or your own controller's in its place.
+
+The closed loop (:func:`drsil_mj.rollout.rollout`) runs an augmentation beside the plant, once per control
+step dt, with the planner's reference U* held over the planner period:
+
+    U_a = aug.input()              # held over the coming control step
+    x+  = plant.step(U* + U_a)     # the plant's LQR loop tracks the augmented reference
+    aug.update(x+, U*)             # what the augmentation learns from that step
+
+An augmentation is built by its factory, ``factory(model, n, plant)``, for the N rollouts of the plant (a
+class whose ``__init__`` takes those three is a factory). It is an object with
+
+* ``reset(x0, mask=None)``: start from the (n, 12) states x0; with a boolean (n,) ``mask``, restart only
+  those rows (the closed loop puts diverged rollouts back to x0 and says so);
+* ``input() -> (n, 4)``: U_a for the coming control step;
+* ``update(x_next, U_star, out=None)``: after the step, the measured (n, 12) state ``x_next`` (a view of the
+  trajectory's record: read it, do not write it) and the planner's (n, 4) reference ``U_star`` (the input
+  applied was U_star + the last ``input()``). What it returns, an (n, 12) array, is recorded as the
+  trajectory's ``predictor_error`` (L1-DRAC's X_hat - X; written into ``out`` or copied there); a return of
+  None records NaN.
+
+The trajectory records every step's U_a as ``u_l1``, whichever augmentation ran. A factory that declares
+``rowwise = True`` (row i's input depends on row i alone, as L1-DRAC's does) lets the MuJoCo plant run its
+lanes with a row-wise planner: the factory is then called once per lane, with that lane's rows and its
+plant. Without it the closed loop is one loop over all rows.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Optional, Protocol, runtime_checkable
+
+import numpy as np
+
+from ..config import ConfigError
+
+__all__ = ["Augmentation", "AugmentationFactory", "l1_drac", "resolve", "build"]
+
+_MEMBERS = ("reset", "input", "update")
+
+
+@runtime_checkable
+class Augmentation(Protocol):
+    """What the closed loop calls of an augmentation (module docstring)."""
+
+    def reset(self, x0: np.ndarray, mask: Optional[np.ndarray] = None) -> None:
+        """Start from x0 (n, 12); with ``mask`` (n,), restart only those rows."""
+        ...
+
+    def input(self) -> np.ndarray:
+        """U_a (n, 4), held over the coming control step."""
+        ...
+
+    def update(self, x_next: np.ndarray, U_star: np.ndarray, out: Optional[np.ndarray] = None) -> Any:
+        """Learn from the step just taken; return the (n, 12) array to record as predictor_error, or None."""
+        ...
+
+
+AugmentationFactory = Callable[[Any, int, Any], Augmentation]
+
+
+class _L1Factory:
+    """L1-DRAC's factory for one L1Config (row-wise: one L1DRAC per lane)."""
+
+    rowwise = True
+
+    def __init__(self, config: Any) -> None:
+        self.config = config
+
+    def __call__(self, model: Any, n: int, plant: Any) -> Augmentation:
+        from .l1_drac import L1DRAC
+
+        return L1DRAC(model, self.config, n, plant=plant)
+
+
+def l1_drac(config: Any = None) -> AugmentationFactory:
+    """The factory of L1-DRAC with ``config`` (an L1Config; None: the paper's defaults): ``l1=config``."""
+    from .l1_drac import L1Config
+
+    config = L1Config() if config is None else config
+    if not isinstance(config, L1Config):
+        raise ConfigError(f"l1 must be an L1Config or None, got {type(config).__name__}")
+    return _L1Factory(config)
+
+
+def resolve(l1: Any, augmentation: Optional[AugmentationFactory]) -> Optional[AugmentationFactory]:
+    """The factory that a rollout's ``l1=`` or ``augmentation=`` names (at most one of them), or None."""
+    if l1 is not None and augmentation is not None:
+        raise ConfigError("pass l1= (L1-DRAC) or augmentation= (your own controller's factory), not both: they "
+                          "fill the same slot U_a of U = U* + U_a")
+    if l1 is not None:
+        return l1_drac(l1)
+    if augmentation is None:
+        return None
+    instance = not isinstance(augmentation, type) and isinstance(augmentation, Augmentation)
+    if not callable(augmentation) or instance:
+        raise TypeError("augmentation must be a factory, augmentation(model, n, plant) -> an object with "
+                        f"{', '.join(_MEMBERS)} (e.g. the class itself), got {type(augmentation).__name__}"
+                        + (" (an instance: pass its class, or a function that builds one for the n rows it is given)"
+                           if instance else ""))
+    return augmentation
+
+
+def build(factory: AugmentationFactory, model: Any, n: int, plant: Any) -> Augmentation:
+    """The factory's augmentation for n rows of ``plant``; a user's is checked and wrapped (:class:`_Checked`)."""
+    aug = factory(model, n, plant)
+    if isinstance(factory, _L1Factory):
+        return aug
+    missing = [m for m in _MEMBERS if not callable(getattr(aug, m, None))]
+    if missing:
+        raise TypeError(f"the augmentation factory {getattr(factory, '__name__', type(factory).__name__)} built a "
+                        f"{type(aug).__name__}, which lacks {', '.join(missing)} (drsil_mj.control.augmentation)")
+    return _Checked(aug, n)
+
+
+class _Checked:
+    """A user's augmentation as the closed loop uses it: its input's shape checked, its update's return recorded."""
+
+    def __init__(self, aug: Augmentation, n: int) -> None:
+        self.aug, self.n = aug, n
+
+    def reset(self, x0: np.ndarray, mask: Optional[np.ndarray] = None) -> None:
+        self.aug.reset(x0) if mask is None else self.aug.reset(x0, mask)
+
+    def input(self) -> np.ndarray:
+        u = np.asarray(self.aug.input(), dtype=float)
+        if u.shape != (self.n, 4):
+            raise ValueError(f"the augmentation's input() returned shape {u.shape}, expected ({self.n}, 4)")
+        return u
+
+    def update(self, x_next: np.ndarray, U_star: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:
+        err = self.aug.update(x_next, U_star, out=out)
+        dest = np.empty((self.n, 12)) if out is None else out
+        if err is None:
+            dest[...] = np.nan
+        elif err is not dest:
+            err = np.asarray(err, dtype=float)
+            if err.shape != (self.n, 12):
+                raise ValueError(f"the augmentation's update() returned shape {err.shape}, expected "
+                                 f"({self.n}, 12) (recorded as predictor_error) or None")
+            dest[...] = err
+        return dest
