@@ -20,7 +20,8 @@ A rollout whose state turns non-finite or leaves ``RolloutConfig``'s bounds at a
 physics step is flagged ``diverged`` (its records are NaN from then on: states, planner inputs and
 outputs, U_L1 and the predictor error); it is never dropped, and every metric reports the diverged
 rate. Where the planner itself returned a non-finite action, a :class:`PlannerOutputWarning` says so
-(how many rollouts, the first tick), so that a planner's NaN is not taken for the plant's instability.
+(how many rollouts, the first tick), so that a planner's NaN is not taken for the plant's instability; an
+augmentation's non-finite input, likewise, an :class:`AugmentationOutputWarning`.
 """
 
 from __future__ import annotations
@@ -39,12 +40,16 @@ from .plant.base import Plant, check_plant_options
 from .plant.uncertainty import Uncertainty, UncertaintyConfig
 from .planner.base import Planner, TorchPlanner, as_planner
 
-__all__ = ["PlannerOutputWarning", "RolloutConfig", "Trajectory", "rollout", "register_plant", "PLANTS",
-           "bad_states"]
+__all__ = ["PlannerOutputWarning", "AugmentationOutputWarning", "RolloutConfig", "Trajectory", "rollout",
+           "register_plant", "PLANTS", "bad_states"]
 
 
 class PlannerOutputWarning(UserWarning):
     """The planner returned non-finite actions (NaN or inf): those rollouts diverge because of the planner."""
+
+
+class AugmentationOutputWarning(UserWarning):
+    """The augmentation (L1-DRAC's slot) returned non-finite inputs: those rollouts diverge because of it."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,6 +100,8 @@ class Trajectory:
     divergence."""
     info: dict[str, Any] = dataclasses.field(default_factory=dict)
     """Plant-specific extras (e.g. MuJoCo clipping counts)."""
+    augmentation: Optional[str] = None
+    """What filled the slot U_a: "L1-DRAC", your factory's name (module.qualname), or None without one."""
 
     @property
     def n(self) -> int:
@@ -214,7 +221,7 @@ def rollout(
     if not isinstance(plant, str) and uncertainty is not None:
         raise ConfigError("uncertainty is given to a plant when it is made: a Plant instance carries its own, so "
                           "pass uncertainty=None with it (or pass the plant's name, e.g. plant='linear')")
-    from .control.augmentation import build, resolve
+    from .control.augmentation import build, name, resolve
 
     factory = resolve(l1, augmentation)
     planner_obj = as_planner(planner)
@@ -275,7 +282,11 @@ def rollout(
     finally:
         if hasattr(sim, "close"):
             sim.close()
-    _warn_non_finite_actions(rec.A, rec.diverged_step, spp * sub, timing.planner_period)
+    _warn_non_finite(rec.A, rec.diverged_step, spp * sub, timing.planner_period, "the planner returned non-finite "
+                     "actions", PlannerOutputWarning)
+    if rec.U_l1 is not None:
+        _warn_non_finite(rec.U_l1, rec.diverged_step, sub, model.dt, "the augmentation returned non-finite inputs",
+                         AugmentationOutputWarning)
     _blank_after_divergence(rec, spp, sub)
     tr = lambda v: None if v is None else v.transpose(1, 0, 2)  # noqa: E731
     return Trajectory(
@@ -283,6 +294,7 @@ def rollout(
         t_planner=np.arange(P) * timing.planner_period, s=tr(rec.S), a=tr(rec.A),
         steps_per_planner=spp, substeps=sub, diverged=rec.diverged, diverged_step=rec.diverged_step,
         u_l1=tr(rec.U_l1), predictor_error=tr(rec.X_err), info=getattr(sim, "info", lambda: {})(),
+        augmentation=None if factory is None else name(factory),
     )
 
 
@@ -319,19 +331,21 @@ def _one_blas_thread() -> Any:
     return threadpool_limits(limits=1, user_api="blas")
 
 
-def _warn_non_finite_actions(A: np.ndarray, diverged_step: np.ndarray, steps_per_tick: int,
-                             planner_period: float) -> None:
-    """A PlannerOutputWarning if an action of ``A`` (ticks, N, 4) is not finite while its rollout had not yet
-    diverged: after the flag a rollout's reference keeps integrating the actions unchecked (its state is parked
-    at x0), so a planner that reads it may overflow there, but the plant had diverged first."""
-    bad = ~np.isfinite(A).all(axis=2)
-    start = 1 + np.arange(A.shape[0])[:, None] * steps_per_tick  # each tick's first physics step
+def _warn_non_finite(values: np.ndarray, diverged_step: np.ndarray, steps: int, period: float, what: str,
+                     category: type[Warning]) -> None:
+    """A warning of ``category`` if an entry of ``values`` (planner actions (ticks, N, 4) or augmentation inputs
+    (control steps, N, 4)), each computed from the state at physics step ``entry * steps`` and applied from the
+    next, is not finite while its rollout had not yet diverged. After the flag a rollout's reference keeps
+    integrating the actions unchecked (its state is parked at x0), so a planner that reads it may overflow
+    there, and an input computed from a state already out of bounds may too: the plant had diverged first."""
+    bad = ~np.isfinite(values).all(axis=2)
+    start = 1 + np.arange(values.shape[0])[:, None] * steps  # each entry's first physics step
     bad &= (diverged_step[None, :] < 0) | (diverged_step[None, :] >= start)
     if bad.any():
-        tick, row = np.unravel_index(int(np.argmax(bad)), bad.shape)  # the first bad tick, its first rollout
-        warnings.warn(f"the planner returned non-finite actions in {int(bad.any(axis=0).sum())} of {bad.shape[1]} "
-                      f"rollouts (first at t = {tick * planner_period:.4g} s, rollout {row}); they are flagged "
-                      "diverged because of it", PlannerOutputWarning, stacklevel=3)
+        k, row = np.unravel_index(int(np.argmax(bad)), bad.shape)  # the first bad entry, its first rollout
+        warnings.warn(f"{what} in {int(bad.any(axis=0).sum())} of {bad.shape[1]} rollouts (first at "
+                      f"t = {k * period:.4g} s, rollout {row}); they are flagged diverged because of it", category,
+                      stacklevel=3)
 
 
 @dataclasses.dataclass

@@ -58,7 +58,7 @@ class Observer:
     def input(self):
         return self.u
 
-    def update(self, x_next, U_star, out=None):
+    def update(self, x_next, U_star):
         residual = x_next - self.x @ self.A.T - (U_star + self.u) @ self.B.T
         self.u = (1 - self.a) * self.u - self.a * (residual @ self.B_pinv.T)
         self.x = x_next.copy()
@@ -98,7 +98,7 @@ def test_a_zero_augmentation_changes_nothing(short, expert, plant):
         def input(self):
             return np.zeros((self.n, 4))
 
-        def update(self, x_next, U_star, out=None):
+        def update(self, x_next, U_star):
             return None
 
     x0, unc = _x0(4), UncertaintyConfig()
@@ -194,9 +194,21 @@ def test_wrong_augmentations_are_refused_before_the_loop(short, expert):
             return np.zeros(4)
 
     class BadError(Observer):
-        def update(self, x_next, U_star, out=None):
-            super().update(x_next, U_star, out)
+        def update(self, x_next, U_star):
+            super().update(x_next, U_star)
             return np.zeros((2, 4))
+
+    class TwoArgs(Observer):
+        def __init__(self, model, n):
+            super().__init__(model, n, None)
+
+    class NoMask(Observer):
+        def reset(self, x0):
+            super().reset(x0)
+
+    class OneArgUpdate(Observer):
+        def update(self, x_next):
+            return None
 
     with pytest.raises(ConfigError, match="not both"):
         rollout(short, expert, x0, l1=L1Config(), augmentation=Observer)
@@ -212,6 +224,18 @@ def test_wrong_augmentations_are_refused_before_the_loop(short, expert):
         rollout(short, expert, x0, augmentation=BadError)
     with pytest.raises(ConfigError, match="l1 must be an L1Config"):
         rollout(short, expert, x0, l1=0.5)
+    with pytest.raises(ConfigError, match="got type: your own controller's factory goes in augmentation="):
+        rollout(short, expert, x0, l1=Observer)
+    with pytest.raises(TypeError, match=r"pass l1=L1Config\(...\)"):
+        rollout(short, expert, x0, augmentation=L1DRAC)
+    # signatures, checked when the augmentation is built (a reset without mask would otherwise fail only when a
+    # rollout first diverges, mid-run)
+    with pytest.raises(TypeError, match=r"factory must be callable as factory\(model, n, plant\)"):
+        rollout(short, expert, x0, augmentation=TwoArgs)
+    with pytest.raises(TypeError, match=r"NoMask's reset must be callable as reset\(x0, mask=None\)"):
+        rollout(short, expert, x0, augmentation=NoMask)
+    with pytest.raises(TypeError, match=r"update must be callable as update\(x_next, U_star\)"):
+        rollout(short, expert, x0, augmentation=OneArgUpdate)
     with pytest.raises(ConfigError, match="not both"):  # evaluate: before its expert reference runs
         evaluate(expert, model=short, task=TaskConfig(), n=2, l1=L1Config(), augmentation=Observer)
 
@@ -234,3 +258,66 @@ def test_the_readmes_controller_example_runs_as_written(tmp_path):
     assert all(row[3] == "0" for row in rows)
     for none, l1, observer in (rows[:3], rows[3:]):
         assert max(float(l1[2]), float(observer[2])) < 0.7 * float(none[2])
+
+
+def test_what_an_augmentation_is_given_is_read_only(short):
+    """x_next is a view of the trajectory's record (on the linear plant's general path, its state too) and U_star
+    the loop's own reference: a controller that wrote into either would change the results silently, so both
+    come read-only, and so does reset's x0."""
+
+    class WritesState(Observer):
+        def update(self, x_next, U_star):
+            x_next[:, 5] += 0.5
+
+    class WritesReference(Observer):
+        def update(self, x_next, U_star):
+            U_star += 0.001
+
+    for cls in (WritesState, WritesReference):
+        with pytest.raises(ValueError, match="read-only"):
+            rollout(short, Hold(), _x0(2), augmentation=cls)
+
+
+def test_a_non_finite_input_is_named_as_the_cause(short):
+    """An augmentation's NaN (or inf) input on a healthy rollout is flagged diverged, and an
+    AugmentationOutputWarning names the augmentation, the rollout and the time (as a planner's NaN gets a
+    PlannerOutputWarning); L1-DRAC on a healthy run gives none."""
+    import warnings
+
+    from drsil_mj.rollout import AugmentationOutputWarning
+
+    class NaNAt(Observer):
+        def input(self):
+            self.k = getattr(self, "k", -1) + 1
+            u = self.u.copy()
+            if self.k == 54:
+                u[1] = np.inf
+            return u
+
+    with pytest.warns(AugmentationOutputWarning, match=r"non-finite inputs in 1 of 3 rollouts \(first at "
+                      r"t = 0.54 s, rollout 1\)"):
+        tr = rollout(short, Hold(), _x0(3), augmentation=NaNAt)
+    assert tr.diverged.tolist() == [False, True, False]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", AugmentationOutputWarning)
+        rollout(short, Hold(), _x0(3), uncertainty=UncertaintyConfig(), l1=L1Config())
+
+
+def test_the_record_names_the_augmentation_and_a_saved_evaluation_keeps_it(short, tmp_path):
+    """Trajectory.augmentation says what filled the slot ("L1-DRAC", the factory's name, None); Evaluation.save
+    and load keep it, with u_l1 and predictor_error."""
+    from drsil_mj.evaluation.monte_carlo import Evaluation
+    from drsil_mj.planner.expert import ExpertPlanner
+
+    task = TaskConfig()
+    expert = ExpertPlanner(task)
+    assert rollout(short, Hold(), _x0(2)).augmentation is None
+    assert rollout(short, Hold(), _x0(2), l1=L1Config()).augmentation == "L1-DRAC"
+    ev = evaluate(expert, model=short, task=task, uncertainty=UncertaintyConfig(), n=3, n_bootstrap=0,
+                  augmentation=Observer)
+    assert ev.trajectory.augmentation.endswith("test_augmentation.Observer")
+    back = Evaluation.load(ev.save(tmp_path / "ev")).trajectory
+    assert back.augmentation == ev.trajectory.augmentation
+    np.testing.assert_array_equal(back.u_l1, ev.trajectory.u_l1)
+    np.testing.assert_array_equal(back.predictor_error, ev.trajectory.predictor_error)
+    assert np.isfinite(back.predictor_error).all()

@@ -7,33 +7,39 @@ step dt, with the planner's reference U* held over the planner period:
     x+  = plant.step(U* + U_a)     # the plant's LQR loop tracks the augmented reference
     aug.update(x+, U*)             # what the augmentation learns from that step
 
-An augmentation is built by its factory, ``factory(model, n, plant)``, for the N rollouts of the plant (a
-class whose ``__init__`` takes those three is a factory). It is an object with
+An augmentation is built by its factory, ``factory(model, n, plant)``, for n rows of the plant (a class whose
+``__init__`` takes those three is a factory): ``model`` the nominal UAVModel (A_mu, B_c, the Euler A, B of
+eq. 2, dt), ``plant`` the plant it runs beside (the LinearPlant, which also offers its one-step nominal model
+``plant.nominal_step(x, U)``; on the rigid body a lane's MujocoPlant, or the whole plant, see ``rowwise``).
+It is an object with
 
 * ``reset(x0, mask=None)``: start from the (n, 12) states x0; with a boolean (n,) ``mask``, restart only
-  those rows (the closed loop puts diverged rollouts back to x0 and says so);
-* ``input() -> (n, 4)``: U_a for the coming control step;
-* ``update(x_next, U_star, out=None)``: after the step, the measured (n, 12) state ``x_next`` (a view of the
-  trajectory's record: read it, do not write it) and the planner's (n, 4) reference ``U_star`` (the input
-  applied was U_star + the last ``input()``). What it returns, an (n, 12) array, is recorded as the
-  trajectory's ``predictor_error`` (L1-DRAC's X_hat - X; written into ``out`` or copied there); a return of
-  None records NaN.
+  those rows (the closed loop puts diverged rollouts back to x0 and says so, mid-run);
+* ``input() -> (n, 4)``: U_a for the coming control step (the closed loop copies it);
+* ``update(x_next, U_star)``: after the step, the measured (n, 12) state ``x_next`` and the planner's (n, 4)
+  reference ``U_star`` (the input applied was U_star + the last ``input()``), both read-only: copy what you
+  keep. What it returns, an (n, 12) array, is recorded as the trajectory's ``predictor_error`` (L1-DRAC's
+  X_hat - X); a return of None records NaN.
 
-The trajectory records every step's U_a as ``u_l1``, whichever augmentation ran. A factory that declares
-``rowwise = True`` (row i's input depends on row i alone, as L1-DRAC's does) lets the MuJoCo plant run its
-lanes with a row-wise planner: the factory is then called once per lane, with that lane's rows and its
-plant. Without it the closed loop is one loop over all rows.
+The signatures are checked when the augmentation is built, before the loop. The trajectory records every
+step's U_a as ``u_l1``, whichever augmentation ran, and its name as ``augmentation``; a non-finite U_a on a
+rollout that had not diverged gives an :class:`~drsil_mj.rollout.AugmentationOutputWarning` (the rollout is
+flagged diverged). A factory that declares ``rowwise = True`` (an attribute of the factory, e.g. of the class:
+row i's input depends on row i alone, as L1-DRAC's does) lets the MuJoCo plant run its lanes with a row-wise
+planner: the factory is then called once per lane, with that lane's rows and its plant. Without it the
+closed loop is one loop over all rows, and the factory is called once.
 """
 
 from __future__ import annotations
 
+import inspect
 from typing import Any, Callable, Optional, Protocol, runtime_checkable
 
 import numpy as np
 
 from ..config import ConfigError
 
-__all__ = ["Augmentation", "AugmentationFactory", "l1_drac", "resolve", "build"]
+__all__ = ["Augmentation", "AugmentationFactory", "l1_drac", "resolve", "build", "name"]
 
 _MEMBERS = ("reset", "input", "update")
 
@@ -50,7 +56,7 @@ class Augmentation(Protocol):
         """U_a (n, 4), held over the coming control step."""
         ...
 
-    def update(self, x_next: np.ndarray, U_star: np.ndarray, out: Optional[np.ndarray] = None) -> Any:
+    def update(self, x_next: np.ndarray, U_star: np.ndarray) -> Any:
         """Learn from the step just taken; return the (n, 12) array to record as predictor_error, or None."""
         ...
 
@@ -78,12 +84,15 @@ def l1_drac(config: Any = None) -> AugmentationFactory:
 
     config = L1Config() if config is None else config
     if not isinstance(config, L1Config):
-        raise ConfigError(f"l1 must be an L1Config or None, got {type(config).__name__}")
+        hint = (": your own controller's factory goes in augmentation=" if callable(config) else "")
+        raise ConfigError(f"l1 must be an L1Config or None, got {type(config).__name__}{hint}")
     return _L1Factory(config)
 
 
 def resolve(l1: Any, augmentation: Optional[AugmentationFactory]) -> Optional[AugmentationFactory]:
     """The factory that a rollout's ``l1=`` or ``augmentation=`` names (at most one of them), or None."""
+    from .l1_drac import L1DRAC
+
     if l1 is not None and augmentation is not None:
         raise ConfigError("pass l1= (L1-DRAC) or augmentation= (your own controller's factory), not both: they "
                           "fill the same slot U_a of U = U* + U_a")
@@ -91,13 +100,38 @@ def resolve(l1: Any, augmentation: Optional[AugmentationFactory]) -> Optional[Au
         return l1_drac(l1)
     if augmentation is None:
         return None
+    if augmentation is L1DRAC:
+        raise TypeError("augmentation=L1DRAC: L1-DRAC takes its L1Config, so pass l1=L1Config(...) (or "
+                        "augmentation=drsil_mj.control.augmentation.l1_drac(L1Config(...)))")
     instance = not isinstance(augmentation, type) and isinstance(augmentation, Augmentation)
     if not callable(augmentation) or instance:
         raise TypeError("augmentation must be a factory, augmentation(model, n, plant) -> an object with "
                         f"{', '.join(_MEMBERS)} (e.g. the class itself), got {type(augmentation).__name__}"
                         + (" (an instance: pass its class, or a function that builds one for the n rows it is given)"
                            if instance else ""))
+    _check_call(augmentation, (None, 1, None), "the augmentation factory", "factory(model, n, plant)")
     return augmentation
+
+
+def name(factory: AugmentationFactory) -> str:
+    """What a trajectory records of the augmentation that ran: "L1-DRAC", or the factory's module.qualname."""
+    if isinstance(factory, _L1Factory):
+        return "L1-DRAC"
+    qualname = getattr(factory, "__qualname__", None) or type(factory).__qualname__
+    module = getattr(factory, "__module__", None) or type(factory).__module__
+    return qualname if module in (None, "__main__", "builtins") else f"{module}.{qualname}"
+
+
+def _check_call(fn: Any, args: tuple, what: str, expected: str) -> None:
+    """A TypeError naming ``expected`` if ``fn`` cannot be called with ``args`` (where its signature is known)."""
+    try:
+        signature = inspect.signature(fn)
+    except (TypeError, ValueError):  # a builtin or an object whose signature Python cannot tell: called as is
+        return
+    try:
+        signature.bind(*args)
+    except TypeError as e:
+        raise TypeError(f"{what} must be callable as {expected} (drsil_mj.control.augmentation): {e}") from None
 
 
 def build(factory: AugmentationFactory, model: Any, n: int, plant: Any) -> Augmentation:
@@ -105,34 +139,47 @@ def build(factory: AugmentationFactory, model: Any, n: int, plant: Any) -> Augme
     aug = factory(model, n, plant)
     if isinstance(factory, _L1Factory):
         return aug
+    label = f"the augmentation {type(aug).__name__}"
     missing = [m for m in _MEMBERS if not callable(getattr(aug, m, None))]
     if missing:
-        raise TypeError(f"the augmentation factory {getattr(factory, '__name__', type(factory).__name__)} built a "
-                        f"{type(aug).__name__}, which lacks {', '.join(missing)} (drsil_mj.control.augmentation)")
+        raise TypeError(f"the augmentation factory {name(factory)} built a {type(aug).__name__}, which lacks "
+                        f"{', '.join(missing)} (drsil_mj.control.augmentation)")
+    _check_call(aug.reset, (None, None), f"{label}'s reset", "reset(x0, mask=None)")
+    _check_call(aug.input, (), f"{label}'s input", "input()")
+    _check_call(aug.update, (None, None), f"{label}'s update", "update(x_next, U_star)")
     return _Checked(aug, n)
 
 
+def _read_only(a: np.ndarray) -> np.ndarray:
+    view = a.view()
+    view.flags.writeable = False
+    return view
+
+
 class _Checked:
-    """A user's augmentation as the closed loop uses it: its input's shape checked, its update's return recorded."""
+    """A user's augmentation as the closed loop uses it: its input's shape checked, what it is given read-only,
+    its update's return recorded."""
 
     def __init__(self, aug: Augmentation, n: int) -> None:
         self.aug, self.n = aug, n
 
     def reset(self, x0: np.ndarray, mask: Optional[np.ndarray] = None) -> None:
-        self.aug.reset(x0) if mask is None else self.aug.reset(x0, mask)
+        x0 = _read_only(x0)
+        self.aug.reset(x0) if mask is None else self.aug.reset(x0, _read_only(mask))
 
     def input(self) -> np.ndarray:
         u = np.asarray(self.aug.input(), dtype=float)
         if u.shape != (self.n, 4):
-            raise ValueError(f"the augmentation's input() returned shape {u.shape}, expected ({self.n}, 4)")
+            raise ValueError(f"the augmentation's input() returned shape {u.shape}, expected ({self.n}, 4): one row "
+                             f"per row it was built for (factory(model, n, plant) with n = {self.n})")
         return u
 
     def update(self, x_next: np.ndarray, U_star: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:
-        err = self.aug.update(x_next, U_star, out=out)
+        err = self.aug.update(_read_only(x_next), _read_only(U_star))
         dest = np.empty((self.n, 12)) if out is None else out
         if err is None:
             dest[...] = np.nan
-        elif err is not dest:
+        else:
             err = np.asarray(err, dtype=float)
             if err.shape != (self.n, 12):
                 raise ValueError(f"the augmentation's update() returned shape {err.shape}, expected "

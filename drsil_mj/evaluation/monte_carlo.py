@@ -49,7 +49,8 @@ class Evaluation:
 
         trajectories.npz: ``t`` (K+1,) physics times and ``positions`` (N, K+1, 3) at every physics
         step; ``x`` (N, C+1, 12) full states and ``expert_x`` (N, C+1, 12) at the control steps; ``s``,
-        ``a`` planner inputs and outputs; ``u_l1`` (N, C, 4) if L1-DRAC ran; ``diverged``,
+        ``a`` planner inputs and outputs; ``u_l1`` (N, C, 4), ``predictor_error`` (N, C, 12) and
+        ``augmentation`` (its name) if L1-DRAC or another augmentation ran; ``diverged``,
         ``diverged_step``; and the per-rollout statistics ``stat_<name>``. Stored uncompressed:
         zlib shrank these floating-point arrays by about 6% and took about 1 s per evaluation
         (most of a linear evaluation's wall time).
@@ -66,6 +67,10 @@ class Evaluation:
                       steps_per_planner=np.array(tr.steps_per_planner), substeps=np.array(tr.substeps))
         if tr.u_l1 is not None:
             arrays["u_l1"] = np.ascontiguousarray(tr.u_l1)
+        if tr.predictor_error is not None:
+            arrays["predictor_error"] = np.ascontiguousarray(tr.predictor_error)
+        if tr.augmentation is not None:
+            arrays["augmentation"] = np.array(tr.augmentation)
         for f in dataclasses.fields(self.stats):
             arrays[f"stat_{f.name}"] = getattr(self.stats, f.name)
         with atomic_path(out / "trajectories.npz", suffix=".npz") as tmp:
@@ -87,15 +92,17 @@ class Evaluation:
         t_ctrl = z["t"][::sub]
 
         def traj(x: np.ndarray, u_l1: Optional[np.ndarray], s: np.ndarray, a: np.ndarray, diverged: np.ndarray,
-                 step: np.ndarray) -> Trajectory:
+                 step: np.ndarray, **augmentation: Any) -> Trajectory:
             """``step``: the first control step of the NaN record (the loaded grid's physics step), -1 if none."""
             return Trajectory(plant=str(z["plant"]), t=t_ctrl, x=x, t_planner=z["t_planner"], s=s, a=a,
                               steps_per_planner=int(z["steps_per_planner"]), substeps=1, diverged=diverged,
-                              diverged_step=step, u_l1=u_l1)
+                              diverged_step=step, u_l1=u_l1, **augmentation)
 
         stats = PerRollout(**{f.name: z[f"stat_{f.name}"] for f in dataclasses.fields(PerRollout)})
         step = z["diverged_step"]  # a physics step: its control step rounds up (the last one before is finite)
-        policy = traj(z["x"], z.get("u_l1"), z["s"], z["a"], z["diverged"], np.where(step < 0, -1, -(-step // sub)))
+        policy = traj(z["x"], z.get("u_l1"), z["s"], z["a"], z["diverged"], np.where(step < 0, -1, -(-step // sub)),
+                      predictor_error=z.get("predictor_error"),
+                      augmentation=str(z["augmentation"]) if "augmentation" in z else None)
         ex = z["expert_x"]
         bad = ~np.isfinite(ex).all(-1)
         expert = traj(ex, None, np.full_like(z["s"], np.nan), np.full_like(z["a"], np.nan), bad.any(1),
