@@ -723,3 +723,90 @@ def test_a_bad_flag_is_refused_before_torch_is_imported(tmp_path):
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "[]"
     assert r.stderr.count("error:") == 10
+
+
+_MINE = '''
+import numpy as np
+
+
+class Hold:
+    """Keeps the reference where it is."""
+
+    rowwise = True
+
+    def act(self, s):
+        return np.zeros((s.shape[0], 4))
+
+
+class Observer:
+    """The README's disturbance observer, smaller."""
+
+    rowwise = True
+
+    def __init__(self, model, n, plant):
+        self.A, self.B, self.P, self.n = model.A, model.B, np.linalg.pinv(model.B), n
+
+    def reset(self, x0, mask=None):
+        if mask is None:
+            self.x, self.u = x0.copy(), np.zeros((self.n, 4))
+        else:
+            self.x[mask], self.u[mask] = x0[mask], 0.0
+
+    def input(self):
+        return self.u
+
+    def update(self, x_next, U_star):
+        r = x_next - self.x @ self.A.T - (U_star + self.u) @ self.B.T
+        self.u = 0.9 * self.u - 0.1 * (r @ self.P.T)
+        self.x = x_next.copy()
+
+
+NOT_A_PLANNER = 3
+
+
+def planner_not_controller(model, n, plant):
+    return Hold()
+'''
+
+
+def test_evaluate_runs_your_planner_and_controller_from_a_file_or_a_module(tmp_path, capsys, monkeypatch):
+    """--policy and --augmentation take FILE.py:NAME and MODULE:NAME (the current directory on the path): the run
+    is the Python API's evaluate(planner, augmentation=factory), and metrics.json and trajectories.npz say what
+    ran."""
+    from drsil_mj.evaluation.monte_carlo import Evaluation
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "mine.py").write_text(_MINE)
+    base = ["evaluate", "--uncertain", "--n", "2", "--set", "timing.horizon=1.0"]
+    assert main(base + ["--policy", "mine.py:Hold", "--augmentation", "mine.py:Observer", "--out", "a"]) == 0
+    assert main(base + ["--policy", "mine:Hold", "--augmentation", "mine:Observer", "--out", "b"]) == 0
+    assert main(base + ["--policy", "mine:Hold", "--out", "c"]) == 0
+    capsys.readouterr()
+    config = json.loads((tmp_path / "a" / "metrics.json").read_text())["config"]
+    assert (config["policy"], config["augmentation"], config["l1"]) == ("mine.py:Hold", "mine.py:Observer", None)
+    a, b, c = (Evaluation.load(tmp_path / d).trajectory for d in "abc")
+    assert a.augmentation.endswith("Observer") and c.augmentation is None and c.u_l1 is None
+    np.testing.assert_array_equal(a.x, b.x)  # the same code, either way it is named
+    assert np.abs(a.u_l1).max() > 1e-3 and not np.array_equal(a.x, c.x)
+
+
+def test_evaluate_refuses_a_wrong_planner_or_controller_spec_before_work(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "mine.py").write_text(_MINE)
+    (tmp_path / "broken.py").write_text("1 / 0\n")
+    for argv, fragment in (
+        (["--augmentation", "mine.py:Nope"], "--augmentation mine.py:Nope: mine.py has no 'Nope' (it has: "),
+        (["--augmentation", "none.py:Observer"], "--augmentation none.py:Observer: none.py is not a file"),
+        (["--augmentation", "mine"], "--augmentation expects MODULE:NAME or FILE.py:NAME, got 'mine'"),
+        (["--augmentation", "broken.py:X"], "importing broken.py failed: ZeroDivisionError"),
+        (["--augmentation", "no_such_module:X"], "importing no_such_module failed: ModuleNotFoundError"),
+        (["--augmentation", "mine.py:Hold"], "mine.py:Hold: the augmentation factory must be callable as "
+                                               "factory(model, n, plant)"),
+        (["--augmentation", "mine.py:planner_not_controller"], "built a Hold, which lacks reset, input, update"),
+        (["--l1", "--augmentation", "mine.py:Observer"], "--l1 and --augmentation fill the same slot"),
+        (["--policy", "mine.py:NOT_A_PLANNER"], "--policy mine.py:NOT_A_PLANNER is a int, not a planner"),
+        (["--policy", "mine.py:Observer"], "making the planner with no arguments failed: TypeError"),
+    ):
+        assert main(["evaluate", "--n", "2", "--out", "ev"] + argv) == 2, argv
+        assert fragment in capsys.readouterr().err, argv
+        assert not (tmp_path / "ev").exists()

@@ -406,11 +406,11 @@ def test_bad_video_options_name_the_option_and_range(field, value, message):
     (["--mosaic", "--rollout", "0,1", "--n", "2"], "one rollout per case"),
     (["--mosaic", "--l1"], "--mosaic shows the paper's four cases"),
     (["--case", "tasil_uncertain", "--uncertain"], "give either --case or --uncertain"),
-    (["--policy", "no/such/run"], "--policy must be 'expert' or an existing training run directory"),
+    (["--policy", "no/such/run"], "--policy must be 'expert', an existing training run directory, or MODULE:NAME"),
     (["--seed", "-1"], "--seed"),
     (["--view-span", "0"], "view_span (--view-span) must be"),
     (["--rollout", "1,0,1", "--n", "3"], "--rollout names a rollout twice"),
-    (["--mosaic", "--robust-policy", "no/such/run"], "--robust-policy must be 'expert' or an existing training run"),
+    (["--mosaic", "--robust-policy", "no/such/run"], "--robust-policy must be 'expert', an existing training run"),
 ])
 def test_bad_cli_options_fail_before_any_work(tmp_path, capsys, monkeypatch, args, message):
     import drsil_mj.evaluation.monte_carlo as mc
@@ -716,3 +716,16 @@ def test_render_without_a_robust_policy_names_what_each_panel_ran(tmp_path, monk
     a_file = tmp_path / "policy.pt"
     a_file.write_bytes(b"")
     assert main(["render", "--policy", str(a_file), "--out", str(tmp_path / "f.mp4")]) == 2  # a file, not a run
+
+
+def test_render_shows_your_planner_from_a_file(tmp_path, monkeypatch, capsys, backend):
+    """--policy FILE.py:NAME renders your planner (here one that holds the reference, so that its video differs
+    from the expert's), and the log names it."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "mine.py").write_text("import numpy as np\n\n\nclass Hold:\n    def act(self, s):\n"
+                                      "        return np.zeros((s.shape[0], 4))\n")
+    assert main(["render", *TINY, "--policy", "mine.py:Hold", "--out", "hold.mp4"]) == 0
+    assert "Hold, no uncertainty" in capsys.readouterr().out
+    assert main(["render", *TINY, "--out", "expert.mp4"]) == 0
+    hold, expert = _read(tmp_path / "hold.mp4"), _read(tmp_path / "expert.mp4")
+    assert hold.shape == expert.shape and not np.array_equal(hold, expert)

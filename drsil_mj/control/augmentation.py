@@ -39,9 +39,14 @@ import numpy as np
 
 from ..config import ConfigError
 
-__all__ = ["Augmentation", "AugmentationFactory", "l1_drac", "resolve", "build", "name"]
+__all__ = ["Augmentation", "AugmentationError", "AugmentationFactory", "l1_drac", "resolve", "build", "name"]
 
 _MEMBERS = ("reset", "input", "update")
+
+
+class AugmentationError(TypeError, ValueError):
+    """An augmentation (or its factory) that does not meet the contract: a wrong signature, a missing member, an
+    input or a predictor error of the wrong shape. A TypeError and a ValueError both, as such mistakes are."""
 
 
 @runtime_checkable
@@ -101,14 +106,14 @@ def resolve(l1: Any, augmentation: Optional[AugmentationFactory]) -> Optional[Au
     if augmentation is None:
         return None
     if augmentation is L1DRAC:
-        raise TypeError("augmentation=L1DRAC: L1-DRAC takes its L1Config, so pass l1=L1Config(...) (or "
-                        "augmentation=drsil_mj.control.augmentation.l1_drac(L1Config(...)))")
+        raise AugmentationError("augmentation=L1DRAC: L1-DRAC takes its L1Config, so pass l1=L1Config(...) (or "
+                                "augmentation=drsil_mj.control.augmentation.l1_drac(L1Config(...)))")
     instance = not isinstance(augmentation, type) and isinstance(augmentation, Augmentation)
     if not callable(augmentation) or instance:
-        raise TypeError("augmentation must be a factory, augmentation(model, n, plant) -> an object with "
-                        f"{', '.join(_MEMBERS)} (e.g. the class itself), got {type(augmentation).__name__}"
-                        + (" (an instance: pass its class, or a function that builds one for the n rows it is given)"
-                           if instance else ""))
+        raise AugmentationError("augmentation must be a factory, augmentation(model, n, plant) -> an object with "
+                                f"{', '.join(_MEMBERS)} (e.g. the class itself), got {type(augmentation).__name__}"
+                                + (" (an instance: pass its class, or a function that builds one for the n rows it "
+                                   "is given)" if instance else ""))
     _check_call(augmentation, (None, 1, None), "the augmentation factory", "factory(model, n, plant)")
     return augmentation
 
@@ -131,7 +136,8 @@ def _check_call(fn: Any, args: tuple, what: str, expected: str) -> None:
     try:
         signature.bind(*args)
     except TypeError as e:
-        raise TypeError(f"{what} must be callable as {expected} (drsil_mj.control.augmentation): {e}") from None
+        raise AugmentationError(f"{what} must be callable as {expected} (drsil_mj.control.augmentation): "
+                                f"{e}") from None
 
 
 def build(factory: AugmentationFactory, model: Any, n: int, plant: Any) -> Augmentation:
@@ -142,8 +148,8 @@ def build(factory: AugmentationFactory, model: Any, n: int, plant: Any) -> Augme
     label = f"the augmentation {type(aug).__name__}"
     missing = [m for m in _MEMBERS if not callable(getattr(aug, m, None))]
     if missing:
-        raise TypeError(f"the augmentation factory {name(factory)} built a {type(aug).__name__}, which lacks "
-                        f"{', '.join(missing)} (drsil_mj.control.augmentation)")
+        raise AugmentationError(f"the augmentation factory {name(factory)} built a {type(aug).__name__}, which "
+                                f"lacks {', '.join(missing)} (drsil_mj.control.augmentation)")
     _check_call(aug.reset, (None, None), f"{label}'s reset", "reset(x0, mask=None)")
     _check_call(aug.input, (), f"{label}'s input", "input()")
     _check_call(aug.update, (None, None), f"{label}'s update", "update(x_next, U_star)")
@@ -170,8 +176,8 @@ class _Checked:
     def input(self) -> np.ndarray:
         u = np.asarray(self.aug.input(), dtype=float)
         if u.shape != (self.n, 4):
-            raise ValueError(f"the augmentation's input() returned shape {u.shape}, expected ({self.n}, 4): one row "
-                             f"per row it was built for (factory(model, n, plant) with n = {self.n})")
+            raise AugmentationError(f"the augmentation's input() returned shape {u.shape}, expected ({self.n}, 4): "
+                                    f"one row per row it was built for (factory(model, n, plant) with n = {self.n})")
         return u
 
     def update(self, x_next: np.ndarray, U_star: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:
@@ -182,7 +188,7 @@ class _Checked:
         else:
             err = np.asarray(err, dtype=float)
             if err.shape != (self.n, 12):
-                raise ValueError(f"the augmentation's update() returned shape {err.shape}, expected "
-                                 f"({self.n}, 12) (recorded as predictor_error) or None")
+                raise AugmentationError(f"the augmentation's update() returned shape {err.shape}, expected "
+                                        f"({self.n}, 12) (recorded as predictor_error) or None")
             dest[...] = err
         return dest

@@ -130,10 +130,15 @@ VERBS["demos"] = (_demos_parser, _demos_run, "generate expert demonstrations on 
 # --- evaluate ------------------------------------------------------------------------------
 def _evaluate_parser(p: argparse.ArgumentParser) -> None:
     _common(p, writes=True, default_out="results/evaluate")
-    p.add_argument("--policy", default="expert", help="'expert' or a training run directory (default: expert)")
+    p.add_argument("--policy", default="expert",
+                   help="'expert', a training run directory, or your planner as MODULE:NAME or FILE.py:NAME (a "
+                        "planner object, or a class or function that makes one with no arguments; default: expert)")
     p.add_argument("--plant", default="linear", choices=("linear", "mujoco"), help="plant (default: linear)")
     p.add_argument("--uncertain", action="store_true", help="true system: epistemic + aleatoric uncertainty")
     p.add_argument("--l1", action="store_true", help="augment with L1-DRAC")
+    p.add_argument("--augmentation", metavar="SPEC",
+                   help="your own controller in L1-DRAC's slot instead of --l1: MODULE:NAME or FILE.py:NAME of its "
+                        "factory (model, n, plant), e.g. the class (drsil_mj.control.augmentation)")
     p.add_argument("--n", type=int, default=100, help="number of rollouts (default 100)")
 
 
@@ -147,11 +152,69 @@ def _expert(cfg: dict[str, Any]) -> Any:
 def _load_planner(spec: str, cfg: dict[str, Any]) -> Any:
     if spec == "expert":
         return _expert(cfg)
+    if _is_import_spec(spec):
+        obj = import_spec(spec, "--policy")
+        if isinstance(obj, type) or (callable(obj) and not hasattr(obj, "act") and not _is_module(obj)):
+            try:
+                obj = obj()
+            except Exception as e:
+                raise ConfigError(f"--policy {spec}: making the planner with no arguments failed: "
+                                  f"{type(e).__name__}: {e}") from e
+        if not (hasattr(obj, "act") or _is_module(obj)):
+            raise ConfigError(f"--policy {spec} is a {type(obj).__name__}, not a planner: an object with act(s) or a "
+                              "torch.nn.Module (README, \"Your own planner, from Python\")")
+        return obj
     from ..learning.checkpoint import load_policy, load_run_config
 
     policy = load_policy(spec)
     warn_if_settings_differ(load_run_config(spec), cfg, "the policy was trained")
     return policy
+
+
+def _is_module(obj: Any) -> bool:
+    torch = sys.modules.get("torch")  # a torch module can only come from a process that imported torch
+    return torch is not None and isinstance(obj, torch.nn.Module)
+
+
+def _is_import_spec(spec: str) -> bool:
+    """MODULE:NAME or FILE.py:NAME rather than a run directory (an existing directory is always a run)."""
+    from pathlib import Path
+
+    module, sep, name = spec.rpartition(":")
+    return bool(sep and module and name.isidentifier()) and not Path(spec).is_dir()
+
+
+def import_spec(spec: str, flag: str) -> Any:
+    """The object that ``spec`` names: ``MODULE:NAME`` (imported with the current directory on the path, as
+    ``python -m`` would) or ``FILE.py:NAME`` (that file run as a module)."""
+    import importlib
+    import importlib.util
+    from pathlib import Path
+
+    module, sep, name = spec.rpartition(":")
+    if not (sep and module and name.isidentifier()):
+        raise ConfigError(f"{flag} expects MODULE:NAME or FILE.py:NAME, got {spec!r}")
+    try:
+        if module.endswith(".py"):
+            path = Path(module)
+            if not path.is_file():
+                raise ConfigError(f"{flag} {spec}: {path} is not a file")
+            found = importlib.util.spec_from_file_location(f"_drsil_mj_user_{path.stem}", path)
+            mod = importlib.util.module_from_spec(found)
+            sys.modules[found.name] = mod  # dataclasses and pickling look their module up there
+            found.loader.exec_module(mod)
+        else:
+            if os.getcwd() not in sys.path:
+                sys.path.insert(0, os.getcwd())
+            mod = importlib.import_module(module)
+    except ConfigError:
+        raise
+    except Exception as e:  # the user's module failed to import: say which flag, and why
+        raise ConfigError(f"{flag} {spec}: importing {module} failed: {type(e).__name__}: {e}") from e
+    if not hasattr(mod, name):
+        public = sorted(n for n in vars(mod) if not n.startswith("_"))
+        raise ConfigError(f"{flag} {spec}: {module} has no {name!r} (it has: {', '.join(public) or 'nothing public'})")
+    return getattr(mod, name)
 
 
 def warn_if_settings_differ(recorded: dict[str, Any], cfg: dict[str, Any], made: str,
@@ -175,6 +238,8 @@ def warn_if_settings_differ(recorded: dict[str, Any], cfg: dict[str, Any], made:
 def _evaluate_run(args: argparse.Namespace) -> int:
     _positive("--n", args.n)  # the flags first, before the imports of torch and the rest (seconds)
     seed = _seed(args.seed)
+    if args.l1 and args.augmentation is not None:
+        raise ConfigError("--l1 and --augmentation fill the same slot (U = U* + U_a): give one of them")
     check_output_directory(args.out)
     cfg = _settings(args)
 
@@ -184,18 +249,29 @@ def _evaluate_run(args: argparse.Namespace) -> int:
     _warn_unused_overrides(args, {"uncertainty": ("--uncertain", args.uncertain), "l1": ("--l1", args.l1)})
     model = UAVModel(cfg["uav"], cfg["timing"])
     planner = _load_planner(args.policy, cfg)
+    from ..control.augmentation import AugmentationError, resolve
+
+    augmentation = None
+    if args.augmentation is not None:
+        try:
+            augmentation = resolve(None, import_spec(args.augmentation, "--augmentation"))
+        except AugmentationError as e:
+            raise ConfigError(f"--augmentation {args.augmentation}: {e}") from e
     l1 = cfg.get("l1") if args.l1 else None
     if args.l1 and l1 is None:
         raise ConfigError("--l1 needs the L1-DRAC layer (drsil_mj.control.l1_drac)")
     plant_options = {"config": cfg["mujoco"]} if args.plant == "mujoco" and "mujoco" in cfg else None
-    ev = evaluate(planner, model=model, task=cfg["task"], plant=args.plant,
-                  uncertainty=cfg["uncertainty"] if args.uncertain else None, l1=l1, n=args.n, seed=seed,
-                  expert=_expert(cfg), plant_options=plant_options, progress=True)
+    try:
+        ev = evaluate(planner, model=model, task=cfg["task"], plant=args.plant,
+                      uncertainty=cfg["uncertainty"] if args.uncertain else None, l1=l1, augmentation=augmentation,
+                      n=args.n, seed=seed, expert=_expert(cfg), plant_options=plant_options, progress=True)
+    except AugmentationError as e:  # the controller's contract, checked when it is built or first called
+        raise ConfigError(f"--augmentation {args.augmentation}: {e}") from e
     # The run's flags, then every settings section; "uncertainty" and "l1" are the configs that ran, null without
     # --uncertain / --l1 (as a pipeline evaluation records them): the sections would otherwise show settings that
     # did not run.
     ev.metrics["config"] = {"policy": args.policy, "plant": args.plant, "uncertain": args.uncertain,
-                            **{k: v.to_dict() for k, v in cfg.items()},
+                            "augmentation": args.augmentation, **{k: v.to_dict() for k, v in cfg.items()},
                             "uncertainty": cfg["uncertainty"].to_dict() if args.uncertain else None,
                             "l1": l1.to_dict() if l1 is not None else None}
     plant_info = {k: v for k, v in ev.trajectory.info.items() if not isinstance(v, np.ndarray)}

@@ -23,7 +23,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from .cli import _common
 
     _common(p, writes=True, default_out="results/calibration.json")
-    p.add_argument("--policy", default="expert", help="'expert' or a training run directory (default: expert)")
+    p.add_argument("--policy", default="expert",
+                   help="'expert', a training run directory, or your planner as MODULE:NAME or FILE.py:NAME "
+                        "(default: expert)")
     p.add_argument("--plant", default="linear", choices=("linear", "mujoco"), help="plant (default: linear)")
 
 

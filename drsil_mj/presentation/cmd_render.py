@@ -45,7 +45,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                      "the format follows the suffix: .mp4 (H.264) or .gif.")
     g = p.add_argument_group("what to run")
     g.add_argument("--policy", default="expert",
-                   help="'expert' or a training run directory (the TaSIL policy of the paper's cases; default expert)")
+                   help="'expert', a training run directory, or your planner as MODULE:NAME or FILE.py:NAME (the "
+                        "TaSIL policy of the paper's cases; default expert)")
     g.add_argument("--robust-policy", metavar="RUN_DIR",
                    help="policy of drs_tasil_l1_uncertain (distributionally robust and safe TaSIL; default: --policy)")
     g.add_argument("--case", choices=MOSAIC_CASES,
@@ -126,8 +127,11 @@ def _l1_config(cfg: dict[str, Any]) -> Any:
 
 
 def _check_policy(flag: str, spec: Optional[str]) -> None:
-    if spec is not None and spec != "expert" and not Path(spec).is_dir():
-        raise ConfigError(f"{flag} must be 'expert' or an existing training run directory; {spec!r} is not a directory")
+    from .cli import _is_import_spec
+
+    if spec is not None and spec != "expert" and not Path(spec).is_dir() and not _is_import_spec(spec):
+        raise ConfigError(f"{flag} must be 'expert', an existing training run directory, or MODULE:NAME / "
+                          f"FILE.py:NAME of your planner; {spec!r} is none of them")
 
 
 def _planner(spec: str, cfg: dict[str, Any]) -> Any:
@@ -147,7 +151,12 @@ def _g(value: Any, digits: int = 4) -> str:
 
 
 def _describe(policy: str, uncertain: bool, l1: bool) -> str:
-    name = "Expert" if policy == "expert" else Path(policy).name
+    from .cli import _is_import_spec
+
+    if policy == "expert":
+        name = "Expert"
+    else:
+        name = policy.rpartition(":")[2] if _is_import_spec(policy) else Path(policy).name
     return f"{name}{' + L1-DRAC' if l1 else ''}, {'with' if uncertain else 'no'} uncertainty"
 
 
