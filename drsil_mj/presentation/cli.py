@@ -314,7 +314,8 @@ def _metrics_table(m: dict[str, Any]) -> str:
     return "\n".join(rows)
 
 
-VERBS["evaluate"] = (_evaluate_parser, _evaluate_run, "Monte Carlo evaluation of the expert or a trained policy")
+VERBS["evaluate"] = (_evaluate_parser, _evaluate_run,
+                     "Monte Carlo evaluation of the expert, a trained policy or your own planner")
 # The verbs of the other layers live in their own modules (add_arguments, run).
 VERBS["train"] = (cmd_train.add_arguments, cmd_train.run, "train an imitation policy: bc, tasil, dr-tasil, drs-tasil")
 VERBS["calibrate"] = (cmd_calibrate.add_arguments, cmd_calibrate.run,
