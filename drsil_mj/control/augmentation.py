@@ -128,7 +128,8 @@ def name(factory: AugmentationFactory) -> str:
 
 
 def _check_call(fn: Any, args: tuple, what: str, expected: str) -> None:
-    """A TypeError naming ``expected`` if ``fn`` cannot be called with ``args`` (where its signature is known)."""
+    """An AugmentationError naming ``expected`` if ``fn`` cannot be called with ``args`` (where its signature is
+    known)."""
     try:
         signature = inspect.signature(fn)
     except (TypeError, ValueError):  # a builtin or an object whose signature Python cannot tell: called as is
