@@ -83,6 +83,28 @@ def test_numpy_scalars_in_a_config_are_written_as_plain_numbers(small_demos, tmp
     assert meta["train"]["iterations"] == 2 and meta["order"] == 1
 
 
+def test_a_run_trained_in_memory_saves_the_same_run_directory_later(small_demos, tmp_path):
+    """train() without out=, then result.save(dir), writes what train(out=dir) writes: the same policy.pt
+    tensors, log.csv and config.json (with rho_a under the trained policy), loadable by load_policy."""
+    from drsil_mj.learning.checkpoint import load_policy
+
+    cfg = TrainConfig(method="tasil", iterations=3, rho_a=0.01)
+    direct = train(cfg, small_demos, seed=4, out=tmp_path / "direct", progress=False)
+    later = train(cfg, small_demos, seed=4, progress=False)
+    assert later.run_dir is None and "rho_a_trained_policy" not in later.rho
+    assert later.save(tmp_path / "later") == tmp_path / "later" == later.run_dir
+    for name in ("log.csv", "config.json"):
+        assert (tmp_path / "later" / name).read_text() == (tmp_path / "direct" / name).read_text(), name
+    a, b = (torch.load(tmp_path / d / "policy.pt", weights_only=True) for d in ("direct", "later"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    s = torch.zeros(3, 16, dtype=torch.float64)
+    assert torch.equal(load_policy(tmp_path / "later")(s.float()), load_policy(tmp_path / "direct")(s.float()))
+    assert direct.rho == later.rho
+    (tmp_path / "file").write_text("")
+    with pytest.raises(ConfigError, match="exists and is not a directory"):
+        later.save(tmp_path / "file")
+
+
 @pytest.mark.parametrize("flushing", [True, False])
 def test_training_leaves_the_callers_flush_denormal_mode_as_it_was(small_demos, flushing):
     subnormal = lambda: float(torch.tensor([1e-39]) * 1.0)  # noqa: E731  (0.0 while flushing)

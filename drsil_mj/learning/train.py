@@ -229,6 +229,29 @@ class TrainResult:
     """rho, rho_a, rho_L and where rho_a came from; ``expert_inside_tightened_set``: the fraction of expert
     states whose own one-step prediction meets the tightened constraints (0 warns, TightenedSetWarning)."""
     run_dir: Optional[Path] = None
+    _context: Optional[dict[str, Any]] = dataclasses.field(default=None, repr=False, compare=False)
+    """What train() ran with (seed, device, model, task, demonstrations and their law), for :meth:`save`."""
+
+    def save(self, out: "str | os.PathLike[str]") -> Path:
+        """Write the run directory (policy.pt, log.csv, config.json) exactly as ``train(..., out=out)`` does, e.g.
+        for a run trained in memory: ``drsil-mj evaluate --policy OUT`` and ``load_policy(OUT)`` then read it.
+        Like train(), it first estimates rho_a under the trained policy (recorded in config.json) if not yet
+        done."""
+        ctx = self._context
+        if ctx is None:
+            raise ValueError("this TrainResult was not made by train(), which records what a run directory needs")
+        out = Path(out)
+        if out.exists() and not out.is_dir():
+            raise ConfigError(f"the run directory {out} exists and is not a directory")
+        if "rho_a_trained_policy" not in self.rho:
+            cfg = self.config
+            trained = estimate_rho_a(ctx["model"], self.policy, task=ctx["task"], law=ctx["law"],
+                                     n_initial=cfg.rho_a_initial, n_noise=cfg.rho_a_noise, seed=ctx["seed"],
+                                     components=cfg.rho_a_components)
+            self.rho["rho_a_trained_policy"] = trained.to_dict()
+        self.run_dir = write_run(out, self, seed=ctx["seed"], device=ctx["device"], model=ctx["model"],
+                                 task=ctx["task"], demos=ctx["demos"], demos_source=ctx["demos_source"])
+        return self.run_dir
 
 
 def resolve_device(device: "str | torch.device") -> torch.device:
@@ -414,13 +437,11 @@ def train(
     policy.eval()
 
     # --- 4. the run directory ---------------------------------------------------------------------
-    result = TrainResult(policy=policy, config=config, log=log, rho=rho)
+    result = TrainResult(policy=policy, config=config, log=log, rho=rho,
+                         _context=dict(seed=int(seed), device=str(dev), model=model, task=task, law=law, demos=demos,
+                                       demos_source=demos_source))
     if out is not None:
-        trained = estimate_rho_a(model, policy, task=task, law=law, n_initial=config.rho_a_initial,
-                                 n_noise=config.rho_a_noise, seed=int(seed), components=config.rho_a_components)
-        rho["rho_a_trained_policy"] = trained.to_dict()
-        result.run_dir = write_run(Path(out), result, seed=int(seed), device=str(dev), model=model, task=task,
-                                   demos=demos, demos_source=demos_source)
+        result.save(out)
     return result
 
 
