@@ -83,6 +83,11 @@ def test_numpy_scalars_in_a_config_are_written_as_plain_numbers(small_demos, tmp
     assert meta["train"]["iterations"] == 2 and meta["order"] == 1
 
 
+def test_demonstrations_of_another_type_are_refused_with_what_to_pass(small_demos):
+    with pytest.raises(TypeError, match=r"demos must be a Demonstrations \(drsil_mj.demos.generate_demonstrations"):
+        train(TrainConfig(method="bc", iterations=1, rho_a=0.01), small_demos.s, progress=False)
+
+
 def test_a_run_trained_in_memory_saves_the_same_run_directory_later(small_demos, tmp_path):
     """train() without out=, then result.save(dir), writes what train(out=dir) writes: the same policy.pt
     tensors, log.csv and config.json (with rho_a under the trained policy), loadable by load_policy."""

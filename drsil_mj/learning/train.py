@@ -342,6 +342,9 @@ def train(
     # --- 0. everything is checked before any work -----------------------------------------
     if not isinstance(config, TrainConfig):
         raise TypeError(f"config must be a TrainConfig, got {type(config).__name__}")
+    if not isinstance(demos, Demonstrations):
+        raise TypeError(f"demos must be a Demonstrations (drsil_mj.demos.generate_demonstrations(DemoConfig(...)) "
+                        f"or Demonstrations.load(path)), got {type(demos).__name__}")
     check_seed(seed)
     dev = resolve_device(device)
     model = model if model is not None else UAVModel()
