@@ -222,6 +222,7 @@ def rollout(
         raise ConfigError("uncertainty is given to a plant when it is made: a Plant instance carries its own, so "
                           "pass uncertainty=None with it (or pass the plant's name, e.g. plant='linear')")
     from .control.augmentation import build, name, resolve
+    from .control.augmentation import rowwise as row_wise
 
     factory = resolve(l1, augmentation)
     planner_obj = as_planner(planner)
@@ -259,7 +260,7 @@ def rollout(
     # closed loop per lane on its own thread when the planner (and the augmentation, if any) acts on
     # each row alone; otherwise the whole batch is one loop (the plant then steps its lanes in turn).
     lanes = getattr(sim, "lanes", None)
-    rowwise = getattr(planner_obj, "rowwise", False) and (factory is None or getattr(factory, "rowwise", False))
+    rowwise = getattr(planner_obj, "rowwise", False) and (factory is None or row_wise(factory))
     if not (lanes and len(lanes) > 1 and rowwise):
         lanes = [(slice(0, n), sim)]
     augmentations = [None] * len(lanes)

@@ -1,6 +1,8 @@
 """Your own controller in L1-DRAC's slot, U = U* + U_a (drsil_mj.control.augmentation): the protocol, L1-DRAC
 through it, a user's disturbance observer, lanes, and wrong input."""
 
+import functools
+
 import numpy as np
 import pytest
 
@@ -140,6 +142,9 @@ def test_factories_run_per_lane_only_when_row_wise(short, expert):
     Observer.built.clear()
     rollout(short, expert, _x0(4), plant="mujoco", augmentation=Coupled)
     assert Observer.built == [4]
+    Observer.built.clear()  # a functools.partial of a row-wise class is row-wise, and named after the class
+    tr = rollout(short, expert, _x0(4), plant="mujoco", augmentation=functools.partial(Observer, a=0.2))
+    assert Observer.built == [2, 2] and tr.augmentation.endswith("Observer")
 
 
 def test_a_diverged_rollout_restarts_its_rows_only(short):
@@ -210,6 +215,10 @@ def test_wrong_augmentations_are_refused_before_the_loop(short, expert):
         def update(self, x_next):
             return None
 
+    class MaskRequired(Observer):
+        def reset(self, x0, mask):
+            super().reset(x0, mask)
+
     with pytest.raises(ConfigError, match="not both"):
         rollout(short, expert, x0, l1=L1Config(), augmentation=Observer)
     with pytest.raises(TypeError, match="an instance: pass its class"):
@@ -236,6 +245,10 @@ def test_wrong_augmentations_are_refused_before_the_loop(short, expert):
         rollout(short, expert, x0, augmentation=NoMask)
     with pytest.raises(TypeError, match=r"update must be callable as update\(x_next, U_star\)"):
         rollout(short, expert, x0, augmentation=OneArgUpdate)
+    with pytest.raises(TypeError, match=r"MaskRequired's reset must be callable as reset\(x0, mask=None\)"):
+        rollout(short, expert, x0, augmentation=MaskRequired)
+    with pytest.raises(ConfigError, match=r"got type: pass l1=L1Config\(...\)"):
+        rollout(short, expert, x0, l1=L1DRAC)
     with pytest.raises(ConfigError, match="not both"):  # evaluate: before its expert reference runs
         evaluate(expert, model=short, task=TaskConfig(), n=2, l1=L1Config(), augmentation=Observer)
 
@@ -260,22 +273,27 @@ def test_the_readmes_controller_example_runs_as_written(tmp_path):
         assert max(float(l1[2]), float(observer[2])) < 0.7 * float(none[2])
 
 
-def test_what_an_augmentation_is_given_is_read_only(short):
-    """x_next is a view of the trajectory's record (on the linear plant's general path, its state too) and U_star
-    the loop's own reference: a controller that wrote into either would change the results silently, so both
-    come read-only, and so does reset's x0."""
+def test_what_an_augmentation_is_given_is_its_own_copy(short):
+    """x_next is a view of the trajectory's record (on the linear plant's general path, its state too), U_star
+    the loop's own reference, x0 the plant's state: a controller that writes into what it is given changes
+    nothing of the run (the same trajectory as the same controller without the writes), on the fast path and
+    on the general one (a callable H_mu)."""
 
-    class WritesState(Observer):
+    class Writes(Observer):
+        def reset(self, x0, mask=None):
+            super().reset(x0, mask)
+            x0 += 1.0
+
         def update(self, x_next, U_star):
+            err = super().update(x_next, U_star)
             x_next[:, 5] += 0.5
-
-    class WritesReference(Observer):
-        def update(self, x_next, U_star):
             U_star += 0.001
+            return err
 
-    for cls in (WritesState, WritesReference):
-        with pytest.raises(ValueError, match="read-only"):
-            rollout(short, Hold(), _x0(2), augmentation=cls)
+    const = Uncertainty(H_mu=lambda x, t: np.full((x.shape[0], 4), 0.03), aleatoric=False)
+    for unc in (UncertaintyConfig(), const):
+        clean = rollout(short, Hold(), _x0(2), uncertainty=unc, augmentation=Observer, seed=5)
+        _same(rollout(short, Hold(), _x0(2), uncertainty=unc, augmentation=Writes, seed=5), clean)
 
 
 def test_a_non_finite_input_is_named_as_the_cause(short):

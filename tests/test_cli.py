@@ -776,18 +776,49 @@ def test_evaluate_runs_your_planner_and_controller_from_a_file_or_a_module(tmp_p
     from drsil_mj.evaluation.monte_carlo import Evaluation
 
     monkeypatch.chdir(tmp_path)
-    (tmp_path / "mine.py").write_text(_MINE)
+    (tmp_path / "mine_cli.py").write_text(_MINE)
     base = ["evaluate", "--uncertain", "--n", "2", "--set", "timing.horizon=1.0"]
-    assert main(base + ["--policy", "mine.py:Hold", "--augmentation", "mine.py:Observer", "--out", "a"]) == 0
-    assert main(base + ["--policy", "mine:Hold", "--augmentation", "mine:Observer", "--out", "b"]) == 0
-    assert main(base + ["--policy", "mine:Hold", "--out", "c"]) == 0
+    assert main(base + ["--policy", "mine_cli.py:Hold", "--augmentation", "mine_cli.py:Observer", "--out", "a"]) == 0
+    assert main(base + ["--policy", "mine_cli:Hold", "--augmentation", "mine_cli:Observer", "--out", "b"]) == 0
+    assert main(base + ["--policy", "mine_cli:Hold", "--out", "c"]) == 0
     capsys.readouterr()
     config = json.loads((tmp_path / "a" / "metrics.json").read_text())["config"]
-    assert (config["policy"], config["augmentation"], config["l1"]) == ("mine.py:Hold", "mine.py:Observer", None)
+    assert (config["policy"], config["augmentation"], config["l1"]) == ("mine_cli.py:Hold", "mine_cli.py:Observer",
+                                                                        None)
     a, b, c = (Evaluation.load(tmp_path / d).trajectory for d in "abc")
-    assert a.augmentation.endswith("Observer") and c.augmentation is None and c.u_l1 is None
+    assert a.augmentation == b.augmentation == "mine_cli.Observer" and c.augmentation is None and c.u_l1 is None
     np.testing.assert_array_equal(a.x, b.x)  # the same code, either way it is named
     assert np.abs(a.u_l1).max() > 1e-3 and not np.array_equal(a.x, c.x)
+
+
+def test_a_file_is_one_module_that_can_import_its_neighbours(tmp_path, capsys, monkeypatch):
+    """FILE.py:NAME loads the file once per process (a planner and a controller from it share its module state, as
+    with MODULE:NAME), with its directory on the path (it imports a neighbour); calibrate takes it too (its rho_a
+    under your planner, the settings' demonstration law)."""
+    monkeypatch.chdir(tmp_path)
+    proj = tmp_path / "proj"
+    proj.mkdir()
+    (proj / "helpers_cli.py").write_text("import numpy as np\n\n\ndef zeros(n):\n    return np.zeros((n, 4))\n")
+    (proj / "shared_cli.py").write_text(
+        "from helpers_cli import zeros\nimport numpy as np\nTICKS = [0]\n\n\nclass Hold:\n    rowwise = True\n\n"
+        "    def act(self, s):\n        TICKS[0] += 1\n        return zeros(s.shape[0])\n\n\n"
+        "class Ticks:\n    def __init__(self, model, n, plant):\n        self.n = n\n\n"
+        "    def reset(self, x0, mask=None):\n        pass\n\n    def input(self):\n"
+        "        return np.full((self.n, 4), 1e-3 * TICKS[0])\n\n    def update(self, x_next, U_star):\n"
+        "        return None\n")
+    argv = ["evaluate", "--n", "2", "--set", "timing.horizon=1.0", "--policy", "proj/shared_cli.py:Hold",
+            "--augmentation", "proj/shared_cli.py:Ticks", "--out", "ev"]
+    assert main(argv) == 0
+    from drsil_mj.evaluation.monte_carlo import Evaluation
+
+    u = Evaluation.load(tmp_path / "ev").trajectory.u_l1
+    assert u[0, -1, 0] == pytest.approx(1e-3 * 10)  # the controller saw the planner's 10 ticks of the 1 s
+    small = ["--set", "timing.horizon=1.0", "--set", "rho.n_samples=4", "--set", "rho.n_initial=2", "--set",
+             "rho.n_bootstrap=0", "--set", "train.rho_a_initial=2", "--set", "train.rho_a_noise=2"]
+    assert main(["calibrate", "--policy", "proj/shared_cli.py:Hold", "--out", "cal.json", *small]) == 0
+    cal = json.loads((tmp_path / "cal.json").read_text())
+    assert cal["policy"] == "proj/shared_cli.py:Hold" and cal["rho_a_policy"]["rho_a"] >= 0
+    capsys.readouterr()
 
 
 def test_evaluate_refuses_a_wrong_planner_or_controller_spec_before_work(tmp_path, capsys, monkeypatch):
@@ -806,6 +837,7 @@ def test_evaluate_refuses_a_wrong_planner_or_controller_spec_before_work(tmp_pat
         (["--l1", "--augmentation", "mine.py:Observer"], "--l1 and --augmentation fill the same slot"),
         (["--policy", "mine.py:NOT_A_PLANNER"], "--policy mine.py:NOT_A_PLANNER is a int, not a planner"),
         (["--policy", "mine.py:Observer"], "making the planner with no arguments failed: TypeError"),
+        (["--policy", "runs/bc:v2"], "no training run directory at runs/bc:v2"),  # a path, not a module
     ):
         assert main(["evaluate", "--n", "2", "--out", "ev"] + argv) == 2, argv
         assert fragment in capsys.readouterr().err, argv

@@ -722,9 +722,9 @@ def test_render_shows_your_planner_from_a_file(tmp_path, monkeypatch, capsys, ba
     """--policy FILE.py:NAME renders your planner (here one that holds the reference, so that its video differs
     from the expert's), and the log names it."""
     monkeypatch.chdir(tmp_path)
-    (tmp_path / "mine.py").write_text("import numpy as np\n\n\nclass Hold:\n    def act(self, s):\n"
-                                      "        return np.zeros((s.shape[0], 4))\n")
-    assert main(["render", *TINY, "--policy", "mine.py:Hold", "--out", "hold.mp4"]) == 0
+    (tmp_path / "mine_render.py").write_text("import numpy as np\n\n\nclass Hold:\n    def act(self, s):\n"
+                                             "        return np.zeros((s.shape[0], 4))\n")
+    assert main(["render", *TINY, "--policy", "mine_render.py:Hold", "--out", "hold.mp4"]) == 0
     assert "Hold, no uncertainty" in capsys.readouterr().out
     assert main(["render", *TINY, "--out", "expert.mp4"]) == 0
     hold, expert = _read(tmp_path / "hold.mp4"), _read(tmp_path / "expert.mp4")

@@ -17,17 +17,21 @@ It is an object with
   those rows (the closed loop puts diverged rollouts back to x0 and says so, mid-run);
 * ``input() -> (n, 4)``: U_a for the coming control step (the closed loop copies it);
 * ``update(x_next, U_star)``: after the step, the measured (n, 12) state ``x_next`` and the planner's (n, 4)
-  reference ``U_star`` (the input applied was U_star + the last ``input()``), both read-only: copy what you
-  keep. What it returns, an (n, 12) array, is recorded as the trajectory's ``predictor_error`` (L1-DRAC's
-  X_hat - X); a return of None records NaN.
+  reference ``U_star`` (the input applied was U_star + the last ``input()``). What it returns, an (n, 12)
+  array, is recorded as the trajectory's ``predictor_error`` (L1-DRAC's X_hat - X); a return of None
+  records NaN.
+
+What it is given (x0, mask, x_next, U_star) are its own copies, to keep or change at will: the closed loop's
+record and reference are never exposed to it.
 
 The signatures are checked when the augmentation is built, before the loop. The trajectory records every
 step's U_a as ``u_l1``, whichever augmentation ran, and its name as ``augmentation``; a non-finite U_a on a
 rollout that had not diverged gives an :class:`~drsil_mj.rollout.AugmentationOutputWarning` (the rollout is
-flagged diverged). A factory that declares ``rowwise = True`` (an attribute of the factory, e.g. of the class:
-row i's input depends on row i alone, as L1-DRAC's does) lets the MuJoCo plant run its lanes with a row-wise
-planner: the factory is then called once per lane, with that lane's rows and its plant. Without it the
-closed loop is one loop over all rows, and the factory is called once.
+flagged diverged). A factory that declares ``rowwise = True`` (an attribute of the factory, e.g. of the class,
+or of the function that a ``functools.partial`` wraps: row i's input depends on row i alone, as L1-DRAC's does)
+lets the MuJoCo plant run its lanes with a row-wise planner: the factory is then called once per lane, with
+that lane's rows and its plant. Without it the closed loop is one loop over all rows, and the factory is called
+once.
 """
 
 from __future__ import annotations
@@ -39,7 +43,8 @@ import numpy as np
 
 from ..config import ConfigError
 
-__all__ = ["Augmentation", "AugmentationError", "AugmentationFactory", "l1_drac", "resolve", "build", "name"]
+__all__ = ["Augmentation", "AugmentationError", "AugmentationFactory", "l1_drac", "resolve", "build", "name",
+           "rowwise"]
 
 _MEMBERS = ("reset", "input", "update")
 
@@ -85,11 +90,12 @@ class _L1Factory:
 
 def l1_drac(config: Any = None) -> AugmentationFactory:
     """The factory of L1-DRAC with ``config`` (an L1Config; None: the paper's defaults): ``l1=config``."""
-    from .l1_drac import L1Config
+    from .l1_drac import L1DRAC, L1Config
 
     config = L1Config() if config is None else config
     if not isinstance(config, L1Config):
-        hint = (": your own controller's factory goes in augmentation=" if callable(config) else "")
+        hint = ("" if not callable(config) else ": pass l1=L1Config(...)" if config is L1DRAC
+                else ": your own controller's factory goes in augmentation=")
         raise ConfigError(f"l1 must be an L1Config or None, got {type(config).__name__}{hint}")
     return _L1Factory(config)
 
@@ -118,10 +124,26 @@ def resolve(l1: Any, augmentation: Optional[AugmentationFactory]) -> Optional[Au
     return augmentation
 
 
+def _unwrapped(factory: Any) -> Any:
+    """The function that a (nest of) functools.partial wraps; the factory itself otherwise."""
+    import functools
+
+    while isinstance(factory, functools.partial):
+        factory = factory.func
+    return factory
+
+
+def rowwise(factory: AugmentationFactory) -> bool:
+    """Whether the factory declares its augmentation row-wise (module docstring), through any functools.partial."""
+    return bool(getattr(_unwrapped(factory), "rowwise", False))
+
+
 def name(factory: AugmentationFactory) -> str:
-    """What a trajectory records of the augmentation that ran: "L1-DRAC", or the factory's module.qualname."""
+    """What a trajectory records of the augmentation that ran: "L1-DRAC", or the factory's module.qualname
+    (of the function a functools.partial wraps)."""
     if isinstance(factory, _L1Factory):
         return "L1-DRAC"
+    factory = _unwrapped(factory)
     qualname = getattr(factory, "__qualname__", None) or type(factory).__qualname__
     module = getattr(factory, "__module__", None) or type(factory).__module__
     return qualname if module in (None, "__main__", "builtins") else f"{module}.{qualname}"
@@ -151,28 +173,23 @@ def build(factory: AugmentationFactory, model: Any, n: int, plant: Any) -> Augme
     if missing:
         raise AugmentationError(f"the augmentation factory {name(factory)} built a {type(aug).__name__}, which "
                                 f"lacks {', '.join(missing)} (drsil_mj.control.augmentation)")
-    _check_call(aug.reset, (None, None), f"{label}'s reset", "reset(x0, mask=None)")
+    for args in ((None,), (None, None)):  # reset(x0) first, reset(x0, mask) after a divergence
+        _check_call(aug.reset, args, f"{label}'s reset", "reset(x0, mask=None)")
     _check_call(aug.input, (), f"{label}'s input", "input()")
     _check_call(aug.update, (None, None), f"{label}'s update", "update(x_next, U_star)")
     return _Checked(aug, n)
 
 
-def _read_only(a: np.ndarray) -> np.ndarray:
-    view = a.view()
-    view.flags.writeable = False
-    return view
-
-
 class _Checked:
-    """A user's augmentation as the closed loop uses it: its input's shape checked, what it is given read-only,
-    its update's return recorded."""
+    """A user's augmentation as the closed loop uses it: its input's shape checked, what it is given its own copy
+    (x_next is a view of the record and, on the linear plant's general path, the plant's state; U_star the loop's
+    reference: a write into either would change the results silently), its update's return recorded."""
 
     def __init__(self, aug: Augmentation, n: int) -> None:
         self.aug, self.n = aug, n
 
     def reset(self, x0: np.ndarray, mask: Optional[np.ndarray] = None) -> None:
-        x0 = _read_only(x0)
-        self.aug.reset(x0) if mask is None else self.aug.reset(x0, _read_only(mask))
+        self.aug.reset(x0.copy()) if mask is None else self.aug.reset(x0.copy(), mask.copy())
 
     def input(self) -> np.ndarray:
         u = np.asarray(self.aug.input(), dtype=float)
@@ -182,7 +199,7 @@ class _Checked:
         return u
 
     def update(self, x_next: np.ndarray, U_star: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:
-        err = self.aug.update(_read_only(x_next), _read_only(U_star))
+        err = self.aug.update(x_next.copy(), U_star.copy())
         dest = np.empty((self.n, 12)) if out is None else out
         if err is None:
             dest[...] = np.nan

@@ -176,33 +176,64 @@ def _is_module(obj: Any) -> bool:
     return torch is not None and isinstance(obj, torch.nn.Module)
 
 
+def _spec_parts(spec: str) -> Optional[tuple[str, str]]:
+    """(module or file, name) of ``MODULE:NAME`` / ``FILE.py:NAME``, or None if ``spec`` has neither form."""
+    module, sep, name = spec.rpartition(":")
+    if not (sep and module and name.isidentifier()):
+        return None
+    if module.endswith(".py") or all(part.isidentifier() for part in module.split(".")):
+        return module, name
+    return None
+
+
 def _is_import_spec(spec: str) -> bool:
     """MODULE:NAME or FILE.py:NAME rather than a run directory (an existing directory is always a run)."""
     from pathlib import Path
 
-    module, sep, name = spec.rpartition(":")
-    return bool(sep and module and name.isidentifier()) and not Path(spec).is_dir()
+    return _spec_parts(spec) is not None and not Path(spec).is_dir()
+
+
+_USER_FILES: dict[str, Any] = {}  # FILE.py specs' modules by resolved path: one per file and process, as imports are
 
 
 def import_spec(spec: str, flag: str) -> Any:
     """The object that ``spec`` names: ``MODULE:NAME`` (imported with the current directory on the path, as
-    ``python -m`` would) or ``FILE.py:NAME`` (that file run as a module)."""
+    ``python -m`` does) or ``FILE.py:NAME`` (that file loaded as a module named after it, with its directory on
+    the path so that it can import its neighbours; a file inside a package is best named as MODULE:NAME). A
+    module is loaded once per process, so a planner and a controller from one file share it."""
     import importlib
     import importlib.util
     from pathlib import Path
 
-    module, sep, name = spec.rpartition(":")
-    if not (sep and module and name.isidentifier()):
+    parts = _spec_parts(spec)
+    if parts is None:
         raise ConfigError(f"{flag} expects MODULE:NAME or FILE.py:NAME, got {spec!r}")
+    module, name = parts
     try:
         if module.endswith(".py"):
             path = Path(module)
             if not path.is_file():
                 raise ConfigError(f"{flag} {spec}: {path} is not a file")
-            found = importlib.util.spec_from_file_location(f"_drsil_mj_user_{path.stem}", path)
-            mod = importlib.util.module_from_spec(found)
-            sys.modules[found.name] = mod  # dataclasses and pickling look their module up there
-            found.loader.exec_module(mod)
+            key = str(path.resolve())
+            mod = _USER_FILES.get(key)
+            if mod is None:
+                if str(path.resolve().parent) not in sys.path:
+                    sys.path.insert(0, str(path.resolve().parent))
+                loaded = sys.modules.get(path.stem)
+                same = getattr(loaded, "__file__", None) and Path(loaded.__file__).resolve() == path.resolve()
+                if same:  # already imported as MODULE:NAME
+                    mod = loaded
+                else:  # named after the file where that name is free (the trajectory records module.name)
+                    mod_name = path.stem if loaded is None else f"_drsil_mj_user_{len(_USER_FILES)}_{path.stem}"
+                    found = importlib.util.spec_from_file_location(mod_name, path)
+                    mod = importlib.util.module_from_spec(found)
+                    sys.modules[mod_name] = mod  # dataclasses and pickling look their module up there
+                    try:
+                        found.loader.exec_module(mod)
+                    except BaseException:
+                        del sys.modules[mod_name]
+                        raise
+                _USER_FILES[key] = mod
         else:
             if os.getcwd() not in sys.path:
                 sys.path.insert(0, os.getcwd())
