@@ -10,7 +10,8 @@
   ``assets/quadrotor.xml``, task markers included) with its in-process low-level loop,
   i.e. a one-rollout :class:`~drsil_mj.plant.mujoco.MujocoPlant` stepping this Physics'
   own MjData: the LQR every physics step, the disturbances through ``xfrc_applied``,
-  and L1-DRAC (when enabled) every control step dt, fed from the same measured state.
+  and L1-DRAC (when enabled; or your own augmentation, ``augmentation=`` as in
+  :func:`~drsil_mj.rollout.rollout`) every control step dt, fed from the same measured state.
 * :class:`CircleTracking` is the task: the action is the planner's reference increment
   a = Delta d (4,), applied every control timestep of the environment (the planner
   period, 0.1 s) and held; the observation is the planner state, ``state`` x (12,) and
@@ -77,16 +78,17 @@ class Physics(dm_mujoco.Physics):
     def _setup(self, model: UAVModel, config: MujocoConfig, qm: Any) -> None:
         self.uav_model, self.mujoco_config, self.quadrotor = model, config, qm
         self.plant: Optional[MujocoPlant] = None
-        self.l1: Any = None
+        self.l1: Any = None  # the episode's augmentation: L1-DRAC or yours (None: off)
         self._d = np.zeros((1, 4))
         self._x = np.zeros((1, 12))
         self._bounds = RolloutConfig()
         self.diverged = False
 
     # --- episode -----------------------------------------------------------------------------
-    def start_episode(self, x0: np.ndarray, d0: np.ndarray, uncertainty: Uncertainty, l1: Any,
+    def start_episode(self, x0: np.ndarray, d0: np.ndarray, uncertainty: Uncertainty, augmentation: Any,
                       noise_seed: int, purpose: str) -> None:
-        """Put the body at x0 with reference d0, under this episode's uncertainty (and L1-DRAC)."""
+        """Put the body at x0 with reference d0, under this episode's uncertainty (and L1-DRAC or your own
+        augmentation: its factory, drsil_mj.control.augmentation)."""
         if self.plant is not None:
             self.plant.close()
         self.plant = MujocoPlant(self.uav_model, 1, uncertainty, seed=noise_seed, purpose=purpose,
@@ -94,10 +96,10 @@ class Physics(dm_mujoco.Physics):
         self._x = self.plant.reset(np.asarray(x0, dtype=float).reshape(1, 12)).copy()
         self._d = np.asarray(d0, dtype=float).reshape(1, 4).copy()
         self.diverged = False
-        if l1 is not None:
-            from .control.l1_drac import L1DRAC
+        if augmentation is not None:
+            from .control.augmentation import build
 
-            self.l1 = L1DRAC(self.uav_model, l1, 1)
+            self.l1 = build(augmentation, self.uav_model, 1, self.plant)
             self.l1.reset(self._x)
         else:
             self.l1 = None
@@ -188,13 +190,16 @@ class CircleTracking(control.Task):
     """The paper's task for a planner: follow the circle, next to the unsafe region."""
 
     def __init__(self, model: UAVModel, task: TaskConfig, *, uncertainty: Optional[UncertaintyConfig] = None,
-                 l1: Any = None, seed: int = 0, purpose: str = "evaluate",
+                 l1: Any = None, augmentation: Any = None, seed: int = 0, purpose: str = "evaluate",
                  law: InitialConditionConfig = EVAL_LAW) -> None:
+        from .control.augmentation import resolve
+
         if uncertainty is not None and not isinstance(uncertainty, UncertaintyConfig):
             raise ConfigError(f"uncertainty must be an UncertaintyConfig or None, got {type(uncertainty).__name__}")
         seed = check_seed(seed)
         check_purpose(purpose)
-        self.model, self.task, self.uncertainty, self.l1 = model, task, uncertainty, l1
+        self.model, self.task, self.uncertainty = model, task, uncertainty
+        self.augmentation = resolve(l1, augmentation)  # the factory of L1-DRAC or yours, or None
         self.seed, self.purpose, self.law = seed, purpose, law
         self.episode = -1
 
@@ -216,7 +221,7 @@ class CircleTracking(control.Task):
         if self.uncertainty is not None:
             realization = self.uncertainty.sample(self.seed, 1, self.purpose, start=e)
         noise_seed = int(generator(self.seed, self.purpose, KEYS["episode_noise"] + e).integers(0, 2**62))
-        physics.start_episode(x0[0], d0[0], realization, self.l1, noise_seed, self.purpose)
+        physics.start_episode(x0[0], d0[0], realization, self.augmentation, noise_seed, self.purpose)
 
     def before_step(self, action: Any, physics: Physics) -> None:
         a = np.asarray(action)
@@ -242,7 +247,7 @@ class CircleTracking(control.Task):
         return 0.0 if physics.diverged else None
 
 
-def load(*, uncertainty: Optional[UncertaintyConfig] = None, l1: Any = None, seed: int = 0,
+def load(*, uncertainty: Optional[UncertaintyConfig] = None, l1: Any = None, augmentation: Any = None, seed: int = 0,
          purpose: str = "evaluate", uav: Optional[UAVConfig] = None, timing: Optional[TimingConfig] = None,
          task: Optional[TaskConfig] = None, mujoco_config: Optional[MujocoConfig] = None,
          law: InitialConditionConfig = EVAL_LAW, time_limit: Optional[float] = None,
@@ -252,6 +257,8 @@ def load(*, uncertainty: Optional[UncertaintyConfig] = None, l1: Any = None, see
     Args:
       uncertainty: the true system's uncertainty law (None: nominal deterministic).
       l1: an ``L1Config`` to augment the low-level loop with L1-DRAC (None: off).
+      augmentation: your own controller in L1-DRAC's place, its factory (model, n, plant) (n = 1 here;
+        drsil_mj.control.augmentation); at most one of ``l1`` and ``augmentation``.
       seed, purpose: where every episode's draws come from (episode e = rollout e of an evaluation).
       uav, timing, task, mujoco_config: the configs (defaults: the paper's).
       law: law of the initial conditions (default: the evaluation's, angles in [3 pi / 4, 5 pi / 4]).
@@ -270,16 +277,12 @@ def load(*, uncertainty: Optional[UncertaintyConfig] = None, l1: Any = None, see
     cfg = mujoco_config if mujoco_config is not None else MujocoConfig()
     if not isinstance(cfg, MujocoConfig):
         raise ConfigError(f"mujoco_config must be a MujocoConfig, got {type(cfg).__name__}")
-    if l1 is not None:
-        from .control.l1_drac import L1Config
-
-        if not isinstance(l1, L1Config):
-            raise ConfigError(f"l1 must be an L1Config or None, got {type(l1).__name__}")
     horizon = model.timing.horizon if time_limit is None else time_limit
     if time_limit is not None:
         check_positive("load", "time_limit", time_limit)
         periods_ratio("TimingConfig.planner_period", model.timing.planner_period, "time_limit", time_limit)
-    tracking = CircleTracking(model, task, uncertainty=uncertainty, l1=l1, seed=seed, purpose=purpose, law=law)
+    tracking = CircleTracking(model, task, uncertainty=uncertainty, l1=l1, augmentation=augmentation, seed=seed,
+                              purpose=purpose, law=law)  # l1 / augmentation checked there
     physics = Physics.build(model, cfg, task)
     # Checked here, before any episode: the physics step divides the control interval.
     periods_ratio("MujocoConfig.timestep (the physics step)", physics.quadrotor.timestep,

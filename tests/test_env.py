@@ -107,6 +107,43 @@ def test_with_l1_drac_episode_e_is_still_rollout_e(expert):
     np.testing.assert_allclose(np.array(states[:-1]), tr.s[0, :10, :12], rtol=0, atol=1e-9)
 
 
+class _Integral:
+    """A user's controller: integral action on the position error against the reference (x, y, z)."""
+
+    def __init__(self, model, n, plant):
+        self.n, self.k = n, 0.02
+
+    def reset(self, x0, mask=None):
+        self.u = np.zeros((self.n, 4))
+
+    def input(self):
+        return self.u
+
+    def update(self, x_next, U_star):
+        self.u[:, :3] -= self.k * (x_next[:, :3] - U_star[:, :3])
+        return None
+
+
+def test_with_your_augmentation_episode_e_is_still_rollout_e(expert):
+    """augmentation= in the environment is the closed loop's: without noise, episode 0 is rollout 0 of
+    rollout(..., augmentation=) on the rigid body; both l1= and augmentation= are refused."""
+    unc = UncertaintyConfig(aleatoric=False)
+    env = drsil_env.load(uncertainty=unc, augmentation=_Integral, seed=2, time_limit=1.0)
+    x0, d0 = sample_initial_conditions(EVAL_LAW, env.task.task, 1, 2, "evaluate")
+    tr = rollout(UAVModel(), expert, x0, d0, plant="mujoco", uncertainty=unc, augmentation=_Integral, seed=2)
+    plain = rollout(UAVModel(), expert, x0, d0, plant="mujoco", uncertainty=unc, seed=2)
+    act = as_planner(expert).act
+    ts = env.reset()
+    states = [ts.observation["state"]]
+    while not ts.last():
+        ts = env.step(act(np.concatenate([ts.observation["state"], ts.observation["reference"]])[None])[0])
+        states.append(ts.observation["state"])
+    np.testing.assert_allclose(np.array(states[:-1]), tr.s[0, :10, :12], rtol=0, atol=1e-9)
+    assert np.abs(tr.s[0, :10, :12] - plain.s[0, :10, :12]).max() > 1e-4  # it acts
+    with pytest.raises(ConfigError, match="not both"):
+        drsil_env.load(l1=L1Config(), augmentation=_Integral)
+
+
 def test_each_episode_draws_its_own_brownian_path(monkeypatch):
     seeds = []
     plant_cls = drsil_env.MujocoPlant
