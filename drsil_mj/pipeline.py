@@ -101,8 +101,15 @@ class Experiment:
         unc = cfg["uncertainty"] if case.uncertain else None
         l1 = cfg["l1"] if case.l1 else None
         mujoco = cfg["mujoco"] if plant == "mujoco" else None
-        inputs = {**self.common, "policy": run.parent.name, "plant": plant,
-                  "case": {"name": case.name, "method": case.method, "uncertain": case.uncertain, "l1": case.l1},
+        augmentation = None
+        case_key = {"name": case.name, "method": case.method, "uncertain": case.uncertain, "l1": case.l1}
+        if case.augmentation is not None:  # your controller, keyed by its source (an edited file runs again)
+            from .user_code import import_spec, spec_digest
+
+            augmentation = import_spec(case.augmentation, f"case {case.name}'s augmentation")
+            case_key.update(augmentation=case.augmentation,
+                            augmentation_sha256=spec_digest(case.augmentation, f"case {case.name}'s augmentation"))
+        inputs = {**self.common, "policy": run.parent.name, "plant": plant, "case": case_key,
                   "n": n, "seed": seed, "n_bootstrap": n_bootstrap,
                   "uncertainty": None if unc is None else unc.to_dict(), "l1": None if l1 is None else l1.to_dict(),
                   "mujoco": None if mujoco is None else {
@@ -112,8 +119,8 @@ class Experiment:
 
         def fn(tmp: Path) -> None:
             self.log(f"  evaluating {case.name} on {plant} ({n} rollouts)")
-            evaluate(policy, model=self.model, task=self.task, plant=plant, uncertainty=unc, l1=l1, n=n, seed=seed,
-                     n_bootstrap=n_bootstrap, expert=self.expert,
+            evaluate(policy, model=self.model, task=self.task, plant=plant, uncertainty=unc, l1=l1,
+                     augmentation=augmentation, n=n, seed=seed, n_bootstrap=n_bootstrap, expert=self.expert,
                      plant_options=None if mujoco is None else {"config": mujoco},
                      progress=plant == "mujoco").save(tmp)
 

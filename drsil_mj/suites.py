@@ -13,7 +13,8 @@ figures). Everything is validated before anything runs.
     eval_seed = 0                              # seed of the evaluation initial conditions / noise
     training_seeds = [0, 1, 2]                 # one trained policy per method and seed (default 3)
     policies = ["tasil", "drs-tasil"]          # methods: bc, tasil, dr-tasil, drs-tasil
-    conditions = ["uncertain_l1"]              # nominal, uncertain, uncertain_l1
+    conditions = ["uncertain_l1"]              # nominal, uncertain, uncertain_l1 (and nominal_NAME,
+                                               # uncertain_NAME for each of [augmentations])
     cases = ["tasil_nominal", ...]             # or the paper's cases (each a method and a condition)
     calibrate = true                           # rho by Monte Carlo under each seed's TaSIL policy (train.rho
                                                # then set nowhere; false: the settings' or sweep's train.rho)
@@ -25,6 +26,12 @@ figures). Everything is validated before anything runs.
     kind = "lines"                             # "lines" (metric vs x) or "tradeoff" (metric[0] vs metric[1])
     [settings]                                 # overrides of any settings section for the whole suite
     train = { iterations = 1000 }
+    [augmentations]                            # your controllers in L1-DRAC's slot: NAME = "FILE.py:NAME"
+    observer = "mine.py:DisturbanceObserver"   # (relative to the suite file) or "MODULE:NAME"; each one a
+                                               # condition nominal_observer / uncertain_observer
+
+A controller's evaluations are cached under its source file's sha256 (an edit runs them again; a file that it
+imports is not part of the key).
 
 Lists hold distinct entries (a repeated seed or sweep value would count twice in the means over seeds),
 and what the suite sets itself is set by no sweep, settings or ``--set``: ``train.method`` (each row's
@@ -67,7 +74,7 @@ def suites_dir(source: Optional[Path] = None, installed: Optional[Path] = None) 
 
 SUITES_DIR = suites_dir()
 _TOP_KEYS = ("name", "description", "plants", "n", "eval_seed", "training_seeds", "policies", "conditions", "cases",
-             "calibrate", "sweep", "figure", "settings")
+             "calibrate", "sweep", "figure", "settings", "augmentations")
 _FIGURE_KEYS = ("x", "metrics", "kind")
 _NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]*")
 
@@ -201,17 +208,27 @@ def load_suite(spec: "str | os.PathLike[str]") -> Suite:
     seeds = tuple(_seed(f"{where}: training_seeds", s) for s in seeds)
     _distinct(f"{where}: training_seeds", seeds)
     runs: list[Case] = []
+    augmentations = _augmentations(where, data.get("augmentations", {}), path.parent)
     if "cases" in data:
         if "policies" in data or "conditions" in data:
             raise _err(where, "give either 'cases' or 'policies' + 'conditions', not both")
+        if augmentations:
+            raise _err(where, "[augmentations] are run as conditions: give 'policies' + 'conditions', not 'cases'")
         runs = [CASES_BY_NAME[c] for c in _names(f"{where}: cases", data["cases"], "case", CASES_BY_NAME)]
     else:
         if "policies" not in data:
             raise _err(where, f"needs 'policies' (a non-empty list of {', '.join(METHODS)}) or 'cases'")
         policies = _names(f"{where}: policies", data["policies"], "policy", METHODS)
-        conditions = _names(f"{where}: conditions", data.get("conditions", ["uncertain_l1"]), "condition",
-                            CONDITIONS)
-        runs = [Case(f"{m}_{c}", m, *CONDITIONS[c]) for m in policies for c in conditions]
+        conditions = {name: (uncertain, l1, None) for name, (uncertain, l1) in CONDITIONS.items()}
+        for aug, spec in augmentations.items():
+            conditions.update({f"nominal_{aug}": (False, False, spec), f"uncertain_{aug}": (True, False, spec)})
+        chosen = _names(f"{where}: conditions", data.get("conditions", ["uncertain_l1"]), "condition", conditions)
+        unused = [aug for aug, spec in augmentations.items() if all(conditions[c][2] != spec for c in chosen)]
+        if unused:
+            raise _err(f"{where}: augmentations", f"{', '.join(map(repr, unused))} run in no condition (add "
+                       f"{', '.join(f'uncertain_{a}' for a in unused)} to 'conditions', or drop them)")
+        runs = [Case(f"{m}_{c}", m, *conditions[c][:2], augmentation=conditions[c][2]) for m in policies
+                for c in chosen]
     calibrate = data.get("calibrate", True)
     if not isinstance(calibrate, bool):
         raise _err(f"{where}: calibrate", f"must be true or false, got {calibrate!r}")
@@ -266,6 +283,36 @@ def load_suite(spec: "str | os.PathLike[str]") -> Suite:
         except ConfigError as e:
             raise _err(f"{where}: point {point or '(no sweep)'}", str(e)) from e
     return suite
+
+
+_AUG_NAME = re.compile(r"[a-z][a-z0-9_]*")
+
+
+def _augmentations(where: str, table: Any, base: Path) -> dict[str, str]:
+    """[augmentations]: name -> the factory's spec (a FILE.py resolved against the suite file's folder), each
+    imported and checked against the augmentation contract here, before any work."""
+    from .control.augmentation import AugmentationError, resolve
+    from .user_code import import_spec, spec_parts
+
+    if not isinstance(table, dict):
+        raise _err(f"{where}: augmentations", 'must be a table of NAME = "FILE.py:NAME" or "MODULE:NAME"')
+    out = {}
+    for name, spec in table.items():
+        at = f"{where}: augmentations.{name}"
+        if not _AUG_NAME.fullmatch(name) or name == "l1":
+            raise _err(at, "the name must be lower-case letters, digits and '_' (a letter first), and not 'l1' "
+                           "(its conditions are nominal_NAME and uncertain_NAME)")
+        parts = spec_parts(spec) if isinstance(spec, str) else None
+        if parts is None:
+            raise _err(at, f'must be "FILE.py:NAME" or "MODULE:NAME", got {spec!r}')
+        if parts[0].endswith(".py") and not Path(parts[0]).is_absolute():
+            spec = f"{base / parts[0]}:{parts[1]}"
+        try:
+            resolve(None, import_spec(spec, f"suite {at}"))
+        except AugmentationError as e:
+            raise _err(at, str(e)) from e
+        out[name] = spec
+    return out
 
 
 def check_overrides(suite: Suite, overrides: Mapping[str, Mapping[str, Any]]) -> None:
@@ -370,7 +417,7 @@ def _suite_figures(tmp: Path, suite: Suite, rows: list[dict[str, Any]], first: d
                                  label_key=x, title=suite.name), tmp / f"{suite.name}.png")
         else:
             # One line per method, or per case (method and condition) when the suite has several conditions.
-            several = len({(r.uncertain, r.l1) for r in suite.runs}) > 1
+            several = len({(r.uncertain, r.l1, r.augmentation) for r in suite.runs}) > 1
             save(sweep_figure(rows, x, metrics, group_key="case" if several else "method", title=suite.name,
                               group_keys=[k for k in suite.sweep if k != x],
                               logx=all(isinstance(v, (int, float)) and v > 0 for v in suite.sweep[x]) and

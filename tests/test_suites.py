@@ -1,6 +1,8 @@
 """Benchmark suites: validation before anything runs, a tiny end-to-end run, the shipped files."""
 
 import json
+import re
+import sys
 import tomllib
 from pathlib import Path
 from types import SimpleNamespace
@@ -485,3 +487,106 @@ def test_a_directory_named_like_a_shipped_suite_does_not_hide_it(tmp_path, monke
         load_suite("mine")
     with pytest.raises(ConfigError, match="dir.toml is a directory, not a file"):
         load_suite("dir.toml")
+
+
+_OBSERVER = '''
+import numpy as np
+
+class Observer:
+    """A disturbance observer in L1-DRAC's slot (README, "Your own controller")."""
+
+    rowwise = True
+
+    def __init__(self, model, n, plant):
+        self.A, self.B, self.P, self.n = model.A, model.B, np.linalg.pinv(model.B), n
+
+    def reset(self, x0, mask=None):
+        if mask is None:
+            self.x, self.u = x0.copy(), np.zeros((self.n, 4))
+        else:
+            self.x[mask], self.u[mask] = x0[mask], 0.0
+
+    def input(self):
+        return self.u
+
+    def update(self, x_next, U_star):
+        r = x_next - self.x @ self.A.T - (U_star + self.u) @ self.B.T
+        self.u = GAIN_A * self.u - (1 - GAIN_A) * (r @ self.P.T)
+        self.x = x_next.copy()
+
+
+GAIN_A = 0.9
+'''
+
+
+def test_a_suite_runs_your_controller_as_a_condition_beside_l1_drac(tmp_path):
+    """[augmentations] names a controller (a FILE.py relative to the suite file); its conditions run beside
+    L1-DRAC's on the same trained policy, the rows named by case; its evaluations are cached under its source's
+    sha256 (a rerun reuses them, an edit of the file runs them again)."""
+    from drsil_mj import user_code
+    from drsil_mj.suites import load_suite, run_suite
+
+    (tmp_path / "ctl").mkdir()
+    (tmp_path / "ctl" / "observer_suite.py").write_text(_OBSERVER)
+    p = _write(tmp_path, """
+name = "mine"
+plants = ["linear"]
+n = 3
+training_seeds = [0]
+policies = ["bc"]
+conditions = ["uncertain", "uncertain_l1", "uncertain_observer"]
+calibrate = false
+[augmentations]
+observer = "ctl/observer_suite.py:Observer"
+[settings]
+train = { iterations = 20, rho_a = 0.03 }
+timing = { horizon = 2.0 }
+demos = { n_rollouts = 2, steps = 20 }
+""")
+    suite = load_suite(p)
+    assert [(r.name, r.l1, r.augmentation) for r in suite.runs] == [
+        ("bc_uncertain", False, None), ("bc_uncertain_l1", True, None),
+        ("bc_uncertain_observer", False, f"{tmp_path / 'ctl' / 'observer_suite.py'}:Observer")]
+    logs = []
+    kw = dict(out=tmp_path / "out", cache=tmp_path / "cache", log=logs.append)
+    gap = {r["case"]: r["metrics"]["imitation_gap_mean"]["value"] for r in run_suite(suite, **kw)["cases"]}
+    # measured: uncertain 0.816, L1-DRAC 0.790, observer 0.774 m (a BC policy of 20 iterations)
+    assert gap["bc_uncertain_observer"] < gap["bc_uncertain"] and gap["bc_uncertain_l1"] < gap["bc_uncertain"]
+    assert sum("evaluating" in line for line in logs) == 3
+    logs.clear()
+    again = run_suite(suite, **kw)["cases"]
+    assert not any("evaluating" in line for line in logs)  # every stage reused
+    assert {r["case"]: r["metrics"]["imitation_gap_mean"]["value"] for r in again} == gap
+    src = tmp_path / "ctl" / "observer_suite.py"
+    src.write_text(src.read_text().replace("GAIN_A = 0.9", "GAIN_A = 0.5"))
+    user_code._USER_FILES.clear()  # as a new process, which loads the edited file
+    del sys.modules["observer_suite"]
+    logs.clear()
+    edited = {r["case"]: r["metrics"]["imitation_gap_mean"]["value"] for r in run_suite(suite, **kw)["cases"]}
+    assert [ln for ln in logs if "evaluating" in ln] == ["  evaluating bc_uncertain_observer on linear (3 rollouts)"]
+    assert edited["bc_uncertain_observer"] != gap["bc_uncertain_observer"]
+    assert edited["bc_uncertain"] == gap["bc_uncertain"]
+
+
+@pytest.mark.parametrize("table, conditions, fragment", [
+    ('observer = "nope.py:Observer"', '["uncertain_observer"]', "nope.py is not a file"),
+    ('observer = "ctl.py:Missing"', '["uncertain_observer"]', "has no 'Missing'"),
+    ('observer = "ctl.py:NOT_A_FACTORY"', '["uncertain_observer"]', "augmentation must be a factory"),
+    ('observer = 3', '["uncertain_observer"]', 'must be "FILE.py:NAME" or "MODULE:NAME", got 3'),
+    ('l1 = "ctl.py:Observer"', '["uncertain_l1"]', "and not 'l1'"),
+    ('observer = "ctl.py:Observer"', '["uncertain_l1"]', "'observer' run in no condition"),
+    ('observer = "ctl.py:Observer"', '["uncertain_other"]', "unknown condition 'uncertain_other'"),
+])
+def test_a_suite_refuses_a_wrong_controller_before_any_work(tmp_path, table, conditions, fragment):
+    from drsil_mj.suites import load_suite
+
+    (tmp_path / "ctl.py").write_text(_OBSERVER + "\nNOT_A_FACTORY = 3\n")
+    p = _write(tmp_path, f"""
+name = "bad"
+policies = ["bc"]
+conditions = {conditions}
+[augmentations]
+{table}
+""")
+    with pytest.raises(ConfigError, match=re.escape(fragment)):
+        load_suite(p)

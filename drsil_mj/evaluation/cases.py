@@ -13,6 +13,7 @@ Each runs on both plants, ``linear`` and ``mujoco``, from the same seeded initia
 from __future__ import annotations
 
 import dataclasses
+from typing import Optional
 
 __all__ = ["Case", "PAPER_CASES", "CASES_BY_NAME", "PANEL_TITLES", "PLANTS"]
 
@@ -31,6 +32,9 @@ class Case:
     """True system (epistemic + aleatoric uncertainty) rather than the nominal deterministic one."""
     l1: bool
     """Augment the policy with L1-DRAC."""
+    augmentation: Optional[str] = None
+    """Or with your own controller in L1-DRAC's slot: its factory's MODULE:NAME or FILE.py:NAME (a suite's
+    ``[augmentations]``; drsil_mj.control.augmentation). Not with ``l1``."""
 
 
 PAPER_CASES = (

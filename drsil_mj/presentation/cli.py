@@ -29,6 +29,8 @@ import numpy as np
 from .. import __version__
 from ..config import ConfigError
 from ..io import check_output_directory, check_output_file
+from ..user_code import import_spec
+from ..user_code import is_import_spec as _is_import_spec
 from . import cmd_bench, cmd_calibrate, cmd_render, cmd_reproduce, cmd_train
 from .settings import CONFIG_HELP, build, load_settings, merge, parse_overrides
 
@@ -174,78 +176,6 @@ def _load_planner(spec: str, cfg: dict[str, Any]) -> Any:
 def _is_module(obj: Any) -> bool:
     torch = sys.modules.get("torch")  # a torch module can only come from a process that imported torch
     return torch is not None and isinstance(obj, torch.nn.Module)
-
-
-def _spec_parts(spec: str) -> Optional[tuple[str, str]]:
-    """(module or file, name) of ``MODULE:NAME`` / ``FILE.py:NAME``, or None if ``spec`` has neither form."""
-    module, sep, name = spec.rpartition(":")
-    if not (sep and module and name.isidentifier()):
-        return None
-    if module.endswith(".py") or all(part.isidentifier() for part in module.split(".")):
-        return module, name
-    return None
-
-
-def _is_import_spec(spec: str) -> bool:
-    """MODULE:NAME or FILE.py:NAME rather than a run directory (an existing directory is always a run)."""
-    from pathlib import Path
-
-    return _spec_parts(spec) is not None and not Path(spec).is_dir()
-
-
-_USER_FILES: dict[str, Any] = {}  # FILE.py specs' modules by resolved path: one per file and process, as imports are
-
-
-def import_spec(spec: str, flag: str) -> Any:
-    """The object that ``spec`` names: ``MODULE:NAME`` (imported with the current directory on the path, as
-    ``python -m`` does) or ``FILE.py:NAME`` (that file loaded as a module named after it, with its directory on
-    the path so that it can import its neighbours; a file inside a package is best named as MODULE:NAME). A
-    module is loaded once per process, so a planner and a controller from one file share it."""
-    import importlib
-    import importlib.util
-    from pathlib import Path
-
-    parts = _spec_parts(spec)
-    if parts is None:
-        raise ConfigError(f"{flag} expects MODULE:NAME or FILE.py:NAME, got {spec!r}")
-    module, name = parts
-    try:
-        if module.endswith(".py"):
-            path = Path(module)
-            if not path.is_file():
-                raise ConfigError(f"{flag} {spec}: {path} is not a file")
-            key = str(path.resolve())
-            mod = _USER_FILES.get(key)
-            if mod is None:
-                if str(path.resolve().parent) not in sys.path:
-                    sys.path.insert(0, str(path.resolve().parent))
-                loaded = sys.modules.get(path.stem)
-                same = getattr(loaded, "__file__", None) and Path(loaded.__file__).resolve() == path.resolve()
-                if same:  # already imported as MODULE:NAME
-                    mod = loaded
-                else:  # named after the file where that name is free (the trajectory records module.name)
-                    mod_name = path.stem if loaded is None else f"_drsil_mj_user_{len(_USER_FILES)}_{path.stem}"
-                    found = importlib.util.spec_from_file_location(mod_name, path)
-                    mod = importlib.util.module_from_spec(found)
-                    sys.modules[mod_name] = mod  # dataclasses and pickling look their module up there
-                    try:
-                        found.loader.exec_module(mod)
-                    except BaseException:
-                        del sys.modules[mod_name]
-                        raise
-                _USER_FILES[key] = mod
-        else:
-            if os.getcwd() not in sys.path:
-                sys.path.insert(0, os.getcwd())
-            mod = importlib.import_module(module)
-    except ConfigError:
-        raise
-    except Exception as e:  # the user's module failed to import: say which flag, and why
-        raise ConfigError(f"{flag} {spec}: importing {module} failed: {type(e).__name__}: {e}") from e
-    if not hasattr(mod, name):
-        public = sorted(n for n in vars(mod) if not n.startswith("_"))
-        raise ConfigError(f"{flag} {spec}: {module} has no {name!r} (it has: {', '.join(public) or 'nothing public'})")
-    return getattr(mod, name)
 
 
 def warn_if_settings_differ(recorded: dict[str, Any], cfg: dict[str, Any], made: str,
