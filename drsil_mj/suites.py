@@ -387,6 +387,12 @@ def run_suite(
                                              "file": str(suite.path), "n": suite.n, "eval_seed": suite.eval_seed,
                                              "training_seeds": list(suite.training_seeds), "sweep": suite.sweep,
                                              "settings": suite.settings, "overrides": overrides}}
+        if any(r.augmentation for r in suite.runs):  # which controller each case ran, and its source's digest
+            from .user_code import spec_digest
+
+            summary["config"]["augmentations"] = {
+                r.name: {"spec": r.augmentation, "sha256": spec_digest(r.augmentation, f"case {r.name}")}
+                for r in suite.runs if r.augmentation}
         validate_summary(summary)
         columns = ("seed", *suite.sweep)  # which training seed and sweep point each row is
         table = markdown_table(summary, columns=columns)

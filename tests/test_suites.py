@@ -549,7 +549,11 @@ demos = { n_rollouts = 2, steps = 20 }
         ("bc_uncertain_observer", False, f"{tmp_path / 'ctl' / 'observer_suite.py'}:Observer")]
     logs = []
     kw = dict(out=tmp_path / "out", cache=tmp_path / "cache", log=logs.append)
-    gap = {r["case"]: r["metrics"]["imitation_gap_mean"]["value"] for r in run_suite(suite, **kw)["cases"]}
+    summary = run_suite(suite, **kw)
+    gap = {r["case"]: r["metrics"]["imitation_gap_mean"]["value"] for r in summary["cases"]}
+    (recorded,) = summary["config"]["augmentations"].items()
+    assert recorded[0] == "bc_uncertain_observer" and recorded[1]["spec"] == suite.runs[2].augmentation
+    assert len(recorded[1]["sha256"]) == 64
     # measured: uncertain 0.816, L1-DRAC 0.790, observer 0.774 m (a BC policy of 20 iterations)
     assert gap["bc_uncertain_observer"] < gap["bc_uncertain"] and gap["bc_uncertain_l1"] < gap["bc_uncertain"]
     assert sum("evaluating" in line for line in logs) == 3
