@@ -106,9 +106,12 @@ class Experiment:
         if case.augmentation is not None:  # your controller, keyed by its source (an edited file runs again)
             from .user_code import import_spec, spec_digest
 
-            augmentation = import_spec(case.augmentation, f"case {case.name}'s augmentation")
-            case_key.update(augmentation=case.augmentation,
-                            augmentation_sha256=spec_digest(case.augmentation, f"case {case.name}'s augmentation"))
+            what = f"case {case.name}'s augmentation"
+            augmentation = import_spec(case.augmentation, what)
+            # its name and the digest of the source that runs, not its path: the same file from another
+            # directory, or the suite moved, is the same stage
+            case_key.update(augmentation=case.augmentation.rpartition(":")[2],
+                            augmentation_sha256=spec_digest(case.augmentation, what))
         inputs = {**self.common, "policy": run.parent.name, "plant": plant, "case": case_key,
                   "n": n, "seed": seed, "n_bootstrap": n_bootstrap,
                   "uncertainty": None if unc is None else unc.to_dict(), "l1": None if l1 is None else l1.to_dict(),

@@ -286,8 +286,8 @@ def rollout(
     _warn_non_finite(rec.A, rec.diverged_step, spp * sub, timing.planner_period, "the planner returned non-finite "
                      "actions", PlannerOutputWarning)
     if rec.U_l1 is not None:
-        _warn_non_finite(rec.U_l1, rec.diverged_step, sub, model.dt, "the augmentation returned non-finite inputs",
-                         AugmentationOutputWarning)
+        _warn_non_finite(rec.U_l1, rec.diverged_step, sub, model.dt,
+                         f"the augmentation ({name(factory)}) returned non-finite inputs", AugmentationOutputWarning)
     _blank_after_divergence(rec, spp, sub)
     tr = lambda v: None if v is None else v.transpose(1, 0, 2)  # noqa: E731
     return Trajectory(

@@ -27,11 +27,12 @@ figures). Everything is validated before anything runs.
     [settings]                                 # overrides of any settings section for the whole suite
     train = { iterations = 1000 }
     [augmentations]                            # your controllers in L1-DRAC's slot: NAME = "FILE.py:NAME"
-    observer = "mine.py:DisturbanceObserver"   # (relative to the suite file) or "MODULE:NAME"; each one a
-                                               # condition nominal_observer / uncertain_observer
+    observer = "mine.py:DisturbanceObserver"   # (relative to the suite file) or "MODULE:NAME" (from the suite
+                                               # file's folder, then the current directory); each one adds the
+                                               # conditions nominal_observer and uncertain_observer
 
-A controller's evaluations are cached under its source file's sha256 (an edit runs them again; a file that it
-imports is not part of the key).
+A controller's evaluations are cached under its name and the sha256 of its source file as loaded (an edit runs
+them again, a moved suite reuses them; a file that it imports is not part of the key).
 
 Lists hold distinct entries (a repeated seed or sweep value would count twice in the means over seeds),
 and what the suite sets itself is set by no sweep, settings or ``--set``: ``train.method`` (each row's
@@ -51,7 +52,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Optional
 
 from .config import ConfigError
-from .evaluation.cases import CASES_BY_NAME, PLANTS, Case
+from .evaluation.cases import CASES_BY_NAME, PAPER_CASES, PLANTS, Case
 from .evaluation.metrics import METRIC_KEYS
 from .evaluation.summary import markdown_table, summary_csv, validate_summary
 from .io import write_json, write_text
@@ -219,14 +220,15 @@ def load_suite(spec: "str | os.PathLike[str]") -> Suite:
         if "policies" not in data:
             raise _err(where, f"needs 'policies' (a non-empty list of {', '.join(METHODS)}) or 'cases'")
         policies = _names(f"{where}: policies", data["policies"], "policy", METHODS)
-        conditions = {name: (uncertain, l1, None) for name, (uncertain, l1) in CONDITIONS.items()}
+        conditions = {name: (uncertain, l1, None, None) for name, (uncertain, l1) in CONDITIONS.items()}
         for aug, spec in augmentations.items():
-            conditions.update({f"nominal_{aug}": (False, False, spec), f"uncertain_{aug}": (True, False, spec)})
+            conditions[f"nominal_{aug}"] = (False, False, spec, aug)
+            conditions[f"uncertain_{aug}"] = (True, False, spec, aug)
         chosen = _names(f"{where}: conditions", data.get("conditions", ["uncertain_l1"]), "condition", conditions)
-        unused = [aug for aug, spec in augmentations.items() if all(conditions[c][2] != spec for c in chosen)]
+        unused = [aug for aug in augmentations if all(conditions[c][3] != aug for c in chosen)]
         if unused:
-            raise _err(f"{where}: augmentations", f"{', '.join(map(repr, unused))} run in no condition (add "
-                       f"{', '.join(f'uncertain_{a}' for a in unused)} to 'conditions', or drop them)")
+            raise _err(f"{where}: augmentations", f"{', '.join(map(repr, unused))} run in no condition: add "
+                       f"{' or '.join(f'uncertain_{a}' for a in unused)} to 'conditions', or leave it out")
         runs = [Case(f"{m}_{c}", m, *conditions[c][:2], augmentation=conditions[c][2]) for m in policies
                 for c in chosen]
     calibrate = data.get("calibrate", True)
@@ -299,18 +301,21 @@ def _augmentations(where: str, table: Any, base: Path) -> dict[str, str]:
     out = {}
     for name, spec in table.items():
         at = f"{where}: augmentations.{name}"
-        if not _AUG_NAME.fullmatch(name) or name == "l1":
-            raise _err(at, "the name must be lower-case letters, digits and '_' (a letter first), and not 'l1' "
-                           "(its conditions are nominal_NAME and uncertain_NAME)")
+        if not _AUG_NAME.fullmatch(name) or name.startswith("l1"):
+            raise _err(at, "the name must be lower-case letters, digits and '_' (a letter first), and not begin "
+                           "with 'l1' (its conditions are nominal_NAME and uncertain_NAME, beside uncertain_l1)")
         parts = spec_parts(spec) if isinstance(spec, str) else None
         if parts is None:
             raise _err(at, f'must be "FILE.py:NAME" or "MODULE:NAME", got {spec!r}')
-        if parts[0].endswith(".py") and not Path(parts[0]).is_absolute():
-            spec = f"{base / parts[0]}:{parts[1]}"
-        try:
-            resolve(None, import_spec(spec, f"suite {at}"))
+        if parts[0].endswith(".py"):  # relative to the suite file, recorded absolute
+            spec = f"{(base / parts[0]).resolve()}:{parts[1]}"
+        try:  # a MODULE:NAME from the suite file's folder, then the current directory
+            resolve(None, import_spec(spec, f"suite {at}", search=base))
         except AugmentationError as e:
             raise _err(at, str(e)) from e
+        twice = [other for other, known in out.items() if known == spec]
+        if twice:
+            raise _err(at, f"names the controller of augmentations.{twice[0]} again ({spec})")
         out[name] = spec
     return out
 
@@ -363,6 +368,7 @@ def run_suite(
         t0 = time.perf_counter()
         first_evals: dict[str, dict[str, Any]] = {}
         robust = any(r.method in ROBUST_METHODS for r in suite.runs)
+        paper_names = {(c.method, c.uncertain, c.l1): c.name for c in PAPER_CASES}
         points = suite.points()
         first_point = points[0]
         for point in points:
@@ -380,7 +386,10 @@ def run_suite(
                     for plant in suite.plants:
                         ev = exp.evaluate(policy, d_run, run, plant=plant, n=suite.n, seed=suite.eval_seed)
                         if seed == suite.training_seeds[0] and point == first_point:
-                            first_evals.setdefault(plant, {})[run.name] = ev
+                            # under its paper name where the run is a paper case (the Fig. 1 panels)
+                            key = run.name if run.augmentation else paper_names.get(
+                                (run.method, run.uncertain, run.l1), run.name)
+                            first_evals.setdefault(plant, {})[key] = ev
                         rows.append({"plant": plant, "case": run.name, "method": run.method, "seed": seed,
                                      "rho_L": rho_L, **point, "metrics": ev.metrics})
         summary = {"cases": rows, "config": {"suite": suite.name, "description": suite.description,

@@ -36,46 +36,36 @@ def is_import_spec(spec: str) -> bool:
 
 
 _USER_FILES: dict[str, Any] = {}  # FILE.py specs' modules by resolved path: one per file and process, as imports are
+_DIGESTS: dict[str, str] = {}  # module name -> sha256 of the source it was loaded from
 
 
-def import_spec(spec: str, flag: str) -> Any:
-    """The object that ``spec`` names: ``MODULE:NAME`` (imported with the current directory on the path, as
-    ``python -m`` does) or ``FILE.py:NAME`` (that file loaded as a module named after it, with its directory on
-    the path so that it can import its neighbours; a file inside a package is best named as MODULE:NAME). A
-    module is loaded once per process, so a planner and a controller from one file share it."""
+def _on_path(directory: Path) -> None:
+    if str(directory) not in sys.path:
+        sys.path.insert(0, str(directory))
+
+
+def import_spec(spec: str, flag: str, search: Optional[Path] = None) -> Any:
+    """The object that ``spec`` names: ``MODULE:NAME`` (imported with ``search``, if given, then the current
+    directory on the path, as ``python -m`` does) or ``FILE.py:NAME`` (that file loaded as a module named after
+    it, with its directory on the path so that it can import its neighbours; a file inside a package is best
+    named as MODULE:NAME). A module is loaded once per process, so a planner and a controller from one file
+    share it; its neighbours are found through ``sys.path``, so two files that import neighbours of one name
+    (``v1/gains.py`` and ``v2/gains.py``) share the first one loaded: give them distinct names."""
     parts = spec_parts(spec)
     if parts is None:
         raise ConfigError(f"{flag} expects MODULE:NAME or FILE.py:NAME, got {spec!r}")
     module, name = parts
     try:
         if module.endswith(".py"):
-            path = Path(module)
-            if not path.is_file():
-                raise ConfigError(f"{flag} {spec}: {path} is not a file")
-            key = str(path.resolve())
-            mod = _USER_FILES.get(key)
-            if mod is None:
-                if str(path.resolve().parent) not in sys.path:
-                    sys.path.insert(0, str(path.resolve().parent))
-                loaded = sys.modules.get(path.stem)
-                same = getattr(loaded, "__file__", None) and Path(loaded.__file__).resolve() == path.resolve()
-                if same:  # already imported as MODULE:NAME
-                    mod = loaded
-                else:  # named after the file where that name is free (the trajectory records module.name)
-                    mod_name = path.stem if loaded is None else f"_drsil_mj_user_{len(_USER_FILES)}_{path.stem}"
-                    found = importlib.util.spec_from_file_location(mod_name, path)
-                    mod = importlib.util.module_from_spec(found)
-                    sys.modules[mod_name] = mod  # dataclasses and pickling look their module up there
-                    try:
-                        found.loader.exec_module(mod)
-                    except BaseException:
-                        del sys.modules[mod_name]
-                        raise
-                _USER_FILES[key] = mod
+            mod = _load_file(Path(module), flag, spec)
         else:
-            if os.getcwd() not in sys.path:
-                sys.path.insert(0, os.getcwd())
+            _on_path(Path(os.getcwd()))
+            if search is not None:
+                _on_path(Path(search).resolve())
             mod = importlib.import_module(module)
+            if module not in _DIGESTS:  # the source as it was when imported (best effort: read right after)
+                source = Path(getattr(mod, "__file__", None) or "")
+                _DIGESTS[module] = hashlib.sha256(source.read_bytes()).hexdigest() if source.is_file() else ""
     except ConfigError:
         raise
     except Exception as e:  # the user's module failed to import: say which flag, and why
@@ -86,18 +76,44 @@ def import_spec(spec: str, flag: str) -> Any:
     return getattr(mod, name)
 
 
-def spec_digest(spec: str, flag: str) -> str:
-    """sha256 of the source file behind ``spec`` (the FILE.py, or the module's file): an edit is a new digest.
-    What that file imports is not part of it."""
-    parts = spec_parts(spec)
-    if parts is None:
-        raise ConfigError(f"{flag} expects MODULE:NAME or FILE.py:NAME, got {spec!r}")
-    module = parts[0]
-    if module.endswith(".py"):
-        path = Path(module)
-    else:
-        import_spec(spec, flag)  # imported (and checked) first, so that its file is known
-        path = Path(getattr(sys.modules[module], "__file__", None) or "")
+def _load_file(path: Path, flag: str, spec: str) -> Any:
+    """The module of a FILE.py spec: its bytes read once, hashed and run, so that the digest is of the code run."""
     if not path.is_file():
-        raise ConfigError(f"{flag} {spec}: its source file {path} cannot be read")
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+        raise ConfigError(f"{flag} {spec}: {path} is not a file")
+    resolved = path.resolve()
+    mod = _USER_FILES.get(str(resolved))
+    if mod is not None:
+        return mod
+    _on_path(resolved.parent)
+    loaded = sys.modules.get(path.stem)
+    if getattr(loaded, "__file__", None) and Path(loaded.__file__).resolve() == resolved:
+        mod = loaded  # already imported as MODULE:NAME
+        _DIGESTS.setdefault(mod.__name__, hashlib.sha256(resolved.read_bytes()).hexdigest())
+    else:  # named after the file where that name is free (the trajectory records module.name)
+        mod_name = path.stem if loaded is None else f"_drsil_mj_user_{len(_USER_FILES)}_{path.stem}"
+        source = resolved.read_bytes()
+        found = importlib.util.spec_from_file_location(mod_name, resolved)
+        mod = importlib.util.module_from_spec(found)
+        sys.modules[mod_name] = mod  # dataclasses and pickling look their module up there
+        try:
+            exec(compile(source, str(resolved), "exec"), mod.__dict__)
+        except BaseException:
+            del sys.modules[mod_name]
+            raise
+        _DIGESTS[mod_name] = hashlib.sha256(source).hexdigest()
+    _USER_FILES[str(resolved)] = mod
+    return mod
+
+
+def spec_digest(spec: str, flag: str, search: Optional[Path] = None) -> str:
+    """sha256 of the source that ``spec``'s module was loaded from in this process (the FILE.py's bytes as run, or
+    the module's file as imported): an edit is a new digest in the next process. What that file imports is not
+    part of it."""
+    import_spec(spec, flag, search)  # loaded (once per process) and checked
+    module = spec_parts(spec)[0]
+    if module.endswith(".py"):
+        module = _USER_FILES[str(Path(module).resolve())].__name__
+    digest = _DIGESTS.get(module, "")
+    if not digest:
+        raise ConfigError(f"{flag} {spec}: its source file cannot be read, so its results cannot be keyed by it")
+    return digest

@@ -838,6 +838,7 @@ def test_evaluate_refuses_a_wrong_planner_or_controller_spec_before_work(tmp_pat
         (["--policy", "mine.py:NOT_A_PLANNER"], "--policy mine.py:NOT_A_PLANNER is a int, not a planner"),
         (["--policy", "mine.py:Observer"], "making the planner with no arguments failed: TypeError"),
         (["--policy", "runs/bc:v2"], "no training run directory at runs/bc:v2"),  # a path, not a module
+        (["--augmentation", "drsil_mj.control.l1_drac:L1DRAC"], "names L1-DRAC itself: use --l1"),
     ):
         assert main(["evaluate", "--n", "2", "--out", "ev"] + argv) == 2, argv
         assert fragment in capsys.readouterr().err, argv

@@ -546,7 +546,7 @@ demos = { n_rollouts = 2, steps = 20 }
     suite = load_suite(p)
     assert [(r.name, r.l1, r.augmentation) for r in suite.runs] == [
         ("bc_uncertain", False, None), ("bc_uncertain_l1", True, None),
-        ("bc_uncertain_observer", False, f"{tmp_path / 'ctl' / 'observer_suite.py'}:Observer")]
+        ("bc_uncertain_observer", False, f"{(tmp_path / 'ctl' / 'observer_suite.py').resolve()}:Observer")]
     logs = []
     kw = dict(out=tmp_path / "out", cache=tmp_path / "cache", log=logs.append)
     summary = run_suite(suite, **kw)
@@ -561,6 +561,17 @@ demos = { n_rollouts = 2, steps = 20 }
     again = run_suite(suite, **kw)["cases"]
     assert not any("evaluating" in line for line in logs)  # every stage reused
     assert {r["case"]: r["metrics"]["imitation_gap_mean"]["value"] for r in again} == gap
+    # the suite and its controller moved elsewhere (or run from another directory): the same stages, keyed by the
+    # controller's name and source, not its path
+    import shutil
+
+    moved = tmp_path / "moved"
+    shutil.copytree(tmp_path / "ctl", moved / "ctl")
+    shutil.copy(p, moved / "s.toml")
+    logs.clear()
+    assert {r["case"]: r["metrics"]["imitation_gap_mean"]["value"]
+            for r in run_suite(load_suite(moved / "s.toml"), **kw)["cases"]} == gap
+    assert not any("evaluating" in line for line in logs)
     src = tmp_path / "ctl" / "observer_suite.py"
     src.write_text(src.read_text().replace("GAIN_A = 0.9", "GAIN_A = 0.5"))
     user_code._USER_FILES.clear()  # as a new process, which loads the edited file
@@ -577,14 +588,21 @@ demos = { n_rollouts = 2, steps = 20 }
     ('observer = "ctl.py:Missing"', '["uncertain_observer"]', "has no 'Missing'"),
     ('observer = "ctl.py:NOT_A_FACTORY"', '["uncertain_observer"]', "augmentation must be a factory"),
     ('observer = 3', '["uncertain_observer"]', 'must be "FILE.py:NAME" or "MODULE:NAME", got 3'),
-    ('l1 = "ctl.py:Observer"', '["uncertain_l1"]', "and not 'l1'"),
+    ('l1 = "ctl.py:Observer"', '["uncertain_l1"]', "and not begin with 'l1'"),
+    ('l1_fast = "ctl.py:Observer"', '["uncertain_l1_fast"]', "and not begin with 'l1'"),
+    ('a = "ctl.py:Observer"\nb = "./ctl.py:Observer"', '["uncertain_a", "uncertain_b"]',
+     "names the controller of augmentations.a again"),
+    ('a = "ctl.py:Observer"\nb = "ctl.py:NotCtl"', '["uncertain_a", "uncertain_b"]',
+     "NotCtl lacks reset, input, update"),
+    ('a = "ctl.py:Observer"\nb = "ctl.py:Observer2"', '["uncertain_a"]', "'b' run in no condition"),
     ('observer = "ctl.py:Observer"', '["uncertain_l1"]', "'observer' run in no condition"),
     ('observer = "ctl.py:Observer"', '["uncertain_other"]', "unknown condition 'uncertain_other'"),
 ])
 def test_a_suite_refuses_a_wrong_controller_before_any_work(tmp_path, table, conditions, fragment):
     from drsil_mj.suites import load_suite
 
-    (tmp_path / "ctl.py").write_text(_OBSERVER + "\nNOT_A_FACTORY = 3\n")
+    (tmp_path / "ctl.py").write_text(_OBSERVER + "\nNOT_A_FACTORY = 3\nObserver2 = Observer\n\n\nclass NotCtl:\n"
+                                                 "    def __init__(self, model, n, plant):\n        pass\n")
     p = _write(tmp_path, f"""
 name = "bad"
 policies = ["bc"]
@@ -594,3 +612,29 @@ conditions = {conditions}
 """)
     with pytest.raises(ConfigError, match=re.escape(fragment)):
         load_suite(p)
+
+
+def test_a_suites_paper_conditions_draw_fig1_under_the_papers_names(tmp_path, monkeypatch):
+    """policies = ["tasil"] with conditions uncertain and uncertain_l1 are the paper's tasil_uncertain and
+    tasil_l1_uncertain: Fig. 1 gets them under those names (its L1-DRAC panel was left "not run")."""
+    from drsil_mj.presentation import figures
+    from drsil_mj.suites import load_suite, run_suite
+
+    p = _write(tmp_path, """
+name = "fig"
+plants = ["linear"]
+n = 2
+training_seeds = [0]
+policies = ["tasil"]
+conditions = ["uncertain", "uncertain_l1"]
+calibrate = false
+[settings]
+train = { iterations = 5, rho_a = 0.03 }
+timing = { horizon = 1.0 }
+demos = { n_rollouts = 2, steps = 10 }
+""")
+    drawn = []
+    real = figures.paper_figure
+    monkeypatch.setattr(figures, "paper_figure", lambda evs, *a, **kw: drawn.append(sorted(evs)) or real(evs, *a, **kw))
+    run_suite(load_suite(p), out=tmp_path / "out", cache=tmp_path / "cache", log=lambda line: None)
+    assert drawn == [["tasil_l1_uncertain", "tasil_uncertain"]]

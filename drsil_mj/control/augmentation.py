@@ -121,6 +121,11 @@ def resolve(l1: Any, augmentation: Optional[AugmentationFactory]) -> Optional[Au
                                 + (" (an instance: pass its class, or a function that builds one for the n rows it "
                                    "is given)" if instance else ""))
     _check_call(augmentation, (None, 1, None), "the augmentation factory", "factory(model, n, plant)")
+    if isinstance(augmentation, type):  # a class: its members are known before it is built
+        missing = [m for m in _MEMBERS if not callable(getattr(augmentation, m, None))]
+        if missing:
+            raise AugmentationError(f"the augmentation class {name(augmentation)} lacks {', '.join(missing)} "
+                                    "(drsil_mj.control.augmentation)")
     return augmentation
 
 

@@ -214,10 +214,17 @@ def _evaluate_run(args: argparse.Namespace) -> int:
 
     augmentation = None
     if args.augmentation is not None:
+        from ..control.l1_drac import L1DRAC
+        from ..user_code import spec_digest
+
+        factory = import_spec(args.augmentation, "--augmentation")
+        if factory is L1DRAC:
+            raise ConfigError("--augmentation names L1-DRAC itself: use --l1 (its settings in [l1] / --set l1.*)")
         try:
-            augmentation = resolve(None, import_spec(args.augmentation, "--augmentation"))
+            augmentation = resolve(None, factory)
         except AugmentationError as e:
             raise ConfigError(f"--augmentation {args.augmentation}: {e}") from e
+        augmentation_sha256 = spec_digest(args.augmentation, "--augmentation")
     l1 = cfg.get("l1") if args.l1 else None
     if args.l1 and l1 is None:
         raise ConfigError("--l1 needs the L1-DRAC layer (drsil_mj.control.l1_drac)")
@@ -233,6 +240,7 @@ def _evaluate_run(args: argparse.Namespace) -> int:
     # did not run.
     ev.metrics["config"] = {"policy": args.policy, "plant": args.plant, "uncertain": args.uncertain,
                             "augmentation": args.augmentation, **{k: v.to_dict() for k, v in cfg.items()},
+                            **({"augmentation_sha256": augmentation_sha256} if augmentation is not None else {}),
                             "uncertainty": cfg["uncertainty"].to_dict() if args.uncertain else None,
                             "l1": l1.to_dict() if l1 is not None else None}
     plant_info = {k: v for k, v in ev.trajectory.info.items() if not isinstance(v, np.ndarray)}
