@@ -332,8 +332,8 @@ def test_bench_trains_the_robust_methods_with_each_seeds_calibrated_rho(tmp_path
     assert [(r["case"], r["seed"]) for r in summary["cases"]] == [
         ("tasil_uncertain_l1", 0), ("drs-tasil_uncertain_l1", 0), ("tasil_uncertain_l1", 1),
         ("drs-tasil_uncertain_l1", 1)]
-    assert {case: ev.policy for case, ev in figures["linear"].items()} == {
-        "tasil_uncertain_l1": "tasil@0", "drs-tasil_uncertain_l1": "drs-tasil@0"}
+    assert {case: ev.policy for case, ev in figures["linear"].items()} == {  # Fig. 1's, under the paper's names
+        "tasil_l1_uncertain": "tasil@0", "drs_tasil_l1_uncertain": "drs-tasil@0"}
     assert json.loads((tmp_path / "out" / "summary.json").read_text()) == summary
 
 
