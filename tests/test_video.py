@@ -411,6 +411,8 @@ def test_bad_video_options_name_the_option_and_range(field, value, message):
     (["--view-span", "0"], "view_span (--view-span) must be"),
     (["--rollout", "1,0,1", "--n", "3"], "--rollout names a rollout twice"),
     (["--mosaic", "--robust-policy", "no/such/run"], "--robust-policy must be 'expert', an existing training run"),
+    (["--mosaic", "--augmentation", "mine.py:Observer"], "--augmentation runs your controller in L1-DRAC's slot"),
+    (["--l1", "--augmentation", "mine.py:Observer"], "it takes no --mosaic, --case or --l1"),
 ])
 def test_bad_cli_options_fail_before_any_work(tmp_path, capsys, monkeypatch, args, message):
     import drsil_mj.evaluation.monte_carlo as mc
@@ -722,10 +724,19 @@ def test_render_shows_your_planner_from_a_file(tmp_path, monkeypatch, capsys, ba
     """--policy FILE.py:NAME renders your planner (here one that holds the reference, so that its video differs
     from the expert's), and the log names it."""
     monkeypatch.chdir(tmp_path)
-    (tmp_path / "mine_render.py").write_text("import numpy as np\n\n\nclass Hold:\n    def act(self, s):\n"
-                                             "        return np.zeros((s.shape[0], 4))\n")
+    (tmp_path / "mine_render.py").write_text(
+        "import numpy as np\n\n\nclass Hold:\n    def act(self, s):\n        return np.zeros((s.shape[0], 4))\n\n\n"
+        "class Lift:\n    def __init__(self, model, n, plant):\n        self.n = n\n\n"
+        "    def reset(self, x0, mask=None):\n        pass\n\n    def input(self):\n"
+        "        return np.tile([0.0, 0.0, 0.3, 0.0], (self.n, 1))\n\n    def update(self, x_next, U_star):\n"
+        "        return None\n")
     assert main(["render", *TINY, "--policy", "mine_render.py:Hold", "--out", "hold.mp4"]) == 0
     assert "Hold, no uncertainty" in capsys.readouterr().out
+    # with your controller in L1-DRAC's slot (it lifts the reference by 0.3 m: another video)
+    assert main(["render", *TINY, "--policy", "mine_render.py:Hold", "--augmentation", "mine_render.py:Lift",
+                 "--uncertain", "--out", "lift.mp4"]) == 0
+    assert "Hold + Lift, with uncertainty" in capsys.readouterr().out
+    assert not np.array_equal(_read(tmp_path / "lift.mp4"), _read(tmp_path / "hold.mp4"))
     assert main(["render", *TINY, "--out", "expert.mp4"]) == 0
     hold, expert = _read(tmp_path / "hold.mp4"), _read(tmp_path / "expert.mp4")
     assert hold.shape == expert.shape and not np.array_equal(hold, expert)

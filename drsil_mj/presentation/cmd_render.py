@@ -54,6 +54,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "default: no uncertainty, no L1-DRAC")
     g.add_argument("--uncertain", action="store_true", help="true system: epistemic + aleatoric uncertainty")
     g.add_argument("--l1", action="store_true", help="augment the policy with L1-DRAC")
+    g.add_argument("--augmentation", metavar="SPEC",
+                   help="your own controller in L1-DRAC's slot instead of --l1: MODULE:NAME or FILE.py:NAME of its "
+                        "factory (model, n, plant), as evaluate's")
     g.add_argument("--mosaic", action="store_true",
                    help="the paper's four cases side by side, 2 x 2 with captions (default panels 320 x 240)")
     g.add_argument("--n", type=int, default=1, help="rollouts of the evaluation (default 1)")
@@ -150,14 +153,15 @@ def _g(value: Any, digits: int = 4) -> str:
     return "n/a" if value is None or not math.isfinite(value) else f"{value:.{digits}g}"
 
 
-def _describe(policy: str, uncertain: bool, l1: bool) -> str:
+def _describe(policy: str, uncertain: bool, l1: bool, augmentation: Optional[str] = None) -> str:
     from .cli import _is_import_spec
 
     if policy == "expert":
         name = "Expert"
     else:
         name = policy.rpartition(":")[2] if _is_import_spec(policy) else Path(policy).name
-    return f"{name}{' + L1-DRAC' if l1 else ''}, {'with' if uncertain else 'no'} uncertainty"
+    slot = " + L1-DRAC" if l1 else f" + {augmentation.rpartition(':')[2]}" if augmentation else ""
+    return f"{name}{slot}, {'with' if uncertain else 'no'} uncertainty"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -170,6 +174,9 @@ def run(args: argparse.Namespace) -> int:
     cases = _cases(args)
     if args.mosaic and len(rollouts) != 1:
         raise ConfigError("--mosaic shows one rollout per case; give one --rollout index")
+    if args.augmentation is not None and (args.mosaic or args.case or args.l1):
+        raise ConfigError("--augmentation runs your controller in L1-DRAC's slot: it takes no --mosaic, --case or --l1 "
+                          "(give --uncertain for the true system)")
     if args.robust_policy is not None and not any(c[3] for c in cases):
         raise ConfigError("--robust-policy is the policy of case drs_tasil_l1_uncertain; it needs --mosaic or "
                           "--case drs_tasil_l1_uncertain (otherwise --policy is the one shown)")
@@ -194,6 +201,15 @@ def run(args: argparse.Namespace) -> int:
     model = UAVModel(cfg["uav"], cfg["timing"])
     robust_spec = args.robust_policy or args.policy
     planners = {args.policy: _planner(args.policy, cfg)}
+    augmentation = None
+    if args.augmentation is not None:
+        from ..control.augmentation import AugmentationError, resolve
+        from .cli import import_spec
+
+        try:
+            augmentation = resolve(None, import_spec(args.augmentation, "--augmentation"))
+        except AugmentationError as e:
+            raise ConfigError(f"--augmentation {args.augmentation}: {e}") from e
     from .cli import _expert
 
     expert = _expert(cfg)  # the imitation gaps' reference: the settings' expert, as the evaluate verb's
@@ -207,8 +223,10 @@ def run(args: argparse.Namespace) -> int:
         spec = robust_spec if robust else args.policy
         ev = evaluate(planners[spec], model=model, task=cfg["task"], plant="mujoco",
                       uncertainty=cfg["uncertainty"] if uncertain else None, l1=l1 if with_l1 else None,
-                      n=args.n, seed=seed, expert=expert, plant_options={"config": cfg["mujoco"]}, progress=True)
-        caption = PANEL_TITLES[label] if (args.mosaic and paper_captions) else _describe(spec, uncertain, with_l1)
+                      augmentation=augmentation, n=args.n, seed=seed, expert=expert,
+                      plant_options={"config": cfg["mujoco"]}, progress=True)
+        caption = (PANEL_TITLES[label] if (args.mosaic and paper_captions)
+                   else _describe(spec, uncertain, with_l1, args.augmentation))
         m = ev.metrics
         print(f"{label or 'evaluation'} ({caption}; mujoco, n = {args.n}, seed {seed}): violation rate "
               f"{_g(m['violation_rate']['value'], 3)}, imitation gap mean {_g(m['imitation_gap_mean']['value'])} m, "
