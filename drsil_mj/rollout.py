@@ -285,9 +285,10 @@ def rollout(
             sim.close()
     _warn_non_finite(rec.A, rec.diverged_step, spp * sub, timing.planner_period, "the planner returned non-finite "
                      "actions", PlannerOutputWarning)
+    aug_name = None if factory is None else name(factory)
     if rec.U_l1 is not None:
         _warn_non_finite(rec.U_l1, rec.diverged_step, sub, model.dt,
-                         f"the augmentation ({name(factory)}) returned non-finite inputs", AugmentationOutputWarning)
+                         f"the augmentation ({aug_name}) returned non-finite inputs", AugmentationOutputWarning)
     _blank_after_divergence(rec, spp, sub)
     tr = lambda v: None if v is None else v.transpose(1, 0, 2)  # noqa: E731
     return Trajectory(
@@ -295,7 +296,7 @@ def rollout(
         t_planner=np.arange(P) * timing.planner_period, s=tr(rec.S), a=tr(rec.A),
         steps_per_planner=spp, substeps=sub, diverged=rec.diverged, diverged_step=rec.diverged_step,
         u_l1=tr(rec.U_l1), predictor_error=tr(rec.X_err), info=getattr(sim, "info", lambda: {})(),
-        augmentation=None if factory is None else name(factory),
+        augmentation=aug_name,
     )
 
 

@@ -293,8 +293,8 @@ _AUG_NAME = re.compile(r"[a-z][a-z0-9_]*")
 def _augmentations(where: str, table: Any, base: Path) -> dict[str, str]:
     """[augmentations]: name -> the factory's spec (a FILE.py resolved against the suite file's folder), each
     imported and checked against the augmentation contract here, before any work."""
-    from .control.augmentation import AugmentationError, resolve
-    from .user_code import import_spec, spec_parts
+    from .control.augmentation import from_spec
+    from .user_code import spec_parts
 
     if not isinstance(table, dict):
         raise _err(f"{where}: augmentations", 'must be a table of NAME = "FILE.py:NAME" or "MODULE:NAME"')
@@ -309,10 +309,7 @@ def _augmentations(where: str, table: Any, base: Path) -> dict[str, str]:
             raise _err(at, f'must be "FILE.py:NAME" or "MODULE:NAME", got {spec!r}')
         if parts[0].endswith(".py"):  # relative to the suite file, recorded absolute
             spec = f"{(base / parts[0]).resolve()}:{parts[1]}"
-        try:  # a MODULE:NAME from the suite file's folder, then the current directory
-            resolve(None, import_spec(spec, f"suite {at}", search=base))
-        except AugmentationError as e:
-            raise _err(at, str(e)) from e
+        from_spec(spec, f"suite {at}", search=base)  # a MODULE:NAME from the suite file's folder, then the cwd
         twice = [other for other, known in out.items() if known == spec]
         if twice:
             raise _err(at, f"names the controller of augmentations.{twice[0]} again ({spec})")

@@ -64,8 +64,7 @@ def import_spec(spec: str, flag: str, search: Optional[Path] = None) -> Any:
                 _on_path(Path(search).resolve())
             mod = importlib.import_module(module)
             if module not in _DIGESTS:  # the source as it was when imported (best effort: read right after)
-                source = Path(getattr(mod, "__file__", None) or "")
-                _DIGESTS[module] = hashlib.sha256(source.read_bytes()).hexdigest() if source.is_file() else ""
+                _DIGESTS[module] = _file_digest(Path(getattr(mod, "__file__", None) or ""))
     except ConfigError:
         raise
     except Exception as e:  # the user's module failed to import: say which flag, and why
@@ -74,6 +73,11 @@ def import_spec(spec: str, flag: str, search: Optional[Path] = None) -> Any:
         public = sorted(n for n in vars(mod) if not n.startswith("_"))
         raise ConfigError(f"{flag} {spec}: {module} has no {name!r} (it has: {', '.join(public) or 'nothing public'})")
     return getattr(mod, name)
+
+
+def _file_digest(path: Path) -> str:
+    """sha256 of a module's source file read now ("" where there is none, e.g. a built-in module)."""
+    return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else ""
 
 
 def _load_file(path: Path, flag: str, spec: str) -> Any:
@@ -88,7 +92,7 @@ def _load_file(path: Path, flag: str, spec: str) -> Any:
     loaded = sys.modules.get(path.stem)
     if getattr(loaded, "__file__", None) and Path(loaded.__file__).resolve() == resolved:
         mod = loaded  # already imported as MODULE:NAME
-        _DIGESTS.setdefault(mod.__name__, hashlib.sha256(resolved.read_bytes()).hexdigest())
+        _DIGESTS.setdefault(mod.__name__, _file_digest(resolved))
     else:  # named after the file where that name is free (the trajectory records module.name)
         mod_name = path.stem if loaded is None else f"_drsil_mj_user_{len(_USER_FILES)}_{path.stem}"
         source = resolved.read_bytes()

@@ -43,8 +43,8 @@ import numpy as np
 
 from ..config import ConfigError
 
-__all__ = ["Augmentation", "AugmentationError", "AugmentationFactory", "l1_drac", "resolve", "build", "name",
-           "rowwise"]
+__all__ = ["Augmentation", "AugmentationError", "AugmentationFactory", "l1_drac", "resolve", "from_spec", "build",
+           "name", "rowwise"]
 
 _MEMBERS = ("reset", "input", "update")
 
@@ -121,12 +121,32 @@ def resolve(l1: Any, augmentation: Optional[AugmentationFactory]) -> Optional[Au
                                 + (" (an instance: pass its class, or a function that builds one for the n rows it "
                                    "is given)" if instance else ""))
     _check_call(augmentation, (None, 1, None), "the augmentation factory", "factory(model, n, plant)")
-    if isinstance(augmentation, type):  # a class: its members are known before it is built
-        missing = [m for m in _MEMBERS if not callable(getattr(augmentation, m, None))]
-        if missing:
-            raise AugmentationError(f"the augmentation class {name(augmentation)} lacks {', '.join(missing)} "
-                                    "(drsil_mj.control.augmentation)")
+    missing = _missing(augmentation) if isinstance(augmentation, type) else []  # a class's members: known already
+    if missing:
+        raise AugmentationError(f"the augmentation class {name(augmentation)} lacks {', '.join(missing)} "
+                                "(drsil_mj.control.augmentation)")
     return augmentation
+
+
+def from_spec(spec: str, flag: str, search: Any = None, l1_hint: Optional[str] = None) -> AugmentationFactory:
+    """The factory that ``MODULE:NAME`` / ``FILE.py:NAME`` names (drsil_mj.user_code), checked as :func:`resolve`
+    checks it; a ConfigError naming ``flag`` and the spec otherwise. ``l1_hint`` answers a spec that names
+    L1DRAC itself (e.g. the command line's "use --l1")."""
+    from ..user_code import import_spec
+    from .l1_drac import L1DRAC
+
+    factory = import_spec(spec, flag, search)
+    if factory is L1DRAC and l1_hint is not None:
+        raise ConfigError(f"{flag} names L1-DRAC itself: {l1_hint}")
+    try:
+        return resolve(None, factory)
+    except AugmentationError as e:
+        raise ConfigError(f"{flag} {spec}: {e}") from e
+
+
+def _missing(obj: Any) -> list[str]:
+    """The members of the contract that ``obj`` (an augmentation, or its class) lacks."""
+    return [m for m in _MEMBERS if not callable(getattr(obj, m, None))]
 
 
 def _unwrapped(factory: Any) -> Any:
@@ -174,7 +194,7 @@ def build(factory: AugmentationFactory, model: Any, n: int, plant: Any) -> Augme
     if isinstance(factory, _L1Factory):
         return aug
     label = f"the augmentation {type(aug).__name__}"
-    missing = [m for m in _MEMBERS if not callable(getattr(aug, m, None))]
+    missing = _missing(aug)
     if missing:
         raise AugmentationError(f"the augmentation factory {name(factory)} built a {type(aug).__name__}, which "
                                 f"lacks {', '.join(missing)} (drsil_mj.control.augmentation)")

@@ -173,6 +173,13 @@ def _load_planner(spec: str, cfg: dict[str, Any]) -> Any:
     return policy
 
 
+def load_augmentation(spec: str) -> Any:
+    """The factory that ``--augmentation SPEC`` names (evaluate, render), checked before any work."""
+    from ..control.augmentation import from_spec
+
+    return from_spec(spec, "--augmentation", l1_hint="use --l1 (its settings in [l1] / --set l1.*)")
+
+
 def _is_module(obj: Any) -> bool:
     torch = sys.modules.get("torch")  # a torch module can only come from a process that imported torch
     return torch is not None and isinstance(obj, torch.nn.Module)
@@ -210,20 +217,13 @@ def _evaluate_run(args: argparse.Namespace) -> int:
     _warn_unused_overrides(args, {"uncertainty": ("--uncertain", args.uncertain), "l1": ("--l1", args.l1)})
     model = UAVModel(cfg["uav"], cfg["timing"])
     planner = _load_planner(args.policy, cfg)
-    from ..control.augmentation import AugmentationError, resolve
+    from ..control.augmentation import AugmentationError
 
     augmentation = None
     if args.augmentation is not None:
-        from ..control.l1_drac import L1DRAC
         from ..user_code import spec_digest
 
-        factory = import_spec(args.augmentation, "--augmentation")
-        if factory is L1DRAC:
-            raise ConfigError("--augmentation names L1-DRAC itself: use --l1 (its settings in [l1] / --set l1.*)")
-        try:
-            augmentation = resolve(None, factory)
-        except AugmentationError as e:
-            raise ConfigError(f"--augmentation {args.augmentation}: {e}") from e
+        augmentation = load_augmentation(args.augmentation)
         augmentation_sha256 = spec_digest(args.augmentation, "--augmentation")
     l1 = cfg.get("l1") if args.l1 else None
     if args.l1 and l1 is None:

@@ -31,7 +31,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..io import check_output_file, write_json
-    from .cli import _is_import_spec, _load_planner, _seed, _settings
+    from ..user_code import is_import_spec
+    from .cli import _load_planner, _seed, _settings
 
     seed = _seed(args.seed)  # the flags first, before the imports of torch and the rest (seconds)
     check_output_file(args.out)
@@ -56,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     # or the settings' demonstration law for the expert
     law = cfg["demos"].initial
     run_demos = None  # the run's record of its demonstrations (None for the expert and a planner of yours)
-    if args.policy != "expert" and not _is_import_spec(args.policy):
+    if args.policy != "expert" and not is_import_spec(args.policy):
         from ..learning.checkpoint import load_run_config
 
         run_demos = load_run_config(args.policy).get("demos", {})

@@ -130,9 +130,9 @@ def _l1_config(cfg: dict[str, Any]) -> Any:
 
 
 def _check_policy(flag: str, spec: Optional[str]) -> None:
-    from .cli import _is_import_spec
+    from ..user_code import is_import_spec
 
-    if spec is not None and spec != "expert" and not Path(spec).is_dir() and not _is_import_spec(spec):
+    if spec is not None and spec != "expert" and not Path(spec).is_dir() and not is_import_spec(spec):
         raise ConfigError(f"{flag} must be 'expert', an existing training run directory, or MODULE:NAME / "
                           f"FILE.py:NAME of your planner; {spec!r} is none of them")
 
@@ -154,12 +154,12 @@ def _g(value: Any, digits: int = 4) -> str:
 
 
 def _describe(policy: str, uncertain: bool, l1: bool, augmentation: Optional[str] = None) -> str:
-    from .cli import _is_import_spec
+    from ..user_code import is_import_spec
 
     if policy == "expert":
         name = "Expert"
     else:
-        name = policy.rpartition(":")[2] if _is_import_spec(policy) else Path(policy).name
+        name = policy.rpartition(":")[2] if is_import_spec(policy) else Path(policy).name
     slot = " + L1-DRAC" if l1 else f" + {augmentation.rpartition(':')[2]}" if augmentation else ""
     return f"{name}{slot}, {'with' if uncertain else 'no'} uncertainty"
 
@@ -203,13 +203,9 @@ def run(args: argparse.Namespace) -> int:
     planners = {args.policy: _planner(args.policy, cfg)}
     augmentation = None
     if args.augmentation is not None:
-        from ..control.augmentation import AugmentationError, resolve
-        from .cli import import_spec
+        from .cli import load_augmentation
 
-        try:
-            augmentation = resolve(None, import_spec(args.augmentation, "--augmentation"))
-        except AugmentationError as e:
-            raise ConfigError(f"--augmentation {args.augmentation}: {e}") from e
+        augmentation = load_augmentation(args.augmentation)
     from .cli import _expert
 
     expert = _expert(cfg)  # the imitation gaps' reference: the settings' expert, as the evaluate verb's
