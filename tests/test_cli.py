@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import drsil_mj
+from _user_files import OBSERVER_SOURCE
 from drsil_mj.config import ConfigError
 from drsil_mj.control.l1_drac import L1Config
 from drsil_mj.demos import Demonstrations
@@ -725,9 +726,7 @@ def test_a_bad_flag_is_refused_before_torch_is_imported(tmp_path):
     assert r.stderr.count("error:") == 10
 
 
-_MINE = '''
-import numpy as np
-
+_MINE = OBSERVER_SOURCE + '''
 
 class Hold:
     """Keeps the reference where it is."""
@@ -736,29 +735,6 @@ class Hold:
 
     def act(self, s):
         return np.zeros((s.shape[0], 4))
-
-
-class Observer:
-    """The README's disturbance observer, smaller."""
-
-    rowwise = True
-
-    def __init__(self, model, n, plant):
-        self.A, self.B, self.P, self.n = model.A, model.B, np.linalg.pinv(model.B), n
-
-    def reset(self, x0, mask=None):
-        if mask is None:
-            self.x, self.u = x0.copy(), np.zeros((self.n, 4))
-        else:
-            self.x[mask], self.u[mask] = x0[mask], 0.0
-
-    def input(self):
-        return self.u
-
-    def update(self, x_next, U_star):
-        r = x_next - self.x @ self.A.T - (U_star + self.u) @ self.B.T
-        self.u = 0.9 * self.u - 0.1 * (r @ self.P.T)
-        self.x = x_next.copy()
 
 
 NOT_A_PLANNER = 3

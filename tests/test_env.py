@@ -73,6 +73,17 @@ def test_full_episode_with_random_actions_follows_the_dm_env_spec():
     assert not np.allclose(nxt.observation["state"], steps[0].observation["state"])
 
 
+def _episode_states(env, act):
+    """The states of one episode (a reset, then the planner ``act`` until the last step), (steps + 1, 12)."""
+    ts = env.reset()
+    states = [ts.observation["state"]]
+    while not ts.last():
+        s = np.concatenate([ts.observation["state"], ts.observation["reference"]])
+        ts = env.step(act(s[None])[0])
+        states.append(ts.observation["state"])
+    return np.array(states)
+
+
 def test_episode_e_is_rollout_e_of_an_evaluation_with_the_same_seed(expert):
     """Same initial condition and epistemic realization; without noise, the same trajectory as rollout()."""
     unc = UncertaintyConfig(aleatoric=False)
@@ -82,14 +93,9 @@ def test_episode_e_is_rollout_e_of_an_evaluation_with_the_same_seed(expert):
     tr = rollout(model, expert, x0, d0, plant="mujoco", uncertainty=unc, seed=2)
     act = as_planner(expert).act
     for e in range(3):
-        ts = env.reset()
-        np.testing.assert_allclose(ts.observation["state"], tr.s[e, 0, :12], rtol=0, atol=1e-15)
-        states = [ts.observation["state"]]
-        while not ts.last():
-            s = np.concatenate([ts.observation["state"], ts.observation["reference"]])
-            ts = env.step(act(s[None])[0])
-            states.append(ts.observation["state"])
-        np.testing.assert_allclose(np.array(states[:-1]), tr.s[e, :20, :12], rtol=0, atol=1e-9)
+        states = _episode_states(env, act)
+        np.testing.assert_allclose(states[0], tr.s[e, 0, :12], rtol=0, atol=1e-15)
+        np.testing.assert_allclose(states[:-1], tr.s[e, :20, :12], rtol=0, atol=1e-9)
 
 
 def test_with_l1_drac_episode_e_is_still_rollout_e(expert):
@@ -99,12 +105,7 @@ def test_with_l1_drac_episode_e_is_still_rollout_e(expert):
     x0, d0 = sample_initial_conditions(EVAL_LAW, env.task.task, 1, 2, "evaluate")
     tr = rollout(UAVModel(), expert, x0, d0, plant="mujoco", uncertainty=unc, l1=L1Config(), seed=2)
     act = as_planner(expert).act
-    ts = env.reset()
-    states = [ts.observation["state"]]
-    while not ts.last():
-        ts = env.step(act(np.concatenate([ts.observation["state"], ts.observation["reference"]])[None])[0])
-        states.append(ts.observation["state"])
-    np.testing.assert_allclose(np.array(states[:-1]), tr.s[0, :10, :12], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(_episode_states(env, act)[:-1], tr.s[0, :10, :12], rtol=0, atol=1e-9)
 
 
 class _Integral:
@@ -133,12 +134,7 @@ def test_with_your_augmentation_episode_e_is_still_rollout_e(expert):
     tr = rollout(UAVModel(), expert, x0, d0, plant="mujoco", uncertainty=unc, augmentation=_Integral, seed=2)
     plain = rollout(UAVModel(), expert, x0, d0, plant="mujoco", uncertainty=unc, seed=2)
     act = as_planner(expert).act
-    ts = env.reset()
-    states = [ts.observation["state"]]
-    while not ts.last():
-        ts = env.step(act(np.concatenate([ts.observation["state"], ts.observation["reference"]])[None])[0])
-        states.append(ts.observation["state"])
-    np.testing.assert_allclose(np.array(states[:-1]), tr.s[0, :10, :12], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(_episode_states(env, act)[:-1], tr.s[0, :10, :12], rtol=0, atol=1e-9)
     assert np.abs(tr.s[0, :10, :12] - plain.s[0, :10, :12]).max() > 1e-4  # it acts
     with pytest.raises(ConfigError, match="not both"):
         drsil_env.load(l1=L1Config(), augmentation=_Integral)

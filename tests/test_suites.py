@@ -9,6 +9,8 @@ from types import SimpleNamespace
 
 import pytest
 
+from _user_files import OBSERVER_SOURCE
+
 from drsil_mj.config import ConfigError
 from drsil_mj.presentation.cli import main
 from drsil_mj.suites import SUITES_DIR, load_suite, suites_dir
@@ -489,34 +491,7 @@ def test_a_directory_named_like_a_shipped_suite_does_not_hide_it(tmp_path, monke
         load_suite("dir.toml")
 
 
-_OBSERVER = '''
-import numpy as np
-
-class Observer:
-    """A disturbance observer in L1-DRAC's slot (README, "Your own controller")."""
-
-    rowwise = True
-
-    def __init__(self, model, n, plant):
-        self.A, self.B, self.P, self.n = model.A, model.B, np.linalg.pinv(model.B), n
-
-    def reset(self, x0, mask=None):
-        if mask is None:
-            self.x, self.u = x0.copy(), np.zeros((self.n, 4))
-        else:
-            self.x[mask], self.u[mask] = x0[mask], 0.0
-
-    def input(self):
-        return self.u
-
-    def update(self, x_next, U_star):
-        r = x_next - self.x @ self.A.T - (U_star + self.u) @ self.B.T
-        self.u = GAIN_A * self.u - (1 - GAIN_A) * (r @ self.P.T)
-        self.x = x_next.copy()
-
-
-GAIN_A = 0.9
-'''
+_OBSERVER = OBSERVER_SOURCE
 
 
 def test_a_suite_runs_your_controller_as_a_condition_beside_l1_drac(tmp_path):
