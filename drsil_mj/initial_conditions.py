@@ -15,7 +15,7 @@ import math
 import numpy as np
 
 from .config import Config, ConfigError, check_finite, check_nonnegative, check_int, check_sequence
-from .seeding import rollout_generators
+from .seeding import rollout_uniforms
 from .task import TaskConfig
 
 __all__ = ["InitialConditionConfig", "DEMO_LAW", "EVAL_LAW", "sample_initial_conditions"]
@@ -53,12 +53,15 @@ def sample_initial_conditions(
     check_int("sample_initial_conditions", "n", n)
     if task.radius - law.radial_halfwidth <= 0:
         raise ConfigError(
-            f"InitialConditionConfig.radial_halfwidth = {law.radial_halfwidth} must be < the circle radius {task.radius}"
+            f"InitialConditionConfig.radial_halfwidth = {law.radial_halfwidth} must be < the circle radius "
+            f"{task.radius}"
         )
     x0 = np.zeros((n, 12))
-    for i, g in enumerate(rollout_generators(seed, n, "initial", purpose, start=start)):
-        r = task.radius + g.uniform(-law.radial_halfwidth, law.radial_halfwidth)
-        ang = g.uniform(*law.angle_range)
+    u = rollout_uniforms(seed, n, "initial", purpose, 2, start=start)  # each rollout's first two, of its own stream
+    (r_lo, r_hi), (a_lo, a_hi) = (-law.radial_halfwidth, law.radial_halfwidth), law.angle_range
+    for i in range(n):  # as Generator.uniform(low, high) maps them: low + (high - low) u
+        r = task.radius + (r_lo + (r_hi - r_lo) * u[i, 0])
+        ang = a_lo + (a_hi - a_lo) * u[i, 1]
         x0[i, 0] = task.center[0] + r * math.cos(ang)
         x0[i, 1] = task.center[1] + r * math.sin(ang)
     x0[:, 2] = task.altitude

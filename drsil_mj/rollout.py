@@ -340,6 +340,9 @@ def _warn_non_finite(values: np.ndarray, diverged_step: np.ndarray, steps: int, 
     next, is not finite while its rollout had not yet diverged. After the flag a rollout's reference keeps
     integrating the actions unchecked (its state is parked at x0), so a planner that reads it may overflow
     there, and an input computed from a state already out of bounds may too: the plant had diverged first."""
+    with np.errstate(over="ignore", invalid="ignore"):  # the common case in one pass: a finite sum, all finite
+        if np.isfinite(np.add.reduce(values, axis=None)):
+            return
     bad = ~np.isfinite(values).all(axis=2)
     start = 1 + np.arange(values.shape[0])[:, None] * steps  # each entry's first physics step
     bad &= (diverged_step[None, :] < 0) | (diverged_step[None, :] >= start)

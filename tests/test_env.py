@@ -234,12 +234,12 @@ def test_late_episodes_draw_their_rollout_directly(monkeypatch):
 
     def counting(seed, n, *args, **kwargs):
         drawn.append(n)
-        return seeding.rollout_generators(seed, n, *args, **kwargs)
+        return seeding.rollout_uniforms(seed, n, *args, **kwargs)
 
-    monkeypatch.setattr("drsil_mj.initial_conditions.rollout_generators", counting)
-    monkeypatch.setattr("drsil_mj.plant.uncertainty.rollout_generators", counting)
+    monkeypatch.setattr("drsil_mj.initial_conditions.rollout_uniforms", counting)
+    monkeypatch.setattr("drsil_mj.plant.uncertainty.rollout_uniforms", counting)
     ts = env.reset()
-    assert drawn == [1, 1]  # one generator per stream: a reset costs the same at every episode
+    assert drawn == [1, 1]  # one rollout's draws per stream: a reset costs the same at every episode
     np.testing.assert_allclose(ts.observation["state"], x_all[1000], rtol=0, atol=1e-15)
     np.testing.assert_array_equal(env.physics.plant.uncertainty.H_mu.amplitude, full.amplitude[1000:])
     with pytest.raises(ConfigError, match="start .* must be a non-negative integer"):

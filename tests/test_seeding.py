@@ -79,3 +79,27 @@ def test_the_single_generators_keys_lie_in_ranges_of_their_own():
     assert KEYS["episode_noise"] > max(singles)  # episode e's key is above every other, for any e >= 0
     assert np.array_equal(seeding.batch_generator(3, "aleatoric").integers(0, 2**62, 4),
                           seeding.generator(3, "evaluate", KEYS["batch"] + 2).integers(0, 2**62, 4))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2**31 + 5, 2**32, 2**40 + 3, 2**130 + 9])
+def test_rollout_uniforms_are_the_rollout_generators_draws_bit_for_bit(seed):
+    """The vectorized SeedSequence + SFC64 path gives exactly each rollout Generator's first draws of random(),
+    for one-word and multi-word seeds (SeedSequence pads a short seed to its pool), every stream and purpose kind,
+    a chunk starting anywhere, and rollout indices past 2**32 (where it hands over to the Generators)."""
+    for purpose in ("evaluate", "demos", "calibrate_fixed"):
+        for stream in seeding.STREAMS:
+            for start, n, size in ((0, 6, 24), (997, 3, 2), (2**32 - 2, 4, 5)):
+                want = np.array([g.random(size) for g in seeding.rollout_generators(seed, n, stream, purpose,
+                                                                                     start=start)])
+                got = seeding.rollout_uniforms(seed, n, stream, purpose, size, start=start)
+                assert got.shape == (n, size) and got.dtype == np.float64
+                np.testing.assert_array_equal(got, want, err_msg=f"{purpose} {stream} start={start}")
+
+
+def test_rollout_uniforms_check_their_arguments_as_the_generators_do():
+    with pytest.raises(ValueError, match="stream must be one of"):
+        seeding.rollout_uniforms(0, 3, "nope")
+    with pytest.raises(ConfigError, match="start .* must be a non-negative integer"):
+        seeding.rollout_uniforms(0, 3, "initial", start=-1)
+    with pytest.raises(ConfigError, match="purpose must be one of"):
+        seeding.rollout_uniforms(0, 3, "initial", "nope")

@@ -64,7 +64,8 @@ class LinearPlant:
         self._M16 = np.ascontiguousarray(np.vstack([model.A.T, model.B.T]))
         self._nominal_buf = np.zeros((self.n, 16))
         self._nominal_out = np.empty((self.n, 12))
-        self._grid: Optional[SinusoidGrid] = unc.H_mu.on_grid(self.dt, self._block) if self._has_H else None
+        # H_mu's tables (SinusoidGrid), built by the first block's work: on the background thread, beside the loop
+        self._grid: Optional[SinusoidGrid] = None
         if self._fast:  # the row [x | u + H_mu | dw] and the step's matrix: x+ = row @ M
             self._M = np.ascontiguousarray(np.vstack([self._M16, self._GT])) if self._noisy else self._M16
             self._row = np.zeros((self.n, self._M.shape[0]))
@@ -91,7 +92,7 @@ class LinearPlant:
     @property
     def _streams(self) -> bool:
         """Whether the fast path reads precomputed blocks (H_mu and/or dW)."""
-        return self._fast and (self._grid is not None or self._noisy)
+        return self._fast and (self._has_H or self._noisy)
 
     @property
     def x(self) -> np.ndarray:
@@ -124,7 +125,9 @@ class LinearPlant:
     def _fill(self, b: int) -> tuple[np.ndarray, np.ndarray]:
         """H_mu(t_k) and dw_k for the steps of block b, into work buffers b % 2."""
         H, W = self._blocks[b % 2]
-        if self._grid is not None:
+        if self._has_H:
+            if self._grid is None:
+                self._grid = self.uncertainty.H_mu.on_grid(self.dt, self._block)
             self._grid.values(b * self._block, out=H)
         if self._noise is not None:
             self._noise.block(out=W)

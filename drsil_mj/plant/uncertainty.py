@@ -24,7 +24,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from ..config import Config, ConfigError, check_bool, check_int, check_nonnegative, check_sequence
-from ..seeding import rollout_generators
+from ..seeding import rollout_uniforms
 
 __all__ = ["UncertaintyConfig", "Uncertainty", "SumOfSinusoids", "SinusoidGrid", "EpistemicFn", "DiffusionFn",
            "check_realization"]
@@ -109,9 +109,8 @@ class SumOfSinusoids:
     def sample(cls, cfg: UncertaintyConfig, seed: int, n: int, purpose: str = "evaluate", *,
                start: int = 0) -> "SumOfSinusoids":
         S = cfg.n_sinusoids
-        u = np.empty((n, 3, 4, S))
-        for i, g in enumerate(rollout_generators(seed, n, "epistemic", purpose, start=start)):
-            g.random(out=u[i])  # one draw per rollout: (frequency, amplitude, phase) uniforms
+        # each rollout's first 12 S uniforms of its own stream: (frequency, amplitude, phase), each (4, S)
+        u = rollout_uniforms(seed, n, "epistemic", purpose, 3 * 4 * S, start=start).reshape(n, 3, 4, S)
         f_lo, f_hi = cfg.frequency_range
         lo = np.array([r[0] for r in cfg.amplitude_ranges])[:, None]
         hi = np.array([r[1] for r in cfg.amplitude_ranges])[:, None]
