@@ -164,20 +164,27 @@ class SinusoidGrid:
         self._sin = (sin.reshape(shape)[:, : self.block] * amp).copy()
         self._freq = freq
         self._phase = np.moveaxis(fn.phase, -1, 0)
-        self._tmp = np.empty_like(self._cos)
+        # Work buffers for _ROWS steps at a time: the tables are read in slices that stay in cache.
+        self._tmp = np.empty((freq.shape[0], self._ROWS) + freq.shape[1:])
+        self._tmp2 = np.empty_like(self._tmp)
+
+    _ROWS = 10
+    """Steps evaluated per pass (a 1000-rollout block of 100 steps as one pass took 1.5x as long)."""
 
     def values(self, k0: int, out: np.ndarray | None = None) -> np.ndarray:
         """H_mu at t = (k0 + j) h for j < block, time-major (block, N, 4)."""
         arg = self._freq * (k0 * self.h) + self._phase  # (S, N, C)
-        s = np.multiply(np.sin(arg)[:, None], self._cos, out=self._tmp)
-        s += np.cos(arg)[:, None] * self._sin
-        # Sum over sinusoids as whole-array adds (a reduction over a short axis is slow).
-        if out is None:
-            out = s[0].copy()
-        else:
-            np.copyto(out, s[0])
-        for i in range(1, s.shape[0]):
-            out += s[i]
+        sin, cos = np.sin(arg)[:, None], np.cos(arg)[:, None]
+        out = np.empty(self._cos.shape[1:]) if out is None else out
+        for j0 in range(0, self.block, self._ROWS):
+            j1 = min(self.block, j0 + self._ROWS)
+            s = np.multiply(sin, self._cos[:, j0:j1], out=self._tmp[:, : j1 - j0])
+            s += np.multiply(cos, self._sin[:, j0:j1], out=self._tmp2[:, : j1 - j0])
+            # Sum over sinusoids as whole-array adds (a reduction over a short axis is slow).
+            o = out[j0:j1]
+            np.copyto(o, s[0])
+            for i in range(1, s.shape[0]):
+                o += s[i]
         return out
 
 
