@@ -156,12 +156,18 @@ class SinusoidGrid:
         q = -(-self.block // r)
         fine = freq[:, None] * (np.arange(r) * self.h)[None, :, None, None]  # (S, r, N, C)
         coarse = freq[:, None] * (np.arange(q) * r * self.h)[None, :, None, None]  # (S, q, N, C)
-        cf, sf, cc, sc = np.cos(fine), np.sin(fine), np.cos(coarse), np.sin(coarse)
-        cos = cc[:, :, None] * cf[:, None] - sc[:, :, None] * sf[:, None]  # (S, q, r, N, C)
-        sin = sc[:, :, None] * cf[:, None] + cc[:, :, None] * sf[:, None]
+        cf, sf = np.cos(fine)[:, None], np.sin(fine)[:, None]  # (S, 1, r, N, C)
+        cc, sc = np.cos(coarse)[:, :, None], np.sin(coarse)[:, :, None]  # (S, q, 1, N, C)
+        # cos = cc cf - sc sf, sin = sc cf + cc sf, (S, q, r, N, C), then times a: in place (a third of the memory)
+        cos, sin, tmp = (np.empty((freq.shape[0], q, r) + freq.shape[1:]) for _ in range(3))
+        np.multiply(cc, cf, out=cos)
+        cos -= np.multiply(sc, sf, out=tmp)
+        np.multiply(sc, cf, out=sin)
+        sin += np.multiply(cc, sf, out=tmp)
         shape = (freq.shape[0], q * r) + freq.shape[1:]
-        self._cos = (cos.reshape(shape)[:, : self.block] * amp).copy()
-        self._sin = (sin.reshape(shape)[:, : self.block] * amp).copy()
+        self._cos, self._sin = (np.ascontiguousarray(t.reshape(shape)[:, : self.block]) for t in (cos, sin))
+        self._cos *= amp
+        self._sin *= amp
         self._freq = freq
         self._phase = np.moveaxis(fn.phase, -1, 0)
         # Work buffers for _ROWS steps at a time: the tables are read in slices that stay in cache.
