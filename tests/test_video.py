@@ -740,3 +740,10 @@ def test_render_shows_your_planner_from_a_file(tmp_path, monkeypatch, capsys, ba
     assert main(["render", *TINY, "--out", "expert.mp4"]) == 0
     hold, expert = _read(tmp_path / "hold.mp4"), _read(tmp_path / "expert.mp4")
     assert hold.shape == expert.shape and not np.array_equal(hold, expert)
+    # a controller that breaks the contract only once built (its input's shape): the flag's one-line error, no video
+    (tmp_path / "bad_render.py").write_text((tmp_path / "mine_render.py").read_text().replace("0.3, 0.0]", "0.3]"))
+    capsys.readouterr()
+    assert main(["render", *TINY, "--augmentation", "bad_render.py:Lift", "--out", "bad.mp4"]) == 2
+    err = capsys.readouterr().err
+    assert "error: --augmentation bad_render.py:Lift: the augmentation's input() returned shape (" in err
+    assert "Traceback" not in err and not (tmp_path / "bad.mp4").exists()

@@ -17,12 +17,13 @@ defaults with no other flag; ``--config FILE`` (JSON/TOML) and
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
 import sys
 import warnings
-from typing import Any, Callable, Optional, Sequence
+from typing import Any, Callable, Iterator, Optional, Sequence
 
 import numpy as np
 
@@ -180,6 +181,20 @@ def load_augmentation(spec: str) -> Any:
     return from_spec(spec, "--augmentation", l1_hint="use --l1 (its settings in [l1] / --set l1.*)")
 
 
+@contextlib.contextmanager
+def augmentation_named(spec: Optional[str]) -> Iterator[None]:
+    """A contract error of the controller that ``--augmentation SPEC`` names, raised when the loop builds it or first
+    calls it (evaluate, render), as a ConfigError that names the flag and the spec."""
+    from ..control.augmentation import AugmentationError
+
+    try:
+        yield
+    except AugmentationError as e:
+        if spec is None:
+            raise
+        raise ConfigError(f"--augmentation {spec}: {e}") from e
+
+
 def _is_module(obj: Any) -> bool:
     torch = sys.modules.get("torch")  # a torch module can only come from a process that imported torch
     return torch is not None and isinstance(obj, torch.nn.Module)
@@ -217,8 +232,6 @@ def _evaluate_run(args: argparse.Namespace) -> int:
     _warn_unused_overrides(args, {"uncertainty": ("--uncertain", args.uncertain), "l1": ("--l1", args.l1)})
     model = UAVModel(cfg["uav"], cfg["timing"])
     planner = _load_planner(args.policy, cfg)
-    from ..control.augmentation import AugmentationError
-
     augmentation = None
     if args.augmentation is not None:
         from ..user_code import spec_digest
@@ -229,12 +242,10 @@ def _evaluate_run(args: argparse.Namespace) -> int:
     if args.l1 and l1 is None:
         raise ConfigError("--l1 needs the L1-DRAC layer (drsil_mj.control.l1_drac)")
     plant_options = {"config": cfg["mujoco"]} if args.plant == "mujoco" and "mujoco" in cfg else None
-    try:
+    with augmentation_named(args.augmentation):
         ev = evaluate(planner, model=model, task=cfg["task"], plant=args.plant,
                       uncertainty=cfg["uncertainty"] if args.uncertain else None, l1=l1, augmentation=augmentation,
                       n=args.n, seed=seed, expert=_expert(cfg), plant_options=plant_options, progress=True)
-    except AugmentationError as e:  # the controller's contract, checked when it is built or first called
-        raise ConfigError(f"--augmentation {args.augmentation}: {e}") from e
     # The run's flags, then every settings section; "uncertainty" and "l1" are the configs that ran, null without
     # --uncertain / --l1 (as a pipeline evaluation records them): the sections would otherwise show settings that
     # did not run.

@@ -214,13 +214,16 @@ def run(args: argparse.Namespace) -> int:
     paper_captions = args.policy != "expert" and args.robust_policy is not None
 
     # 3. The evaluations whose rollouts the video replays.
+    from .cli import augmentation_named
+
     clips = []
     for label, uncertain, with_l1, robust in cases:
         spec = robust_spec if robust else args.policy
-        ev = evaluate(planners[spec], model=model, task=cfg["task"], plant="mujoco",
-                      uncertainty=cfg["uncertainty"] if uncertain else None, l1=l1 if with_l1 else None,
-                      augmentation=augmentation, n=args.n, seed=seed, expert=expert,
-                      plant_options={"config": cfg["mujoco"]}, progress=True)
+        with augmentation_named(args.augmentation):
+            ev = evaluate(planners[spec], model=model, task=cfg["task"], plant="mujoco",
+                          uncertainty=cfg["uncertainty"] if uncertain else None, l1=l1 if with_l1 else None,
+                          augmentation=augmentation, n=args.n, seed=seed, expert=expert,
+                          plant_options={"config": cfg["mujoco"]}, progress=True)
         caption = (PANEL_TITLES[label] if (args.mosaic and paper_captions)
                    else _describe(spec, uncertain, with_l1, args.augmentation))
         m = ev.metrics
