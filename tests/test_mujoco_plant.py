@@ -927,6 +927,60 @@ def test_diverging_rollouts_are_flagged_not_hidden(model, tmp_path, monkeypatch,
     assert tr.info["warnings"].get("mjWARN_BADQACC", 0) >= 1 and tr.info["flagged_by_mujoco"] >= 1
 
 
+def test_floor_contact_is_mujocos_own_contact_detection():
+    """FloorContact's distance of the collision box to the floor is below 0 exactly where MuJoCo's collision
+    detection (mj_forward) reports a contact, over random poses near the floor (tilts up to the tilt bound)."""
+    from drsil_mj.plant.mujoco import FloorContact, euler_to_quat
+
+    qm = MujocoConfig().build(UAVConfig())
+    floor = FloorContact(qm)
+    assert len(floor.pairs) == 1  # the shipped model: one collision box against one floor
+    m, d = qm.model, mujoco.MjData(qm.model)
+    rng = np.random.default_rng(0)
+    a, touching, agree = qm.qpos_adr, 0, 0
+    for _ in range(600):
+        d.qpos[a:a + 3] = [rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(-0.05, 0.3)]
+        d.qpos[a + 3:a + 7] = euler_to_quat(rng.uniform(-1.2, 1.2, (1, 3)))[0]
+        mujoco.mj_forward(m, d)
+        dist = floor.distance(d.qpos[None, a:a + 3].copy(), d.xmat[qm.body_id].reshape(3, 3, 1))[0]
+        agree += (dist < 0) == (d.ncon > 0)
+        touching += d.ncon > 0
+    assert agree == 600 and 100 < touching < 500  # both cases well represented
+
+
+def test_a_rollout_that_hits_the_floor_is_flagged_at_its_contact_or_rests_there_if_allowed():
+    """A reference that descends below the floor: the body touches the floor and is flagged diverged from that
+    physics step (counted in info's floor_contacts, not as a MuJoCo warning); the other rollout flies on. With
+    flag_floor_contact = false it lands and rests on its collision box (half-height 0.03 m), unflagged. A start on
+    the floor is refused before the run, naming the setting."""
+    model = UAVModel(UAVConfig(), TimingConfig(horizon=3.0))
+
+    class Descend:
+        def act(self, s):
+            a = np.zeros((s.shape[0], 4))
+            a[0, 2] = -0.2  # rollout 0's reference sinks 2 m/s
+            return a
+
+    x0 = _hover(2, np.tile([0, 0, 0.5, 0], (2, 1)))
+    tr = rollout(model, Descend(), x0, plant="mujoco")
+    assert tr.diverged.tolist() == [True, False] and tr.info["floor_contacts"] == 1
+    assert tr.info["flagged_by_mujoco"] == 0
+    k = tr.diverged_step[0]
+    assert np.isnan(tr.x[0, k:]).all() and np.isfinite(tr.x[0, :k]).all()
+    assert 0.03 < tr.x[0, k - 1, 2] < 0.1  # the last state recorded: just above the floor, tilted at most slightly
+    assert np.isfinite(tr.x[1]).all()
+    rest = rollout(model, Descend(), x0, plant="mujoco",
+                   plant_options={"config": MujocoConfig(flag_floor_contact=False)})
+    assert not rest.diverged.any() and rest.info["floor_contacts"] == 0
+    assert rest.x[0, -1, 2] == pytest.approx(0.03, abs=2e-3)  # resting on its box
+    assert rest.x[0, :, 2].min() > 0.0
+    on_floor = _hover(2, np.array([[0.0, 0.0, 0.02, 0.0], [0.0, 0.0, 1.0, 0.0]]))
+    with pytest.raises(ConfigError, match="x0 of rollout 0 has the body touching the floor.*flag_floor_contact"):
+        rollout(model, Descend(), on_floor, plant="mujoco")
+    with pytest.raises(ConfigError, match="MujocoConfig.flag_floor_contact must be"):
+        MujocoConfig(flag_floor_contact=1)
+
+
 def test_a_flagged_rollouts_clip_counts_stop_at_its_flag():
     """clip_counts count a diverged rollout until it was flagged (the end of its planner period): its parked
     state with the runaway reference would keep its commands clipped, and those steps are not flown."""

@@ -50,7 +50,9 @@ A rollout whose step raises a MuJoCo warning (MuJoCo then silently resets that
 simulation) or a MuJoCo error is reported with NaN states from that physics step
 on, so the closed loop flags it diverged and quarantines it (back to x0, where it is
 held: it is not simulated any further); the warnings are counted in
-:meth:`MujocoPlant.info`. Nothing is hidden.
+:meth:`MujocoPlant.info`. So is a rollout whose body touches the floor (:class:`FloorContact`,
+``MujocoConfig.flag_floor_contact``): a crash, which the linear plant, with no floor, would fly
+through. Nothing is hidden.
 """
 
 from __future__ import annotations
@@ -79,7 +81,7 @@ from .uncertainty import SinusoidGrid, SumOfSinusoids, Uncertainty, check_realiz
 
 __all__ = ["MujocoConfig", "MujocoPlant", "MujocoLanes", "DisturbanceStream", "check_backend", "has_mujoco_batch",
            "lane_count", "euler_to_quat", "quat_to_euler", "state_from_qpos_qvel", "qpos_qvel_from_state",
-           "refine_increments", "WARNING_NAMES", "HeadingWarning", "HEADING_TOLERANCE"]
+           "refine_increments", "FloorContact", "WARNING_NAMES", "HeadingWarning", "HEADING_TOLERANCE"]
 
 BACKENDS = ("batch", "serial")
 WARNING_NAMES = tuple(n for n in mujoco.mjtWarning.__members__ if n != "mjNWARNING")
@@ -167,6 +169,10 @@ class MujocoConfig(Config):
     """Generate the next block of disturbances on a worker thread while the physics runs (the numbers are the same
     either way). Off by default: no measurable gain on a 2-core machine where the batch uses both cores; it can
     help where nthread leaves a core free."""
+    flag_floor_contact: bool = True
+    """Flag a rollout whose collision geoms touch the floor (a world plane they collide with) as diverged, from that
+    physics step on: a crash, which the linear plant (no floor) cannot show. False lets the body rest on the floor,
+    simulated on (e.g. a take-off from the ground)."""
     lanes: int = 2
     """Split the N rollouts into this many lanes (>= 1; at most N // 2, and 1 under a callable H_mu or an
     H_sigma, which see all rows at once): contiguous groups of rows, each with its own simulations on its share
@@ -200,6 +206,7 @@ class MujocoConfig(Config):
         check_bool(o, "simulate_visuals", self.simulate_visuals)
         check_int(o, "block", self.block)
         check_bool(o, "background", self.background)
+        check_bool(o, "flag_floor_contact", self.flag_floor_contact)
         check_int(o, "lanes", self.lanes)
 
     def build(self, uav, *, task: Optional[TaskConfig] = None, visuals: Optional[bool] = None) -> QuadrotorModel:
@@ -479,6 +486,74 @@ class DisturbanceStream:
             self._worker = None
 
 
+# --- floor contact ---------------------------------------------------------------------------------
+class FloorContact:
+    """Where the body's collision geoms are against the floor: the world planes they can collide with.
+
+    For a plane through p0 with unit normal n and a body at position p with rotation R (body to world), a geom
+    at c0 in the body frame (orientation Q) reaches ``n . (p - p0) + r . c0 - support`` along n, with r = R^T n
+    and ``support`` its extent along -r: sum_k h_k |(Q^T r)_k| for a box of half-sizes h, the radius for a
+    sphere, half-length |(Q^T r)_z| + radius for a capsule; any other type its bounding sphere (conservative).
+    The geom touches the plane where that distance is below the pair's margin - gap (MuJoCo's active contacts;
+    0 by default). Exact for the shipped model's one collision box (tests compare with MuJoCo's own contacts).
+    """
+
+    def __init__(self, qm: QuadrotorModel) -> None:
+        m, body = qm.model, qm.body_id
+        planes = [g for g in range(m.ngeom) if m.geom_bodyid[g] == 0 and m.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE]
+        mine = [g for g in range(m.ngeom) if m.geom_bodyid[g] == body]
+        self.pairs: list[tuple] = []  # (n, n . p0, geom type, c0, Q^T, size, rbound, threshold) per pair
+        reach = 0.0
+        for p in planes:
+            n = np.zeros(3)
+            mujoco.mju_rotVecQuat(n, np.array([0.0, 0.0, 1.0]), m.geom_quat[p])
+            offset = float(n @ m.geom_pos[p])
+            for g in mine:
+                if not (m.geom_contype[p] & m.geom_conaffinity[g] or m.geom_contype[g] & m.geom_conaffinity[p]):
+                    continue
+                Q = np.zeros(9)
+                mujoco.mju_quat2Mat(Q, m.geom_quat[g])
+                threshold = max(m.geom_margin[p], m.geom_margin[g]) - max(m.geom_gap[p], m.geom_gap[g])
+                self.pairs.append((n, offset, int(m.geom_type[g]), m.geom_pos[g].copy(), Q.reshape(3, 3).T.copy(),
+                                   m.geom_size[g].copy(), float(m.geom_rbound[g]), float(threshold)))
+                reach = max(reach, float(np.linalg.norm(m.geom_pos[g]) + m.geom_rbound[g]) + max(threshold, 0.0))
+        self.reach = reach
+        # horizontal planes (the floor): the cheap bound reads the altitudes alone
+        self._level = all(n[2] == 1.0 for n, *_ in self.pairs)
+        self._top = max((offset for _, offset, *_ in self.pairs), default=0.0)
+
+    def __bool__(self) -> bool:
+        return bool(self.pairs)
+
+    def distance(self, pos: np.ndarray, RT3: np.ndarray) -> np.ndarray:
+        """(N,) the least distance over pairs of a collision geom to its plane, minus the pair's contact threshold
+        (below 0: touching), for positions (N, 3) and rotations RT3 (3, 3, N) with RT3[i, k] = R_ik."""
+        out = np.full(pos.shape[0], np.inf)
+        for n, offset, kind, c0, QT, size, rbound, threshold in self.pairs:
+            r = np.tensordot(n, RT3, axes=(0, 0))  # (3, N): R^T n
+            d = pos @ n - offset + c0 @ r - threshold
+            if kind == mujoco.mjtGeom.mjGEOM_BOX:
+                d -= size @ np.abs(QT @ r)
+            elif kind == mujoco.mjtGeom.mjGEOM_SPHERE:
+                d -= size[0]
+            elif kind == mujoco.mjtGeom.mjGEOM_CAPSULE:
+                d -= size[1] * np.abs(QT[2] @ r) + size[0]
+            else:
+                d -= rbound
+            np.minimum(out, d, out=out)
+        return out
+
+    def touching(self, pos: np.ndarray, RT3: np.ndarray) -> Optional[np.ndarray]:
+        """Rows whose geoms touch the floor, or None; a cheap bound first (the body far above every plane)."""
+        if self._level:
+            if float(pos[:, 2].min()) - self._top > self.reach:
+                return None
+        elif all(float((pos @ n).min()) - offset > self.reach for n, offset, *_ in self.pairs):
+            return None
+        hit = np.flatnonzero(self.distance(pos, RT3) < 0.0)
+        return hit if hit.size else None
+
+
 # --- stepping backends ---------------------------------------------------------------------------
 class _BatchBackend:
     """N simulations on mujoco.batch: the bound arrays are the simulations' state rows."""
@@ -685,6 +760,8 @@ class MujocoPlant:
         self._uc = np.empty((N, 4))
         self._clipped = np.empty((N, 4), dtype=bool)
         self._xbuf = (np.zeros((N, 12)), np.zeros((N, 12)))
+        floor = FloorContact(qm) if cfg.flag_floor_contact else None
+        self._floor = floor if floor else None
         self.x = self._xbuf[1]
         self.t = 0.0
         self._k = 0
@@ -731,6 +808,12 @@ class MujocoPlant:
         self._write_state(x0, None)
         self.x = self._xbuf[1]
         self._measure(self.x, x0[:, 8])
+        if self._floor is not None and self._floor.touching(self._pos, self._RT3) is not None:
+            dist = self._floor.distance(self._pos, self._RT3)
+            i = int(np.argmin(dist))
+            raise ConfigError(f"x0 of rollout {i + self._rows.start} has the body touching the floor (its collision "
+                              f"geom {-dist[i]:.4g} m into it, at altitude {x0[i, 2]:.4g} m): start it above the "
+                              "floor, or set mujoco.flag_floor_contact = false to let it rest there")
         if self._owns_stream:  # a shared stream is reset once by its MujocoLanes
             self._dist.reset()
         self.t = 0.0
@@ -746,6 +829,7 @@ class MujocoPlant:
         self._warn_counts = np.zeros((self.n, len(WARNING_NAMES)), dtype=np.int64)
         self._errors: list[str] = []
         self._ever_flagged = np.zeros(self.n, dtype=bool)
+        self._floor_flagged = np.zeros(self.n, dtype=bool)
         self._ready = True
         return self.x.copy()
 
@@ -801,6 +885,10 @@ class MujocoPlant:
             self._measure(xi, x_prev[:, 8])
             if failed is not None:
                 self._flag(failed, msg)
+            if self._floor is not None:
+                hit = self._floor.touching(self._pos, self._RT3)
+                if hit is not None:
+                    self._flag(hit[~self._retired[hit]], "", self._floor_flagged)
             warn = self._sim.warnings
             total = int(warn.sum())
             if total != self._warn_total:
@@ -833,14 +921,16 @@ class MujocoPlant:
             w += np.einsum("nmw,nw->nm", unc.H_sigma(x), dWf / self.h) @ self._LT
         return w
 
-    def _flag(self, ids: np.ndarray, message: str) -> None:
+    def _flag(self, ids: np.ndarray, message: str, count: Optional[np.ndarray] = None) -> None:
+        """Report rollouts ``ids`` NaN from this physics step on; counted in ``count`` (default: flagged_by_mujoco)."""
         new = np.zeros(self.n, dtype=bool)
         new[np.asarray(ids, dtype=np.int64)] = True
         new &= ~self._bad
         if new.any():
             self._bad |= new
             self._any_bad = True
-            self._ever_flagged |= new
+            counted = self._ever_flagged if count is None else count
+            counted |= new
             if message and len(self._errors) < 10:
                 self._errors.append(message)
 
@@ -892,7 +982,8 @@ class MujocoPlant:
         rollouts (a diverged rollout counts until it was flagged); ``clip_fraction``: the same over
         all physics steps of all rollouts; ``clip_counts_per_rollout`` (N, 4); ``warnings``: MuJoCo
         warnings by name; ``flagged_by_mujoco``: rollouts reported diverged because of a MuJoCo
-        warning or error; ``errors``: the first MuJoCo error messages.
+        warning or error; ``floor_contacts``: rollouts reported diverged because they touched the floor
+        (``MujocoConfig.flag_floor_contact``); ``errors``: the first MuJoCo error messages.
         """
         if not self._ready:
             return {}
@@ -905,6 +996,7 @@ class MujocoPlant:
             "warnings": {nm: int(self._warn_counts[:, i].sum()) for i, nm in enumerate(WARNING_NAMES)
                          if self._warn_counts[:, i].any()},
             "flagged_by_mujoco": int(self._ever_flagged.sum()),
+            "floor_contacts": int(self._floor_flagged.sum()),
             "errors": list(self._errors),
         }
 
@@ -1021,6 +1113,7 @@ class MujocoLanes:
             **_clip_report(per, self.lanes[0][1].control_steps * self.substeps * self.n),
             "warnings": {nm: warnings[nm] for nm in WARNING_NAMES if nm in warnings},
             "flagged_by_mujoco": sum(q["flagged_by_mujoco"] for q in parts),
+            "floor_contacts": sum(q["floor_contacts"] for q in parts),
             "errors": [e for q in parts for e in q["errors"]][:10],
         }
 
