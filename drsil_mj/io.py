@@ -1,7 +1,9 @@
 """Result files are written atomically: a crash or Ctrl-C never leaves a half-written file.
 
 Every writer goes through :func:`atomic_path`, which yields a temporary path in the
-target's directory and renames it over the target only once the block finished.
+target's directory and renames it over the target only once the block finished; the file is
+flushed to disk before the rename and the directory after it (:func:`fsync_path`), so that
+a power cut or a crash of the machine also leaves the old file or the new one, complete.
 :func:`check_output_file` and :func:`check_output_directory` check an output path before any
 work starts, so that a run does not fail at its end for want of a place to write, and never
 replaces a directory that holds no ``summary.json`` (an earlier result of ``reproduce`` or ``bench``).
@@ -25,7 +27,7 @@ from .config import ConfigError
 #: later run may replace.
 RESULT_MARKER = "summary.json"
 
-__all__ = ["RESULT_MARKER", "atomic_path", "check_output_directory", "check_output_file",
+__all__ = ["RESULT_MARKER", "atomic_path", "check_output_directory", "check_output_file", "fsync_path",
            "write_json", "write_text"]
 
 
@@ -42,11 +44,39 @@ def atomic_path(path: "str | os.PathLike[str]", suffix: str | None = None) -> It
     tmp_path = _create_temporary(path, suffix or (path.suffix or ".tmp"))
     try:
         yield tmp_path
+        fsync_path(tmp_path)
         os.replace(tmp_path, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
         raise
+    fsync_path(path.parent)
+
+
+def fsync_path(path: "str | os.PathLike[str]", *, tree: bool = False) -> None:
+    """Flush ``path`` to disk: a file's contents, or a directory's entries (with ``tree``, everything under it
+    first). What makes a rename onto a result durable; a directory that cannot be opened (Windows) is skipped."""
+    path = Path(path)
+    if tree and path.is_dir():
+        for sub in sorted(path.rglob("*")):
+            if not sub.is_symlink():
+                fsync_path(sub)
+    if not path.is_dir():
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)  # an error here (EIO) means the data is not on disk: raised
+        finally:
+            os.close(fd)
+        return
+    try:  # a directory's entries: where the platform or the file system allows it (not Windows, not every share)
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:
+        return
+    try:
+        with contextlib.suppress(OSError):
+            os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def _create_temporary(path: Path, suffix: str) -> Path:

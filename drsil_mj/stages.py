@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 from .config import ConfigError
-from .io import check_output_directory, holds_cwd
+from .io import check_output_directory, fsync_path, holds_cwd
 
 __all__ = ["StageCache", "check_cache_directory", "code_version", "computing_versions", "file_digest", "provenance",
            "replace_directory", "write_directory"]
@@ -293,6 +293,7 @@ def replace_directory(src: Path, dst: Path) -> list[str]:
     dropped = sorted({p.name for p in dst.iterdir()} - {p.name for p in src.iterdir()}) if dst.is_dir() else []
     if backup.exists():  # left by an earlier process with this pid (a container's run has the same one)
         shutil.rmtree(backup)
+    fsync_path(src, tree=True)  # its files and folders on disk before the rename names them
     if dst.exists():
         os.replace(dst, backup)
     try:
@@ -301,6 +302,7 @@ def replace_directory(src: Path, dst: Path) -> list[str]:
         if backup.exists() and not dst.exists():
             os.replace(backup, dst)
         raise
+    fsync_path(dst.parent)
     if backup.exists():
         shutil.rmtree(backup)
     return dropped

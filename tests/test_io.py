@@ -293,3 +293,33 @@ def test_a_stage_cache_is_not_the_current_directory_nor_a_folder_of_other_files(
     assert check_cache_directory(used, out) == used
     (used / ".lock").unlink()  # e.g. a cache copied without its dot files: its stage folders say what it is
     assert check_cache_directory(used, out) == used
+
+
+@pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="reads /proc/self/fd to name the synced files")
+def test_a_result_is_on_disk_before_its_rename_and_the_rename_after(tmp_path, monkeypatch):
+    """atomic_path flushes the finished temporary before renaming it onto the target, then the folder that holds
+    the new name; replace_directory flushes every file and folder of the new directory before its rename, then
+    the parent. So a power cut, not only a crash of the process, leaves the old result or the new one."""
+    from drsil_mj.stages import replace_directory
+
+    events = []
+    real_fsync, real_replace = os.fsync, os.replace
+    monkeypatch.setattr(os, "fsync", lambda fd: (events.append(("fsync", os.readlink(f"/proc/self/fd/{fd}"))),
+                                                 real_fsync(fd))[1])
+    monkeypatch.setattr(os, "replace", lambda a, b: (events.append(("replace", str(a), str(b))),
+                                                     real_replace(a, b))[1])
+    target = tmp_path / "out" / "metrics.json"
+    write_json(target, {"a": 1})
+    (sync_tmp, tmp), (rename, src, dst), (sync_dir, folder) = events
+    assert (sync_tmp, rename, sync_dir) == ("fsync", "replace", "fsync")
+    assert tmp == src and Path(src).name.startswith(".metrics.json.") and dst == str(target)
+    assert folder == str(target.parent)
+    events.clear()
+    new = tmp_path / "new"
+    (new / "sub").mkdir(parents=True)
+    (new / "sub" / "f.txt").write_text("x")
+    (new / "g.txt").write_text("y")
+    replace_directory(new, tmp_path / "out")
+    synced = [e[1] for e in events[:events.index(next(e for e in events if e[0] == "replace"))]]
+    assert set(synced) == {str(new), str(new / "sub"), str(new / "sub" / "f.txt"), str(new / "g.txt")}
+    assert events[-1] == ("fsync", str(tmp_path)) and (tmp_path / "out" / "sub" / "f.txt").read_text() == "x"
