@@ -62,7 +62,7 @@ def fsync_path(path: "str | os.PathLike[str]", *, tree: bool = False) -> None:
             if not sub.is_symlink():
                 fsync_path(sub)
     if not path.is_dir():
-        fd = os.open(path, os.O_RDONLY)
+        fd = os.open(path, os.O_RDWR if os.name == "nt" else os.O_RDONLY)  # Windows' _commit needs a writable handle
         try:
             os.fsync(fd)  # an error here (EIO) means the data is not on disk: raised
         finally:

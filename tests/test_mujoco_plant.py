@@ -927,25 +927,59 @@ def test_diverging_rollouts_are_flagged_not_hidden(model, tmp_path, monkeypatch,
     assert tr.info["warnings"].get("mjWARN_BADQACC", 0) >= 1 and tr.info["flagged_by_mujoco"] >= 1
 
 
-def test_floor_contact_is_mujocos_own_contact_detection():
-    """FloorContact's distance of the collision box to the floor is below 0 exactly where MuJoCo's collision
-    detection (mj_forward) reports a contact, over random poses near the floor (tilts up to the tilt bound)."""
+_COLLISION = ('<geom name="collision" type="box" size="0.17 0.17 0.03" mass="0" contype="1" conaffinity="1" '
+              'group="3" rgba="0 0 0 0"/>')
+_FLOOR = '<geom name="floor" type="plane" size="3 3 0.1" material="floor" contype="1" conaffinity="1"/>'
+_FLOOR_VARIANTS = {  # (collision geom(s) of the body, floor), each replacing the shipped model's
+    "shipped": (_COLLISION, _FLOOR),
+    "rotated offset box": (_COLLISION.replace('size="0.17 0.17 0.03"', 'size="0.17 0.1 0.03" pos="0.02 0.01 -0.02" '
+                                              'euler="10 20 30"'), _FLOOR),
+    "sphere": (_COLLISION.replace('type="box" size="0.17 0.17 0.03"', 'type="sphere" size="0.1" pos="0.05 0 0.02"'),
+               _FLOOR),
+    "capsule": (_COLLISION.replace('type="box" size="0.17 0.17 0.03"', 'type="capsule" size="0.03" '
+                                   'fromto="-0.15 0.05 0.01 0.15 -0.1 0.04"'), _FLOOR),
+    "cylinder": (_COLLISION.replace('type="box" size="0.17 0.17 0.03"', 'type="cylinder" size="0.15 0.03"'), _FLOOR),
+    "ellipsoid": (_COLLISION.replace('type="box"', 'type="ellipsoid"'), _FLOOR),
+    "welded leg": (_COLLISION.replace('contype="1" conaffinity="1"', 'contype="0" conaffinity="0"')
+                   + '<body name="leg" pos="0 0 -0.1" euler="0 30 0"><geom type="capsule" size="0.01 0.05" mass="0" '
+                   'contype="1" conaffinity="1"/></body>', _FLOOR),
+    "tilted raised floor": (_COLLISION, _FLOOR.replace('type="plane"', 'type="plane" pos="0 0 0.05" euler="15 -10 0"')),
+    "floor in a static body": (_COLLISION, '<body name="ground" pos="0 0 0.1" euler="0 0 40"><geom type="plane" '
+                               'size="3 3 0.1" contype="1" conaffinity="1"/></body>'),
+    "margins and a gap": (_COLLISION.replace('type="box"', 'type="box" margin="0.01"'),
+                          _FLOOR.replace('type="plane"', 'type="plane" margin="0.05" gap="0.02"')),
+}
+
+
+@pytest.mark.parametrize("variant", list(_FLOOR_VARIANTS))
+def test_floor_contact_is_mujocos_own_contact_detection(variant, tmp_path):
+    """FloorContact says a pose touches the floor exactly where MuJoCo's collision detection (mj_forward) has an
+    active contact, over random poses near the floor (tilts up to 1.5 rad), for the shipped collision box and for
+    the geoms and floors a user's model may have: each geom type, a geom on a body welded to the quadrotor, a
+    tilted floor, a floor in a static body, margins and a gap (MuJoCo adds the margins; a gap only adds inactive
+    contacts)."""
     from drsil_mj.plant.mujoco import FloorContact, euler_to_quat
 
-    qm = MujocoConfig().build(UAVConfig())
-    floor = FloorContact(qm)
-    assert len(floor.pairs) == 1  # the shipped model: one collision box against one floor
+    coll, floor = _FLOOR_VARIANTS[variant]
+    xml = DEFAULT_MODEL_PATH.read_text()
+    assert _COLLISION in xml and _FLOOR in xml
+    path = tmp_path / "quadrotor.xml"
+    path.write_text(xml.replace(_COLLISION, coll).replace(_FLOOR, floor))
+    qm = MujocoConfig(model_path=str(path)).build(UAVConfig())
+    contact = FloorContact(qm)
+    assert len(contact.pairs) == 1
     m, d = qm.model, mujoco.MjData(qm.model)
     rng = np.random.default_rng(0)
-    a, touching, agree = qm.qpos_adr, 0, 0
-    for _ in range(600):
-        d.qpos[a:a + 3] = [rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(-0.05, 0.3)]
-        d.qpos[a + 3:a + 7] = euler_to_quat(rng.uniform(-1.2, 1.2, (1, 3)))[0]
+    a, touching, agree, poses = qm.qpos_adr, 0, 0, 300
+    for _ in range(poses):
+        d.qpos[a:a + 3] = [rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(-0.1, 0.4)]
+        d.qpos[a + 3:a + 7] = euler_to_quat(rng.uniform(-1.5, 1.5, (1, 3)))[0]
         mujoco.mj_forward(m, d)
-        dist = floor.distance(d.qpos[None, a:a + 3].copy(), d.xmat[qm.body_id].reshape(3, 3, 1))[0]
-        agree += (dist < 0) == (d.ncon > 0)
-        touching += d.ncon > 0
-    assert agree == 600 and 100 < touching < 500  # both cases well represented
+        active = any(c.exclude == 0 for c in d.contact[:d.ncon])
+        hit = contact.touching(d.qpos[None, a:a + 3].copy(), d.xmat[qm.body_id].reshape(3, 3, 1).copy())
+        agree += active == (hit is not None)
+        touching += active
+    assert agree == poses and 0.15 * poses < touching < 0.9 * poses  # both cases well represented
 
 
 def test_a_rollout_that_hits_the_floor_is_flagged_at_its_contact_or_rests_there_if_allowed():
@@ -977,6 +1011,17 @@ def test_a_rollout_that_hits_the_floor_is_flagged_at_its_contact_or_rests_there_
     on_floor = _hover(2, np.array([[0.0, 0.0, 0.02, 0.0], [0.0, 0.0, 1.0, 0.0]]))
     with pytest.raises(ConfigError, match="x0 of rollout 0 has the body touching the floor.*flag_floor_contact"):
         rollout(model, Descend(), on_floor, plant="mujoco")
+    # refused before anything restarts: a plant that ran, then was refused, cannot step on from a half-reset
+    for plant in (MujocoPlant(model, 2, seed=0, purpose="test"), MujocoLanes(model, 4, seed=0, purpose="test")):
+        start = _hover(plant.n, np.tile([0, 0, 1.0, 0], (plant.n, 1)))
+        plant.reset(start)
+        plant.step(start[:, [0, 1, 2, 8]])
+        start[-1, 2] = 0.02  # the last rollout (of the second lane, for the lanes) on the floor
+        with pytest.raises(ConfigError, match=f"x0 of rollout {plant.n - 1} has the body touching the floor"):
+            plant.reset(start)
+        with pytest.raises(RuntimeError, match="reset"):
+            plant.step(start[:, [0, 1, 2, 8]])
+        plant.close()
     with pytest.raises(ConfigError, match="MujocoConfig.flag_floor_contact must be"):
         MujocoConfig(flag_floor_contact=1)
 

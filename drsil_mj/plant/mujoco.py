@@ -488,35 +488,43 @@ class DisturbanceStream:
 
 # --- floor contact ---------------------------------------------------------------------------------
 class FloorContact:
-    """Where the body's collision geoms are against the floor: the world planes they can collide with.
+    """Where the body's collision geoms are against the floor: the fixed planes they can collide with.
 
-    For a plane through p0 with unit normal n and a body at position p with rotation R (body to world), a geom
-    at c0 in the body frame (orientation Q) reaches ``n . (p - p0) + r . c0 - support`` along n, with r = R^T n
-    and ``support`` its extent along -r: sum_k h_k |(Q^T r)_k| for a box of half-sizes h, the radius for a
-    sphere, half-length |(Q^T r)_z| + radius for a capsule; any other type its bounding sphere (conservative).
-    The geom touches the plane where that distance is below the pair's margin - gap (MuJoCo's active contacts;
-    0 by default). Exact for the shipped model's one collision box (tests compare with MuJoCo's own contacts).
+    The body's geoms are those of the quadrotor body and of the bodies welded to it (no joint between);
+    the planes, those of the world and of the bodies welded to it. For a plane through p0 with unit normal n
+    and the body at position p with rotation R (body to world), a geom at c0 in the body frame (orientation Q)
+    reaches ``n . (p - p0) + r . c0 - support`` along n, with r = R^T n and ``support`` its extent along -r
+    (u = Q^T r): sum_k h_k |u_k| for a box of half-sizes h, the radius for a sphere, half-length |u_z| +
+    radius for a capsule, half-length |u_z| + radius |u_xy| for a cylinder, |h u| for an ellipsoid; any other
+    type (a mesh) its bounding sphere, which flags a contact early rather than late. The geom touches the
+    plane where that distance is below the pair's margin, the sum of the two geoms' (MuJoCo 4's active
+    contacts; a gap adds only inactive ones; 0 by default). Tests compare it with MuJoCo's own contacts.
     """
 
     def __init__(self, qm: QuadrotorModel) -> None:
         m, body = qm.model, qm.body_id
-        planes = [g for g in range(m.ngeom) if m.geom_bodyid[g] == 0 and m.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE]
-        mine = [g for g in range(m.ngeom) if m.geom_bodyid[g] == body]
-        self.pairs: list[tuple] = []  # (n, n . p0, geom type, c0, Q^T, size, rbound, threshold) per pair
+        G = mujoco.mjtGeom
+        self.pairs: list[tuple] = []  # (n, n . p0, geom type, c0, Q^T, size, rbound, margin) per pair
         reach = 0.0
-        for p in planes:
+        for p in range(m.ngeom):
+            plane = _pose_in(m, int(m.geom_bodyid[p]), 0) if m.geom_type[p] == G.mjGEOM_PLANE else None
+            if plane is None:
+                continue
+            p0, q0 = _compose(plane, (m.geom_pos[p], m.geom_quat[p]))
             n = np.zeros(3)
-            mujoco.mju_rotVecQuat(n, np.array([0.0, 0.0, 1.0]), m.geom_quat[p])
-            offset = float(n @ m.geom_pos[p])
-            for g in mine:
-                if not (m.geom_contype[p] & m.geom_conaffinity[g] or m.geom_contype[g] & m.geom_conaffinity[p]):
+            mujoco.mju_rotVecQuat(n, np.array([0.0, 0.0, 1.0]), q0)
+            for g in range(m.ngeom):
+                frame = _pose_in(m, int(m.geom_bodyid[g]), body)
+                if frame is None or not (m.geom_contype[p] & m.geom_conaffinity[g]
+                                         or m.geom_contype[g] & m.geom_conaffinity[p]):
                     continue
+                c0, qg = _compose(frame, (m.geom_pos[g], m.geom_quat[g]))
                 Q = np.zeros(9)
-                mujoco.mju_quat2Mat(Q, m.geom_quat[g])
-                threshold = max(m.geom_margin[p], m.geom_margin[g]) - max(m.geom_gap[p], m.geom_gap[g])
-                self.pairs.append((n, offset, int(m.geom_type[g]), m.geom_pos[g].copy(), Q.reshape(3, 3).T.copy(),
-                                   m.geom_size[g].copy(), float(m.geom_rbound[g]), float(threshold)))
-                reach = max(reach, float(np.linalg.norm(m.geom_pos[g]) + m.geom_rbound[g]) + max(threshold, 0.0))
+                mujoco.mju_quat2Mat(Q, qg)
+                margin = float(m.geom_margin[p] + m.geom_margin[g])
+                self.pairs.append((n, float(n @ p0), int(m.geom_type[g]), c0, Q.reshape(3, 3).T.copy(),
+                                   m.geom_size[g].copy(), float(m.geom_rbound[g]), margin))
+                reach = max(reach, float(np.linalg.norm(c0) + m.geom_rbound[g]) + margin)
         self.reach = reach
         # horizontal planes (the floor): the cheap bound reads the altitudes alone
         self._level = all(n[2] == 1.0 for n, *_ in self.pairs)
@@ -526,18 +534,24 @@ class FloorContact:
         return bool(self.pairs)
 
     def distance(self, pos: np.ndarray, RT3: np.ndarray) -> np.ndarray:
-        """(N,) the least distance over pairs of a collision geom to its plane, minus the pair's contact threshold
+        """(N,) the least distance over pairs of a collision geom to its plane, minus the pair's margin
         (below 0: touching), for positions (N, 3) and rotations RT3 (3, 3, N) with RT3[i, k] = R_ik."""
+        G = mujoco.mjtGeom
         out = np.full(pos.shape[0], np.inf)
-        for n, offset, kind, c0, QT, size, rbound, threshold in self.pairs:
+        for n, offset, kind, c0, QT, size, rbound, margin in self.pairs:
             r = np.tensordot(n, RT3, axes=(0, 0))  # (3, N): R^T n
-            d = pos @ n - offset + c0 @ r - threshold
-            if kind == mujoco.mjtGeom.mjGEOM_BOX:
-                d -= size @ np.abs(QT @ r)
-            elif kind == mujoco.mjtGeom.mjGEOM_SPHERE:
+            d = pos @ n - offset + c0 @ r - margin
+            u = QT @ r  # the normal in the geom's frame
+            if kind == G.mjGEOM_BOX:
+                d -= size @ np.abs(u)
+            elif kind == G.mjGEOM_SPHERE:
                 d -= size[0]
-            elif kind == mujoco.mjtGeom.mjGEOM_CAPSULE:
-                d -= size[1] * np.abs(QT[2] @ r) + size[0]
+            elif kind == G.mjGEOM_CAPSULE:
+                d -= size[1] * np.abs(u[2]) + size[0]
+            elif kind == G.mjGEOM_CYLINDER:
+                d -= size[1] * np.abs(u[2]) + size[0] * np.hypot(u[0], u[1])
+            elif kind == G.mjGEOM_ELLIPSOID:
+                d -= np.linalg.norm(size[:, None] * u, axis=0)
             else:
                 d -= rbound
             np.minimum(out, d, out=out)
@@ -552,6 +566,39 @@ class FloorContact:
             return None
         hit = np.flatnonzero(self.distance(pos, RT3) < 0.0)
         return hit if hit.size else None
+
+    def check_start(self, x0: np.ndarray, first: int = 0) -> None:
+        """Refuse initial states (N, 12) whose body touches the floor, naming the rollout (``first`` + row)."""
+        qpos, _ = qpos_qvel_from_state(x0)
+        qT = np.ascontiguousarray(qpos[:, 3:7].T)
+        RT3 = (_QQ_TO_R.T @ (qT[:, None, :] * qT[None, :, :]).reshape(16, -1)).reshape(3, 3, -1)
+        if self.touching(x0[:, 0:3], RT3) is None:
+            return
+        dist = self.distance(x0[:, 0:3], RT3)
+        i = int(np.argmin(dist))
+        raise ConfigError(f"x0 of rollout {first + i} has the body touching the floor (its collision geom "
+                          f"{-dist[i]:.4g} m into it, at altitude {x0[i, 2]:.4g} m): start it above the floor, "
+                          "or set mujoco.flag_floor_contact = false to let it rest there")
+
+
+def _pose_in(m: mujoco.MjModel, body: int, root: int) -> Optional[tuple[np.ndarray, np.ndarray]]:
+    """(pos, quat) of ``body``'s frame in ``root``'s, if welded to it (no joint on the way up), else None."""
+    pos, quat = np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0])
+    while body != root:
+        if body == 0 or m.body_jntnum[body] > 0:
+            return None
+        pos, quat = _compose((m.body_pos[body], m.body_quat[body]), (pos, quat))
+        body = int(m.body_parentid[body])
+    return pos, quat
+
+
+def _compose(outer: tuple[np.ndarray, np.ndarray], inner: tuple[np.ndarray, np.ndarray]
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """The frame ``inner`` (pos, quat in ``outer``'s frame) in the frame that ``outer`` is given in."""
+    pos, quat = np.zeros(3), np.zeros(4)
+    mujoco.mju_rotVecQuat(pos, np.asarray(inner[0], dtype=float), np.asarray(outer[1], dtype=float))
+    mujoco.mju_mulQuat(quat, np.asarray(outer[1], dtype=float), np.asarray(inner[1], dtype=float))
+    return pos + outer[0], quat
 
 
 # --- stepping backends ---------------------------------------------------------------------------
@@ -804,16 +851,13 @@ class MujocoPlant:
         x0 = check_initial_state(x0, self.n)
         if self._owns_stream:  # a lane's rows are checked with all the others' by its MujocoLanes: one warning
             _warn_heading(x0, self.model.uav.psi_0)
+        self._ready = False  # until this reset is through: a refused one leaves no half-reset plant to step
+        if self._floor is not None and self._owns_stream:  # a lane's rows: checked by its MujocoLanes, before any
+            self._floor.check_start(x0)
         self._sim.reset(None)
         self._write_state(x0, None)
         self.x = self._xbuf[1]
         self._measure(self.x, x0[:, 8])
-        if self._floor is not None and self._floor.touching(self._pos, self._RT3) is not None:
-            dist = self._floor.distance(self._pos, self._RT3)
-            i = int(np.argmin(dist))
-            raise ConfigError(f"x0 of rollout {i + self._rows.start} has the body touching the floor (its collision "
-                              f"geom {-dist[i]:.4g} m into it, at altitude {x0[i, 2]:.4g} m): start it above the "
-                              "floor, or set mujoco.flag_floor_contact = false to let it rest there")
         if self._owns_stream:  # a shared stream is reset once by its MujocoLanes
             self._dist.reset()
         self.t = 0.0
@@ -1079,6 +1123,10 @@ class MujocoLanes:
     def reset(self, x0: np.ndarray) -> np.ndarray:
         x0 = check_initial_state(x0, self.n)
         _warn_heading(x0, self.model.uav.psi_0)  # once over all rows (a lane's reset leaves it to this)
+        for r, plant in self.lanes:  # every lane's start first: a refusal leaves no lane restarted
+            plant._ready = False
+            if plant._floor is not None:
+                plant._floor.check_start(x0[r], r.start)
         self.stream.reset()
         return np.concatenate([plant.reset(x0[r]) for r, plant in self.lanes])
 
