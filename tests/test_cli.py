@@ -797,6 +797,19 @@ def test_a_file_is_one_module_that_can_import_its_neighbours(tmp_path, capsys, m
     capsys.readouterr()
 
 
+def test_evaluate_says_how_many_rigid_body_rollouts_crashed_into_the_floor(tmp_path, capsys, monkeypatch):
+    """A planner that sinks one rollout's reference below the floor: on the rigid body that rollout touches the floor
+    and is flagged diverged; the warning says it crashed, and metrics.json's plant_info counts it."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "sink.py").write_text("import numpy as np\n\n\nclass Sink:\n    def act(self, s):\n"
+                                      "        a = np.zeros((s.shape[0], 4))\n        a[0, 2] = -0.3\n"
+                                      "        return a\n")
+    argv = ["evaluate", "--policy", "sink.py:Sink", "--plant", "mujoco", "--n", "2", "--set", "timing.horizon=4.0"]
+    assert main(argv + ["--out", "ev"]) == 0
+    assert "warning: 1 of 2 rollouts diverged; 1 of them touched the floor (crashed)" in capsys.readouterr().err
+    assert json.loads((tmp_path / "ev" / "metrics.json").read_text())["plant_info"]["floor_contacts"] == 1
+
+
 def test_evaluate_refuses_a_wrong_planner_or_controller_spec_before_work(tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     (tmp_path / "mine.py").write_text(_MINE)

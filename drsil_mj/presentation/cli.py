@@ -260,8 +260,10 @@ def _evaluate_run(args: argparse.Namespace) -> int:
     out = ev.save(args.out)
     print(_metrics_table(ev.metrics))
     if ev.metrics["n_diverged"]:  # flagged, never dropped: say so, as the table's n/a gaps may hide it
-        print(f"warning: {ev.metrics['n_diverged']} of {ev.metrics['n_rollouts']} rollouts diverged (flagged in "
-              "trajectories.npz's diverged and diverged_step; the imitation gap and tracking errors leave them out)",
+        floor = plant_info.get("floor_contacts", 0)
+        crashed = f"; {floor} of them touched the floor (crashed)" if floor else ""
+        print(f"warning: {ev.metrics['n_diverged']} of {ev.metrics['n_rollouts']} rollouts diverged{crashed} (flagged "
+              "in trajectories.npz's diverged and diverged_step; the imitation gap and tracking errors leave them out)",
               file=sys.stderr)
     print(f"wrote {out / 'metrics.json'} and {out / 'trajectories.npz'}")
     return 0
