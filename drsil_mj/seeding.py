@@ -70,7 +70,7 @@ def rollout_uniforms(seed: int, n: int, stream: str, purpose: str = "evaluate", 
     Bit for bit what ``[g.random(size) for g in rollout_generators(seed, n, stream, purpose, start=start)]``
     gives (tests/test_seeding.py checks it against numpy), computed for all rollouts at once: numpy's
     SeedSequence hash, SFC64's seeding and its doubles, vectorized over the rollout index. Building 1000
-    Generators one by one took ~40 ms, 10-15 % of a whole 1000-rollout linear rollout; this takes ~1 ms.
+    Generators one by one took 40-55 ms here, 10-15 % of a whole 1000-rollout linear rollout; this takes ~2 ms.
     """
     seed, p, s = _rollout_key(seed, stream, purpose, start)
     n, size, start = int(n), int(size), int(start)

@@ -264,10 +264,17 @@ def _rotation_map() -> np.ndarray:
 _QQ_TO_R = _rotation_map()
 
 
+def _rotation_rows(q: np.ndarray) -> np.ndarray:
+    """Quaternions (..., 4), (w, x, y, z) -> (..., 9): R_11, R_12, ..., R_33 of each rotation (body to world), from
+    the products q_i q_j (times |q|^2 for a quaternion that is not a unit one)."""
+    q = np.asarray(q, dtype=float)
+    return (q[..., :, None] * q[..., None, :]).reshape(*q.shape[:-1], 16) @ _QQ_TO_R
+
+
 def quat_to_euler(q: np.ndarray) -> np.ndarray:
     """Quaternions (..., 4), (w, x, y, z) -> Z-Y-X Euler angles (..., 3) in (-pi, pi] x [-pi/2, pi/2] x (-pi, pi]."""
     q = np.asarray(q, dtype=float)
-    R = (q[..., :, None] * q[..., None, :]).reshape(*q.shape[:-1], 16) @ _QQ_TO_R
+    R = _rotation_rows(q)
     n2 = (q * q).sum(-1)
     return np.stack([np.arctan2(R[..., 7], R[..., 8]), np.arcsin(np.clip(-R[..., 6] / n2, -1.0, 1.0)),
                      np.arctan2(R[..., 3], R[..., 0])], axis=-1)
@@ -570,8 +577,7 @@ class FloorContact:
     def check_start(self, x0: np.ndarray, first: int = 0) -> None:
         """Refuse initial states (N, 12) whose body touches the floor, naming the rollout (``first`` + row)."""
         qpos, _ = qpos_qvel_from_state(x0)
-        qT = np.ascontiguousarray(qpos[:, 3:7].T)
-        RT3 = (_QQ_TO_R.T @ (qT[:, None, :] * qT[None, :, :]).reshape(16, -1)).reshape(3, 3, -1)
+        RT3 = _rotation_rows(qpos[:, 3:7]).T.reshape(3, 3, -1)  # the layout _measure gives: RT3[i, k] = R_ik
         if self.touching(x0[:, 0:3], RT3) is None:
             return
         dist = self.distance(x0[:, 0:3], RT3)
