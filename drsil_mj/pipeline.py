@@ -104,13 +104,13 @@ class Experiment:
         augmentation = None
         case_key = {"name": case.name, "method": case.method, "uncertain": case.uncertain, "l1": case.l1}
         if case.augmentation is not None:  # your controller, keyed by its source (an edited file runs again)
-            from .user_code import import_spec, spec_digest
+            from .user_code import import_spec, spec_digest, spec_parts
 
             what = f"case {case.name}'s augmentation"
             augmentation = import_spec(case.augmentation, what)
             # its name and the digest of the source that runs, not its path: the same file from another
             # directory, or the suite moved, is the same stage
-            case_key.update(augmentation=case.augmentation.rpartition(":")[2],
+            case_key.update(augmentation=spec_parts(case.augmentation)[1],
                             augmentation_sha256=spec_digest(case.augmentation, what))
         inputs = {**self.common, "policy": run.parent.name, "plant": plant, "case": case_key,
                   "n": n, "seed": seed, "n_bootstrap": n_bootstrap,

@@ -154,13 +154,13 @@ def _g(value: Any, digits: int = 4) -> str:
 
 
 def _describe(policy: str, uncertain: bool, l1: bool, augmentation: Optional[str] = None) -> str:
-    from ..user_code import is_import_spec
+    from ..user_code import is_import_spec, spec_parts
 
     if policy == "expert":
         name = "Expert"
     else:
-        name = policy.rpartition(":")[2] if is_import_spec(policy) else Path(policy).name
-    slot = " + L1-DRAC" if l1 else f" + {augmentation.rpartition(':')[2]}" if augmentation else ""
+        name = spec_parts(policy)[1] if is_import_spec(policy) else Path(policy).name
+    slot = " + L1-DRAC" if l1 else f" + {spec_parts(augmentation)[1]}" if augmentation else ""
     return f"{name}{slot}, {'with' if uncertain else 'no'} uncertainty"
 
 
