@@ -384,7 +384,7 @@ class _Loop:
         # A plant that can run a whole planner period in one call (the linear plant) does, unless
         # L1-DRAC has to see every control step.
         self.advance = getattr(sim, "advance", None) if augmentation is None else None
-        self.check_buf, self.bounds = np.empty((self.spp * self.sub * self.n, 5)), _bounds_matrix(cfg)
+        self.out_of_bounds = _BoundsCheck(cfg, self.n)
         if augmentation is not None:
             augmentation.reset(x)
 
@@ -415,7 +415,7 @@ class _Loop:
                 x = _into(self.sim.step(U, out=out), out, "step")[-1]
                 if aug is not None:
                     aug.update(x, d, out=rec.X_err[c])
-        new = _out_of_bounds(block, self.cfg, self.bounds, out=self.check_buf) & ~rec.diverged
+        new = self.out_of_bounds(block) & ~rec.diverged
         if new.any():
             rec.diverged_step[new] = 1 + c0 * sub + _first_true(block, self.cfg)[new]
             rec.diverged |= new
@@ -492,32 +492,43 @@ def _run_loops(loops: list[_Loop], ticks: Any, stop: Optional[Callable[[], None]
         raise errors[0]
 
 
-def _bounds_matrix(cfg: RolloutConfig) -> np.ndarray:
-    """(12, 5): the checked columns of a state (position, roll, pitch), each over its bound."""
-    W = np.zeros((12, 5))
-    W[[0, 1, 2], [0, 1, 2]] = 1.0 / cfg.position_bound
-    W[[6, 7], [3, 4]] = 1.0 / cfg.tilt_bound
-    return W
+class _BoundsCheck:
+    """Whether any state of a (T, n, 12) block is non-finite or out of bounds: two reductions and two compares.
 
-
-def _out_of_bounds(block: np.ndarray, cfg: RolloutConfig, W: Optional[np.ndarray] = None,
-                   out: Optional[np.ndarray] = None) -> np.ndarray:
-    """(N,) rollouts with a non-finite or out-of-bounds state anywhere in a (T, N, 12) block.
-
-    One product with W (12 x 5: each checked column over its bound, zeros elsewhere) and two
-    whole-block reductions decide whether any state of any rollout is out of bounds: NaN and
-    inf survive the product (NaN * 0 and inf * 0 are NaN) and propagate through max/min. Only then are
-    the rollouts examined one by one. Every physics step is checked, and the result for a
-    rollout never depends on the others.
+    The block's elementwise maximum and minimum over time (``np.maximum.reduce`` on the (T, n * 12) view:
+    contiguous rows, vectorized; NaN propagates through both) are compared with the bounds tiled over
+    the rollouts, +-inf on the unchecked columns, so a NaN or an infinity anywhere fails the comparison
+    too. Only then are the rollouts examined one by one (:func:`bad_states`). The comparisons are
+    strict, like :func:`bad_states` itself: a state on a bound is inside. This replaced a product with a
+    12 x 5 matrix of the checked columns over their bounds (benchmarks/README.md): 2.3x faster here, and
+    exact at the bound, where x / b could round to 1. Every physics step is checked, and the result for
+    a rollout never depends on the others.
     """
-    W = _bounds_matrix(cfg) if W is None else W
-    with np.errstate(invalid="ignore"):  # inf * 0 = NaN: still caught below
-        scaled = np.matmul(block.reshape(-1, 12), W, out=out)
-        # Strict: x (1 / b) can round to exactly 1 for an |x| one float step above b; the exact check decides those.
-        inside = scaled.max() < 1.0 and scaled.min() > -1.0
-    if inside:
-        return np.zeros(block.shape[1], dtype=bool)
-    return bad_states(block, cfg).any(0)
+
+    def __init__(self, cfg: RolloutConfig, n: int) -> None:
+        self.cfg, self.n = cfg, n
+        limit = np.full(12, np.inf)
+        limit[0:3] = cfg.position_bound
+        limit[6:8] = cfg.tilt_bound
+        self._upper = np.tile(limit, n)
+        self._lower = -self._upper
+        self._hi, self._lo = np.empty(12 * n), np.empty(12 * n)
+        self._ok = np.empty(12 * n, dtype=bool)
+
+    def __call__(self, block: np.ndarray) -> np.ndarray:
+        """(n,) rollouts with a bad state anywhere in the block."""
+        flat = block.reshape(block.shape[0], -1)  # a view, also of a lane's rows (whole rows of 12)
+        hi = np.maximum.reduce(flat, axis=0, out=self._hi)
+        lo = np.minimum.reduce(flat, axis=0, out=self._lo)
+        inside = np.less(hi, self._upper, out=self._ok).all() and np.greater(lo, self._lower, out=self._ok).all()
+        if inside:
+            return np.zeros(block.shape[1], dtype=bool)
+        return bad_states(block, self.cfg).any(0)
+
+
+def _out_of_bounds(block: np.ndarray, cfg: RolloutConfig) -> np.ndarray:
+    """(N,) rollouts with a non-finite or out-of-bounds state anywhere in a (T, N, 12) block (:class:`_BoundsCheck`)."""
+    return _BoundsCheck(cfg, block.shape[1])(block)
 
 
 def bad_states(block: np.ndarray, cfg: RolloutConfig) -> np.ndarray:

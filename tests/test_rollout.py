@@ -352,6 +352,20 @@ def test_a_state_one_float_step_past_a_bound_is_flagged(bound):
             assert _out_of_bounds(block, cfg).tolist() == [False, True, False] == bad_states(block, cfg).any(0).tolist()
 
 
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_a_non_finite_value_in_any_column_is_flagged_also_in_a_lanes_rows(bad):
+    """The fast check's maximum and minimum over time carry a NaN or an infinity of any column (checked or not) into
+    a failed comparison; on a lane's rows (a strided view of the record) it flags the same rollouts."""
+    cfg = RolloutConfig()
+    for col in range(12):
+        for t in (0, 2):
+            record = np.zeros((3, 6, 12))
+            record[t, 4, col] = bad
+            lane = record[:, 3:]  # rows 3..5, as MujocoLanes' record views
+            assert _out_of_bounds(record, cfg).tolist() == [False] * 4 + [True, False]
+            assert _out_of_bounds(lane, cfg).tolist() == [False, True, False] == bad_states(lane, cfg).any(0).tolist()
+
+
 def test_yaw_is_not_bounded():
     """Only position, roll and pitch have bounds (RolloutConfig): a yaw far beyond the tilt bound is not a divergence,
     a roll just past it is."""
