@@ -75,10 +75,10 @@ class ExpertPlanner(torch.nn.Module):
             "rotation", torch.tensor([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]],
                                      dtype=torch.float64)
         )
-        self._numpy: tuple[tuple, np.ndarray, np.ndarray] | None = None
+        self._numpy: tuple[tuple, tuple, tuple] | None = None  # (buffer key, centre, rotation) as floats
 
     def forward(self, s: torch.Tensor) -> torch.Tensor:
-        return self._delta(s, self.center, self.rotation.T, torch.cat)
+        return self._delta(s, self.center, self.rotation, torch.stack)
 
     def act(self, s: np.ndarray) -> np.ndarray:
         """The same map on a numpy batch (the closed loop's planner interface, no torch round trip)."""
@@ -86,26 +86,30 @@ class ExpertPlanner(torch.nn.Module):
         # place (load_state_dict copies into them; each in-place change bumps a tensor's version).
         key = tuple((b.data_ptr(), b._version) for b in (self.center, self.rotation))
         if self._numpy is None or self._numpy[0] != key:
-            rotation_T = np.ascontiguousarray(self.rotation.detach().cpu().numpy().T)
-            self._numpy = (key, self.center.detach().cpu().numpy().copy(), rotation_T)
-        _, center, rotation_T = self._numpy
-        return self._delta(np.asarray(s, dtype=np.float64), center, rotation_T, np.concatenate)
+            self._numpy = (key, tuple(self.center.tolist()), tuple(map(tuple, self.rotation.tolist())))
+        _, center, rotation = self._numpy
+        return self._delta(np.asarray(s, dtype=np.float64), center, rotation, np.stack)
 
     def _apply(self, fn, *args, **kwargs):  # a move or cast of the buffers invalidates their numpy copies
         self._numpy = None
         return super()._apply(fn, *args, **kwargs)
 
-    def _delta(self, s, center, rotation_T, cat):
-        """Delta d = d+ - d of the module docstring, for a torch tensor or a numpy array s (..., 16)."""
+    def _delta(self, s, center, rotation, stack):
+        """Delta d = d+ - d of the module docstring, for a torch tensor or a numpy array s (..., 16).
+
+        Written column by column (the rotation by its four entries), so that both run the same
+        element-wise operations: on numpy, 1000 rows take a third of the time of the same map on
+        (..., 2) slices with a matrix product, whose sums over an axis of 2 are slow.
+        """
         cfg, task = self.config, self.task
         eps2 = cfg.softening**2
-        p_xy = s[..., 0:2] - center
-        d_xy = s[..., 12:14] - center
-        r_p = ((p_xy * p_xy).sum(-1) + eps2) ** 0.5
-        r_d = ((d_xy * d_xy).sum(-1) + eps2) ** 0.5
+        px, py = s[..., 0] - center[0], s[..., 1] - center[1]
+        dx, dy = s[..., 12] - center[0], s[..., 13] - center[1]
+        r_p = (px * px + py * py + eps2) ** 0.5
+        r_d = (dx * dx + dy * dy + eps2) ** 0.5
         scale = 1.0 + cfg.radial_gain * (task.radius - r_p) / r_d
-        new_xy = scale[..., None] * (d_xy @ rotation_T)
-        delta_xy = new_xy - d_xy
+        delta_x = scale * (rotation[0][0] * dx + rotation[0][1] * dy) - dx
+        delta_y = scale * (rotation[1][0] * dx + rotation[1][1] * dy) - dy
         delta_z = cfg.altitude_gain * (task.altitude - s[..., 2])
         delta_psi = cfg.yaw_gain * (task.yaw - s[..., 8])
-        return cat([delta_xy, delta_z[..., None], delta_psi[..., None]], -1)
+        return stack([delta_x, delta_y, delta_z, delta_psi], -1)
