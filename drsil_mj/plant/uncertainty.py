@@ -138,54 +138,57 @@ class SumOfSinusoids:
 class SinusoidGrid:
     """A SumOfSinusoids on the time grid t_k = k h, evaluated a block of steps at a time.
 
-    Within a block starting at k0, sin(w (k0 + j) h + phi) is expanded by the
-    angle-addition formula around the block's closed-form anchor, with the tables
-    cos(w j h), sin(w j h) computed once: it agrees with
-    :meth:`SumOfSinusoids.__call__` to rounding (~1e-16) at a fraction of the cost
-    of a sine per value.
+    A block starting at k0 is evaluated ``_ROWS`` steps at a time (a pass). With w the frequency,
+    phi the phase and a the amplitude of a sinusoid, the pass starting at step k0 + j0 uses
+
+        sin(w (k0 + j0 + m) h + phi) = sin(A) cos(w m h) + cos(A) sin(w m h),   m < _ROWS,
+        A = w (k0 + j0) h + phi:  sin(A), cos(A) from the block's closed-form anchor by angle addition,
+
+    with two small tables computed once: a cos(w m h), a sin(w m h) for m < _ROWS, and
+    cos(w j0 h), sin(w j0 h) for the block's pass starts j0. It agrees with
+    :meth:`SumOfSinusoids.__call__` to rounding (~1e-16) at a fraction of the cost of a sine per
+    value, and the tables are small: building them is a few sines per rollout and channel (a table of
+    every step of a block, built from the same two, took 20-29 ms for 1000 rollouts, the time the
+    linear plant's loop waited for its first block).
     """
+
+    _ROWS = 10
+    """Steps evaluated per pass (a 1000-rollout block of 100 steps as one pass took 1.5x as long)."""
 
     def __init__(self, fn: SumOfSinusoids, h: float, block: int = 100) -> None:
         self.fn, self.h, self.block = fn, float(h), int(block)
         # Sinusoid axis first so that summing over it adds contiguous arrays.
         freq = np.moveaxis(fn.frequency, -1, 0)  # (S, N, C)
         amp = np.moveaxis(fn.amplitude, -1, 0)[:, None]  # (S, 1, N, C)
-        # Tables a cos(w j h), a sin(w j h) for j < block, from two small closed-form tables
-        # (j = r q + m with m < r) and one angle addition: ~2 sqrt(block) sines instead of block.
-        r = max(1, int(np.ceil(np.sqrt(self.block))))
-        q = -(-self.block // r)
-        fine = freq[:, None] * (np.arange(r) * self.h)[None, :, None, None]  # (S, r, N, C)
-        coarse = freq[:, None] * (np.arange(q) * r * self.h)[None, :, None, None]  # (S, q, N, C)
-        cf, sf = np.cos(fine)[:, None], np.sin(fine)[:, None]  # (S, 1, r, N, C)
-        cc, sc = np.cos(coarse)[:, :, None], np.sin(coarse)[:, :, None]  # (S, q, 1, N, C)
-        # cos = cc cf - sc sf, sin = sc cf + cc sf, (S, q, r, N, C), then times a: in place (a third of the memory)
-        cos, sin, tmp = (np.empty((freq.shape[0], q, r) + freq.shape[1:]) for _ in range(3))
-        np.multiply(cc, cf, out=cos)
-        cos -= np.multiply(sc, sf, out=tmp)
-        np.multiply(sc, cf, out=sin)
-        sin += np.multiply(cc, sf, out=tmp)
-        shape = (freq.shape[0], q * r) + freq.shape[1:]
-        self._cos, self._sin = (np.ascontiguousarray(t.reshape(shape)[:, : self.block]) for t in (cos, sin))
+        rows = self._ROWS
+        within = freq[:, None] * (np.arange(rows) * self.h)[None, :, None, None]  # (S, rows, N, C): w m h
+        self._cos, self._sin = np.cos(within), np.sin(within)
         self._cos *= amp
         self._sin *= amp
+        starts = freq[:, None] * (np.arange(0, self.block, rows) * self.h)[None, :, None, None]  # (S, passes, N, C)
+        self._cos_start, self._sin_start = np.cos(starts), np.sin(starts)
         self._freq = freq
         self._phase = np.moveaxis(fn.phase, -1, 0)
-        # Work buffers for _ROWS steps at a time: the tables are read in slices that stay in cache.
-        self._tmp = np.empty((freq.shape[0], self._ROWS) + freq.shape[1:])
+        self._anchor = np.empty((3,) + starts.shape)  # sin(A), cos(A) of every pass, and a work buffer
+        self._tmp = np.empty((freq.shape[0], rows) + freq.shape[1:])
         self._tmp2 = np.empty_like(self._tmp)
-
-    _ROWS = 10
-    """Steps evaluated per pass (a 1000-rollout block of 100 steps as one pass took 1.5x as long)."""
 
     def values(self, k0: int, out: np.ndarray | None = None) -> np.ndarray:
         """H_mu at t = (k0 + j) h for j < block, time-major (block, N, 4)."""
         arg = self._freq * (k0 * self.h) + self._phase  # (S, N, C)
-        sin, cos = np.sin(arg)[:, None], np.cos(arg)[:, None]
-        out = np.empty(self._cos.shape[1:]) if out is None else out
-        for j0 in range(0, self.block, self._ROWS):
+        sin0, cos0 = np.sin(arg)[:, None], np.cos(arg)[:, None]  # (S, 1, N, C)
+        out = np.empty((self.block,) + self._freq.shape[1:]) if out is None else out
+        # each pass's anchor: sin(A) = sin0 cos(w j0 h) + cos0 sin(w j0 h), cos(A) = cos0 cos(w j0 h) - sin0 sin(w j0 h)
+        sin_a, cos_a, w = self._anchor
+        np.multiply(sin0, self._cos_start, out=sin_a)
+        sin_a += np.multiply(cos0, self._sin_start, out=w)
+        np.multiply(cos0, self._cos_start, out=cos_a)
+        cos_a -= np.multiply(sin0, self._sin_start, out=w)
+        for p, j0 in enumerate(range(0, self.block, self._ROWS)):
             j1 = min(self.block, j0 + self._ROWS)
-            s = np.multiply(sin, self._cos[:, j0:j1], out=self._tmp[:, : j1 - j0])
-            s += np.multiply(cos, self._sin[:, j0:j1], out=self._tmp2[:, : j1 - j0])
+            sa, ca = sin_a[:, p: p + 1], cos_a[:, p: p + 1]
+            s = np.multiply(sa, self._cos[:, : j1 - j0], out=self._tmp[:, : j1 - j0])
+            s += np.multiply(ca, self._sin[:, : j1 - j0], out=self._tmp2[:, : j1 - j0])
             # Sum over sinusoids as whole-array adds (a reduction over a short axis is slow).
             o = out[j0:j1]
             np.copyto(o, s[0])
