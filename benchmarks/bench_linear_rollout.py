@@ -127,7 +127,7 @@ def breakdown(model, expert, x0, d0, n: int, repeat: int, bare) -> None:
     fill = LinearPlant._fill
 
     def loop_alone():
-        LinearPlant._fill = lambda self, b: self._blocks[b % 2]  # the blocks as they are: no work
+        LinearPlant._fill = lambda self, b, noise=True: self._blocks[b % 2]  # the blocks as they are: no work
         try:
             rollout(model, expert, x0, d0, uncertainty=unc, seed=0, purpose="bench")
         finally:

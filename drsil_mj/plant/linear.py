@@ -119,17 +119,22 @@ class LinearPlant:
                 self._blocks = [(np.zeros((B, n, 4)), np.zeros((B, n, self.model.n_w))) for _ in range(2)]
             if self._background:
                 self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="linear-plant")
-                self._next = self._pool.submit(self._fill, 0)
+                # Block 0's H_mu (its tables first) on the background thread and its dw here, at once: the
+                # first step waits for the longer of the two, not for their sum. Block 1, submitted when
+                # block 0 comes into use, draws from the noise stream after block 0 as always.
+                self._next = self._pool.submit(self._fill, 0, False)
+                if self._noise is not None:
+                    self._noise.block(out=self._blocks[0][1])
         return self.x.copy()
 
-    def _fill(self, b: int) -> tuple[np.ndarray, np.ndarray]:
-        """H_mu(t_k) and dw_k for the steps of block b, into work buffers b % 2."""
+    def _fill(self, b: int, noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """H_mu(t_k) and dw_k (unless not ``noise``) for the steps of block b, into work buffers b % 2."""
         H, W = self._blocks[b % 2]
         if self._has_H:
             if self._grid is None:
                 self._grid = self.uncertainty.H_mu.on_grid(self.dt, self._block)
             self._grid.values(b * self._block, out=H)
-        if self._noise is not None:
+        if noise and self._noise is not None:
             self._noise.block(out=W)
         return H, W
 
