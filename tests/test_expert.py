@@ -106,6 +106,10 @@ def test_numpy_act_is_the_torch_map(expert, rng):
     a = expert.act(s)
     np.testing.assert_allclose(a, expert(torch.as_tensor(s)).numpy(), rtol=1e-14, atol=1e-15)
     assert as_planner(expert) is expert  # used as is, with no torch round trip
+    # a float32 state is promoted to the buffers' float64, as the module's (..., 16) -> (..., 4) float64 map says
+    single = expert(torch.as_tensor(s, dtype=torch.float32))
+    assert single.dtype == torch.float64
+    torch.testing.assert_close(single, expert(torch.as_tensor(s, dtype=torch.float32).double()), rtol=0, atol=0)
 
 
 def test_numpy_act_follows_the_buffers_after_a_load_or_an_in_place_change():

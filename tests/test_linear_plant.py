@@ -351,3 +351,31 @@ def test_a_closed_plant_steps_again_only_after_a_reset(model):
     plant.reset(np.zeros((4, 12)))
     assert plant.advance(np.zeros((4, 4)), 3).shape == (3, 4, 12)
     plant.close()
+
+
+def test_an_interrupted_reset_leaves_no_thread_and_no_plant_to_step(model, monkeypatch):
+    """Block 0's increments are drawn on the caller's thread while the background thread computes its H_mu: a
+    Ctrl-C during that draw stops the thread, and the plant refuses to step on the half-drawn block (it stepped on
+    zeros, or on the previous run's numbers) until a reset succeeds."""
+    import threading
+
+    real = UncertaintyConfig().sample(seed=2, n=4)
+    plant = LinearPlant(model, 4, real, seed=4, block=7)
+    draw = BrownianIncrements.block
+
+    def interrupted(self, out=None):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(BrownianIncrements, "block", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        plant.reset(np.zeros((4, 12)))
+    assert not [t for t in threading.enumerate() if t.name.startswith("linear-plant")]
+    with pytest.raises(RuntimeError, match=r"call reset\(x0\) before step\(\)"):
+        plant.advance(np.zeros((4, 4)), 3)
+    monkeypatch.setattr(BrownianIncrements, "block", draw)
+    plant.reset(np.zeros((4, 12)))
+    fresh = LinearPlant(model, 4, real, seed=4, block=7)
+    fresh.reset(np.zeros((4, 12)))
+    np.testing.assert_array_equal(plant.advance(np.zeros((4, 4)), 9), fresh.advance(np.zeros((4, 4)), 9))
+    plant.close()
+    fresh.close()

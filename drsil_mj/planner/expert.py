@@ -78,6 +78,8 @@ class ExpertPlanner(torch.nn.Module):
         self._numpy: tuple[tuple, tuple, tuple] | None = None  # (buffer key, centre, rotation) as floats
 
     def forward(self, s: torch.Tensor) -> torch.Tensor:
+        # The buffers' dtype promotes the input's (a float32 state gives float64), as in type promotion with them.
+        s = s.to(torch.promote_types(s.dtype, self.center.dtype))
         return self._delta(s, self.center, self.rotation, torch.stack)
 
     def act(self, s: np.ndarray) -> np.ndarray:

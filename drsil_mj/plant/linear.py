@@ -124,7 +124,11 @@ class LinearPlant:
                 # block 0 comes into use, draws from the noise stream after block 0 as always.
                 self._next = self._pool.submit(self._fill, 0, False)
                 if self._noise is not None:
-                    self._noise.block(out=self._blocks[0][1])
+                    try:
+                        self._noise.block(out=self._blocks[0][1])
+                    except BaseException:  # e.g. Ctrl-C: no thread left, and no half-drawn block to step on
+                        self.close()
+                        raise
         return self.x.copy()
 
     def _fill(self, b: int, noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
