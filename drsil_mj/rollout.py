@@ -506,7 +506,7 @@ class _BoundsCheck:
     """
 
     def __init__(self, cfg: RolloutConfig, n: int) -> None:
-        self.cfg, self.n = cfg, n
+        self.cfg = cfg
         limit = np.full(12, np.inf)
         limit[0:3] = cfg.position_bound
         limit[6:8] = cfg.tilt_bound
@@ -524,11 +524,6 @@ class _BoundsCheck:
         if inside:
             return np.zeros(block.shape[1], dtype=bool)
         return bad_states(block, self.cfg).any(0)
-
-
-def _out_of_bounds(block: np.ndarray, cfg: RolloutConfig) -> np.ndarray:
-    """(N,) rollouts with a non-finite or out-of-bounds state anywhere in a (T, N, 12) block (:class:`_BoundsCheck`)."""
-    return _BoundsCheck(cfg, block.shape[1])(block)
 
 
 def bad_states(block: np.ndarray, cfg: RolloutConfig) -> np.ndarray:

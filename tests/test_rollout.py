@@ -5,7 +5,7 @@ import pytest
 
 from drsil_mj.config import ConfigError
 from drsil_mj.plant.uncertainty import UncertaintyConfig
-from drsil_mj.rollout import RolloutConfig, _out_of_bounds, bad_states, rollout
+from drsil_mj.rollout import RolloutConfig, _BoundsCheck, bad_states, rollout
 
 
 class Constant:
@@ -337,6 +337,11 @@ def test_metrics_skip_empty_windows_but_count_the_divergence(model, task):
     m = summarize(stats, seed=0, n_bootstrap=50)
     assert m["diverged_rate"]["value"] == 0.25 and m["n_diverged"] == 1
     assert np.isfinite(m["tracking_rmse"]["value"])
+
+
+def _out_of_bounds(block, cfg):
+    """The loop's fast whole-block check (rollout._BoundsCheck) on one (T, N, 12) block."""
+    return _BoundsCheck(cfg, block.shape[1])(block)
 
 
 @pytest.mark.parametrize("bound", [3.0, 0.7, 9.9, 1.2])
