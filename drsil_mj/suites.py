@@ -387,7 +387,9 @@ def run_suite(
                             key = run.name if run.augmentation else paper_names.get(
                                 (run.method, run.uncertain, run.l1), run.name)
                             first_evals.setdefault(plant, {})[key] = ev
-                        rows.append({"plant": plant, "case": run.name, "method": run.method, "seed": seed,
+                        # the condition in its own keys too (a CSV filters on them without parsing case names)
+                        rows.append({"plant": plant, "case": run.name, "method": run.method, "uncertain": run.uncertain,
+                                     "l1": run.l1, "augmentation": run.augmentation, "seed": seed,
                                      "rho_L": rho_L, **point, "metrics": ev.metrics})
         summary = {"cases": rows, "config": {"suite": suite.name, "description": suite.description,
                                              "file": str(suite.path), "n": suite.n, "eval_seed": suite.eval_seed,

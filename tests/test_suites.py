@@ -428,6 +428,13 @@ def test_bench_merges_overrides_over_the_suite_and_runs_each_row_on_its_plant_an
     assert [(r["case"], r["plant"]) for r in summary["cases"]] == [
         ("tasil_nominal", "linear"), ("tasil_nominal", "mujoco"), ("tasil_uncertain", "linear"),
         ("tasil_uncertain", "mujoco")]
+    # each row names its condition in its own keys, and so does the CSV (one column per key)
+    assert [(r["method"], r["uncertain"], r["l1"], r["augmentation"]) for r in summary["cases"]] == \
+        [("tasil", False, False, None)] * 2 + [("tasil", True, False, None)] * 2
+    header, *lines = (tmp_path / "out" / "summary.csv").read_text().splitlines()
+    cols = header.split(",")
+    assert [dict(zip(cols, ln.split(",")))["uncertain"] for ln in lines] == ["False", "False", "True", "True"]
+    assert {dict(zip(cols, ln.split(",")))["augmentation"] for ln in lines} == {""}
 
 
 def test_overrides_are_checked_where_they_run(tmp_path, monkeypatch):
@@ -526,6 +533,9 @@ demos = { n_rollouts = 2, steps = 20 }
     kw = dict(out=tmp_path / "out", cache=tmp_path / "cache", log=logs.append)
     summary = run_suite(suite, **kw)
     gap = {r["case"]: r["metrics"]["imitation_gap_mean"]["value"] for r in summary["cases"]}
+    assert {r["case"]: (r["l1"], r["augmentation"]) for r in summary["cases"]} == {
+        "bc_uncertain": (False, None), "bc_uncertain_l1": (True, None),
+        "bc_uncertain_observer": (False, suite.runs[2].augmentation)}
     (recorded,) = summary["config"]["augmentations"].items()
     assert recorded[0] == "bc_uncertain_observer" and recorded[1]["spec"] == suite.runs[2].augmentation
     assert len(recorded[1]["sha256"]) == 64
