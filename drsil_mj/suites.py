@@ -356,6 +356,7 @@ def run_suite(
     from .learning.checkpoint import load_run_config
     from .pipeline import Experiment
     from .presentation.settings import build, merge
+    from .user_code import spec_parts
 
     overrides = {k: dict(v) for k, v in (overrides or {}).items()}
     check_overrides(suite, overrides)
@@ -387,10 +388,12 @@ def run_suite(
                             key = run.name if run.augmentation else paper_names.get(
                                 (run.method, run.uncertain, run.l1), run.name)
                             first_evals.setdefault(plant, {})[key] = ev
-                        # the condition in its own keys too (a CSV filters on them without parsing case names)
+                        # the condition in its own keys too (a CSV filters on them without parsing case names); the
+                        # controller by its NAME, as the pipeline keys its stages (its spec is in config.augmentations)
+                        aug = spec_parts(run.augmentation)[1] if run.augmentation else None
                         rows.append({"plant": plant, "case": run.name, "method": run.method, "uncertain": run.uncertain,
-                                     "l1": run.l1, "augmentation": run.augmentation, "seed": seed,
-                                     "rho_L": rho_L, **point, "metrics": ev.metrics})
+                                     "l1": run.l1, "augmentation": aug, "seed": seed, "rho_L": rho_L, **point,
+                                     "metrics": ev.metrics})
         summary = {"cases": rows, "config": {"suite": suite.name, "description": suite.description,
                                              "file": str(suite.path), "n": suite.n, "eval_seed": suite.eval_seed,
                                              "training_seeds": list(suite.training_seeds), "sweep": suite.sweep,

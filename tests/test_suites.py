@@ -535,7 +535,7 @@ demos = { n_rollouts = 2, steps = 20 }
     gap = {r["case"]: r["metrics"]["imitation_gap_mean"]["value"] for r in summary["cases"]}
     assert {r["case"]: (r["l1"], r["augmentation"]) for r in summary["cases"]} == {
         "bc_uncertain": (False, None), "bc_uncertain_l1": (True, None),
-        "bc_uncertain_observer": (False, suite.runs[2].augmentation)}
+        "bc_uncertain_observer": (False, "Observer")}  # by its NAME, as the pipeline keys its stages
     (recorded,) = summary["config"]["augmentations"].items()
     assert recorded[0] == "bc_uncertain_observer" and recorded[1]["spec"] == suite.runs[2].augmentation
     assert len(recorded[1]["sha256"]) == 64
